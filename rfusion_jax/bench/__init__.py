@@ -1,0 +1,1 @@
+"""rfusion_jax.bench"""

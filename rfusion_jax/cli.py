@@ -1,0 +1,105 @@
+"""The ``rfusion`` command.
+
+Every subcommand takes ``--config FILE`` and dotted overrides (``world.n_objects=20``) and
+hands the validated :class:`~rfusion_jax.config.Config` to a ``main(cfg, args)`` function in
+the module that owns the work. Modules are imported only when their command runs, so
+``rfusion --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable
+
+from rfusion_jax.config import ConfigError, describe, load_config
+
+# name -> (module, help, function adding the command's own arguments)
+_Cmd = tuple[str, str, Callable[[argparse.ArgumentParser], None]]
+
+
+def _scenes_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n", type=int, default=None, help="scenes to build (default world.n_scenes)")
+    p.add_argument("--out", default="runs/scenes", help="output folder for the bank and plots")
+    p.add_argument("--eval", action="store_true",
+                   help="build evaluation scenes (§7: the five scenario types) instead of "
+                        "training scenes (§6.2)")
+
+
+def _bench_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="bench/results", help="folder for the JSON result")
+    p.add_argument("--quick", action="store_true", help="small sizes (CPU smoke run)")
+
+
+def _train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--resume", action="store_true", help="continue the run in train.out_dir")
+
+
+def _no_args(p: argparse.ArgumentParser) -> None:
+    pass
+
+
+COMMANDS: dict[str, _Cmd] = {
+    "scenes": ("rfusion_jax.world.bank_cli", "build a pile bank (drop-and-settle) with plots",
+               _scenes_args),
+    "train": ("rfusion_jax.agents.train_cli", "train the DQN policy", _train_args),
+}
+
+BENCHES: dict[str, str] = {
+    "world": "rfusion_jax.bench.world",
+    "sensors": "rfusion_jax.bench.sensors",
+    "env": "rfusion_jax.bench.env",
+    "train": "rfusion_jax.bench.train",
+}
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="YAML config file (default: built-in defaults)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help="dotted overrides, e.g. world.n_objects=20")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="rfusion", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    for name, (_, help_, add) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_)
+        _add_common(p)
+        add(p)
+    pb = sub.add_parser("bench", help="benchmarks (write bench/results/NAME-DEVICE.json)")
+    pb.add_argument("name", choices=sorted(BENCHES))
+    _add_common(pb)
+    _bench_args(pb)
+    pc = sub.add_parser("config", help="print the resolved config, or every key with --keys")
+    _add_common(pc)
+    pc.add_argument("--keys", action="store_true", help="list every key, its range and help")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as e:
+        print(f"rfusion: config error: {e}", file=sys.stderr)
+        return 2
+    if args.command == "config":
+        print("\n".join(describe()) if args.keys else cfg.to_yaml(), end="\n")
+        return 0
+    module = BENCHES[args.name] if args.command == "bench" else COMMANDS[args.command][0]
+    mod = importlib.import_module(module)
+    try:
+        return int(mod.main(cfg, args) or 0)
+    except ConfigError as e:
+        print(f"rfusion: config error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as e:
+        if type(e).__module__ == "builtins" and isinstance(e, ValueError) and not str(e):
+            raise
+        print(f"rfusion {args.command}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Small shared helpers that import nothing heavy: artifact metadata, bench JSON, progress bars.
+
+JAX is imported lazily, only by :func:`device_name` when asked for the accelerator.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+from rfusion_jax import __version__
+
+
+def git_commit(short: bool = False) -> str:
+    """The code version: git sha of the checkout (``unknown`` outside a git checkout)."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                             text=True, timeout=5)
+        sha = out.stdout.strip()
+        if out.returncode != 0 or not sha:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+        sha = sha[:10] if short else sha
+        return sha + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def artifact_meta(cfg: Any = None, **extra: Any) -> dict:
+    """What every artifact carries: code version, commit, date and the resolved config."""
+    meta = {"package": "rfusion_jax", "version": __version__, "commit": git_commit(),
+            "date": now_iso()}
+    if cfg is not None:
+        meta["config"] = cfg.to_dict() if hasattr(cfg, "to_dict") else cfg
+    meta.update(extra)
+    return meta
+
+
+def device_name() -> str:
+    """Name of the first JAX device: the GPU's product name, or the CPU model and core count."""
+    import jax
+
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        cpu = platform.processor() or platform.machine()
+        try:
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+        except OSError:
+            pass
+        return f"CPU {cpu} ({os.cpu_count()} cores)"
+    return getattr(d, "device_kind", str(d))
+
+
+def device_slug(name: str | None = None) -> str:
+    """Short device tag for file names: h100, h200, a100, cpu2 ..."""
+    name = device_name() if name is None else name
+    low = name.lower()
+    for tag in ("h200", "h100", "a100", "l40", "a10", "v100", "t4", "4090", "3090"):
+        if tag in low:
+            return tag
+    if low.startswith("cpu"):
+        return f"cpu{os.cpu_count()}"
+    return "".join(c for c in low if c.isalnum())[:12] or "device"
+
+
+def atomic_write(path: str | Path, data: bytes | str) -> None:
+    """Write a file so a crash never leaves half of it: temp file in the same folder, rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mode = "wb" if isinstance(data, bytes) else "w"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, mode) as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_bench(name: str, figures: dict, ratios: dict, config: dict,
+                out_dir: str | Path = "bench/results", device: str | None = None,
+                extra: dict | None = None) -> Path:
+    """Write ``bench/results/NAME-DEVICE.json`` in the shape ``shared/BENCH.md`` asks for."""
+    device = device_name() if device is None else device
+    doc = {"benchmark": name, "device": device, "commit": git_commit(), "date": now_iso(),
+           "config": config,
+           "figures": {k: float(v) for k, v in figures.items()},
+           "ratios": {k: float(v) for k, v in ratios.items()}}
+    if extra:
+        doc["extra"] = extra
+    path = Path(out_dir) / f"{name}-{device_slug(device)}.json"
+    atomic_write(path, json.dumps(doc, indent=1) + "\n")
+    return path
+
+
+def print_table(title: str, rows: list[tuple]) -> None:
+    """A readable two-column table (rich when available)."""
+    try:
+        from rich.console import Console
+        from rich.table import Table
+
+        t = Table(title=title)
+        t.add_column("figure")
+        t.add_column("value", justify="right")
+        for k, v in rows:
+            t.add_row(str(k), f"{v:,.4g}" if isinstance(v, float) else str(v))
+        Console().print(t)
+    except ImportError:  # pragma: no cover
+        print(title)
+        for k, v in rows:
+            print(f"  {k:40s} {v}")
+
+
+def progress(it: Iterable, total: int | None = None, desc: str = "",
+             disable: bool | None = None) -> Iterator:
+    """A progress bar over ``it`` (tqdm); silenced by RFUSION_NO_PROGRESS=1."""
+    from tqdm.auto import tqdm
+
+    if disable is None:
+        disable = os.environ.get("RFUSION_NO_PROGRESS", "") == "1"
+    return iter(tqdm(it, total=total, desc=desc, disable=disable, dynamic_ncols=True))
+
+
+def enable_compilation_cache(path: str | None = None) -> None:
+    """Turn on JAX's persistent compilation cache (compile time dominates on CPU)."""
+    import jax
+
+    path = path or os.environ.get("RFUSION_JAX_CACHE") or str(Path.home() / ".cache" /
+                                                              "rfusion_jax" / "jax")
+    try:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except Exception:  # pragma: no cover - older/newer jax without these flags
+        pass

@@ -1,0 +1,491 @@
+"""Typed configuration: frozen dataclasses are the schema, YAML holds values.
+
+Every stage reads one section (``cfg.world``, ``cfg.camera`` ...). Values come from, in order:
+the dataclass defaults (the paper's numbers, see ``../shared/DESIGN.md``), a YAML file, and
+dotted command-line overrides such as ``world.n_objects=20``.
+
+Validation happens at load time: an unknown key fails with the list of valid keys at that
+level; a wrong type or an out-of-range value fails naming the field and the allowed range.
+Each field's ``metadata`` holds its help text and its range (``lo``/``hi``, inclusive) or
+``choices``. Cross-field checks live in each section's ``validate`` method.
+
+This module never imports JAX (the NumPy runtime uses it too).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+SCHEMA_VERSION = 1
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is wrong; the message says which field and what is allowed."""
+
+
+def _f(default: Any, help: str, lo: float | None = None, hi: float | None = None,
+       choices: tuple | None = None) -> Any:
+    md = {"help": help, "lo": lo, "hi": hi, "choices": choices}
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for sequence defaults (configs are frozen)")
+    return field(default=default, metadata=md)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The cell, the object library and pile settling (paper §6.2, §7)."""
+
+    n_slots: int = _f(35, "object slots in the model (fixed shape); inactive slots are parked", 1, 64)
+    n_objects: int = _f(35, "active objects per training scene (≤ n_slots)", 1, 64)
+    min_piles: int = _f(0, "fewest piles in a training scene", 0, 3)
+    max_piles: int = _f(3, "most piles in a training scene", 0, 3)
+    workspace_m: tuple = _f((0.7, 1.0, 0.3), "workspace size x, y, z (m), on the table (§7)")
+    workspace_center_xy_m: tuple = _f((0.55, 0.0), "workspace center in the robot base frame (m)")
+    table_height_m: float = _f(0.0, "table top height in the world frame (m)", -1.0, 1.0)
+    pile_radius_m: float = _f(0.08, "std of drop positions around a pile center (m)", 0.0, 0.5)
+    drop_height_m: tuple = _f((0.08, 0.35), "drop height range above the table (m)")
+    size_scale: tuple = _f((0.8, 1.2), "per-object size scale range (uniform)")
+    density_kg_m3: tuple = _f((150.0, 700.0), "per-object density range (kg/m^3)")
+    timestep_s: float = _f(0.004, "physics timestep (s)", 1e-4, 0.02)
+    settle_steps: int = _f(600, "maximum physics steps of a drop-and-settle", 1, 100000)
+    settle_check_every: int = _f(50, "steps between at-rest checks", 1, 10000)
+    rest_speed_m_s: float = _f(0.01, "an object is at rest below this speed (m/s)", 0.0, 10.0)
+    solver_iterations: int = _f(4, "constraint solver iterations", 1, 100)
+    ls_iterations: int = _f(4, "solver line-search iterations", 1, 100)
+    max_geom_pairs: int = _f(48, "MJX contact cap: geom pairs per collision function (-1: none)",
+                             -1, 100000)
+    max_contact_points: int = _f(96, "MJX contact cap: contacts per collision function (-1: none)",
+                                 -1, 100000)
+    backend: str = _f("auto", "physics backend for banks: mjx, mujoco_c, or auto (by device)",
+                      choices=("auto", "mjx", "mujoco_c"))
+    batch_size: int = _f(256, "scenes settled at once", 1, 1 << 20)
+    n_scenes: int = _f(200, "scenes in a training bank (§6.2 uses 200)", 1, 1 << 24)
+    seed: int = _f(0, "bank seed", 0, 2**31 - 1)
+
+    def validate(self) -> None:
+        if self.n_objects > self.n_slots:
+            raise ConfigError(f"world.n_objects={self.n_objects} must be ≤ world.n_slots="
+                              f"{self.n_slots}")
+        if self.min_piles > self.max_piles:
+            raise ConfigError("world.min_piles must be ≤ world.max_piles")
+        _check_len("world.workspace_m", self.workspace_m, 3, positive=True)
+        _check_len("world.workspace_center_xy_m", self.workspace_center_xy_m, 2)
+        _check_range_pair("world.drop_height_m", self.drop_height_m, 0.0, 2.0)
+        _check_range_pair("world.size_scale", self.size_scale, 0.1, 5.0)
+        _check_range_pair("world.density_kg_m3", self.density_kg_m3, 1.0, 20000.0)
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    """Wrist tool frame: camera and the two antennas, offsets in the tool frame (m).
+
+    Tool frame: z points down the gripper's approach axis (towards the table when looking
+    down), x along the gripper's closing direction at yaw 0.
+    """
+
+    camera_offset_m: tuple = _f((0.0, 0.06, 0.0), "camera origin in the tool frame (m)")
+    tx_offset_m: tuple = _f((0.05, -0.04, 0.0), "tx antenna phase center in the tool frame (m)")
+    rx_offset_m: tuple = _f((-0.05, -0.04, 0.0), "rx antenna phase center in the tool frame (m)")
+    antenna_axis: tuple = _f((1.0, 0.0, 0.0), "linear polarization axis in the tool frame")
+    height_range_m: tuple = _f((0.35, 0.65), "allowed tool height above the table (m)")
+
+    def validate(self) -> None:
+        for n in ("camera_offset_m", "tx_offset_m", "rx_offset_m", "antenna_axis"):
+            _check_len(f"tool.{n}", getattr(self, n), 3)
+        _check_range_pair("tool.height_range_m", self.height_range_m, 0.05, 2.0)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Wrist depth camera proxy, RealSense D415-like (§6.1)."""
+
+    width: int = _f(80, "depth image width in pixels (aspect follows the field of view)", 4, 1280)
+    height: int = _f(48, "depth image height in pixels", 4, 720)
+    fov_h_deg: float = _f(65.0, "horizontal field of view (deg)", 10.0, 120.0)
+    fov_v_deg: float = _f(40.0, "vertical field of view (deg)", 10.0, 120.0)
+    min_range_m: float = _f(0.16, "minimum depth (m); 0.16 in the D415's lowest-res mode", 0.0, 2.0)
+    max_range_m: float = _f(3.0, "maximum depth (m); beyond is missing", 0.1, 20.0)
+    noise: bool = _f(True, "apply the D415 noise model (off for parity tests)")
+    noise_z2_coef: float = _f(0.0012, "depth noise std per z^2 (1/m): sigma = coef * z^2", 0.0, 0.1)
+    grazing_cos: float = _f(0.15, "pixels whose |cos(incidence)| is below this go missing", 0.0, 1.0)
+    edge_dropout: float = _f(0.3, "probability an object-edge pixel goes missing", 0.0, 1.0)
+
+    def validate(self) -> None:
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError("camera.min_range_m must be < camera.max_range_m")
+
+
+@dataclass(frozen=True)
+class RFConfig:
+    """RFID round-trip ranging (§3, §4.3, §6.1) and its noise model."""
+
+    delta_m: float = _f(0.035, "δ: the p90 of |round-trip error| at default settings (m)",
+                        0.001, 1.0)
+    noise_sigma_m: float = _f(0.0142, "Gaussian core std of the round-trip error (m); "
+                              "calibrated so that p90 = δ, see data/rf_calibration.json",
+                              0.0, 1.0)
+    outlier_rate: float = _f(0.10, "probability a range is a multipath outlier", 0.0, 1.0)
+    outlier_halfwidth_m: float = _f(0.20, "outliers are uniform over ±this (m)", 0.0, 5.0)
+    calibration_file: str = _f("", "JSON with fitted noise parameters; empty: the values above")
+    tx_power_dbm: float = _f(0.0, "link budget reference: SNR of an aligned tag at ref range",
+                             -50.0, 50.0)
+    snr_ref_db: float = _f(10.0, "SNR (dB) of an aligned, unoccluded tag at ref_range_m",
+                           -20.0, 60.0)
+    ref_range_m: float = _f(0.45, "reference one-way range for snr_ref_db (m)", 0.05, 5.0)
+    path_loss_exp: float = _f(2.0, "one-way path-loss exponent (backscatter: 2x in dB)", 1.0, 6.0)
+    occlusion_db_per_obj: float = _f(1.0, "attenuation per object between antenna and tag (dB)",
+                                     0.0, 30.0)
+    snr_threshold_db: float = _f(3.0, "a measurement is valid at SNR ≥ this (dB) (§4.3)",
+                                 -20.0, 40.0)
+    fidelity: int = _f(1, "1: fast spheroid model with calibrated noise; 2: per-hop channels",
+                       choices=(1, 2))
+    band_mhz: tuple = _f((950.0, 1200.0), "hopping radio's band (MHz) (§6.1)")
+    radio_band_mhz: tuple = _f((47.0, 6000.0), "what the radio can tune (BladeRF 2.0, MHz)")
+    hop_step_mhz: float = _f(27.0, "hop step (MHz) (§6.1)", 0.1, 1000.0)
+    low_hops_more_than: int = _f(5, "repeat the sweep if more than this many hops are low "
+                                 "(paper says 10, but 10 hops exist; half the hops by default)",
+                                 0, 1000)
+    max_repeats: int = _f(4, "sweep repeats before moving on (§6.1)", 0, 100)
+    multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
+    multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
+    multipath_rel_amp: tuple = _f((0.05, 0.5), "tap amplitude relative to LOS")
+
+    def validate(self) -> None:
+        _check_range_pair("rf.band_mhz", self.band_mhz, 1.0, 1e5)
+        lo, hi = self.radio_band_mhz
+        if self.band_mhz[0] < lo or self.band_mhz[1] > hi:
+            raise ConfigError(f"rf.band_mhz={self.band_mhz} lies outside the radio's band "
+                              f"rf.radio_band_mhz={self.radio_band_mhz}")
+        if self.hop_step_mhz > self.band_mhz[1] - self.band_mhz[0]:
+            raise ConfigError("rf.hop_step_mhz is wider than rf.band_mhz: fewer than 2 hops")
+        _check_range_pair("rf.multipath_excess_m", self.multipath_excess_m, 0.0, 100.0)
+        _check_range_pair("rf.multipath_rel_amp", self.multipath_rel_amp, 0.0, 10.0)
+
+    @property
+    def hops_mhz(self) -> tuple:
+        n = int((self.band_mhz[1] - self.band_mhz[0]) // self.hop_step_mhz) + 1
+        return tuple(self.band_mhz[0] + i * self.hop_step_mhz for i in range(n))
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Dense RF-visual fusion, clusters, features and localization (§3, §4.1, §4.3)."""
+
+    ring_tol_m: float = _f(0.06, "ring tolerance for candidates (m): a tail quantile of the "
+                           "noise model (≈p97), not δ", 0.001, 1.0)
+    max_disagree: int = _f(1, "a candidate may disagree with at most this many measurements",
+                           0, 100)
+    keep_frac: float = _f(0.4, "subsampling: fraction of dense points kept ('by 60%')", 0.01, 1.0)
+    voxel_m: float = _f(0.02, "candidate grid resolution over the workspace (m)", 0.002, 0.2)
+    n_clusters: int = _f(4, "k of k-means (footnote 2)", 1, 64)
+    kmeans_iters: int = _f(8, "fixed k-means iterations", 1, 200)
+    irls_iters: int = _f(10, "robust least-squares iterations", 1, 200)
+    huber_m: float = _f(0.02, "robust loss scale (m)", 1e-4, 1.0)
+    outlier_m: float = _f(0.08, "residuals beyond this are rejected (m)", 1e-3, 10.0)
+    stop_move_m: float = _f(0.04, "stop rule X: estimates within X (m) (§8.2)", 0.0, 1.0)
+    stop_consecutive: int = _f(2, "stop rule k: the last k estimates agree (§8.2)", 1, 20)
+    stop_min_points: int = _f(3, "the stop rule fires only after this many distinct points",
+                              1, 100)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The retrieval RL problem (§4.2)."""
+
+    action_extent_m: tuple = _f((0.40, 0.60, 0.05), "action grid extent x, y, z (m) (§4.2)")
+    action_counts: tuple = _f((5, 5, 3), "grid points per axis (5x5x3 = 75 actions)")
+    max_vantage_points: int = _f(13, "episode ends after this many vantage points (Fig. 8)",
+                                 1, 100)
+    zeta: float = _f(5.0, "reward ζ for a grasp (§4.2)", -1e3, 1e3)
+    beta: float = _f(1.0, "reward β per metre traveled", -1e3, 1e3)
+    eta: float = _f(0.1, "reward η per vantage point", -1e3, 1e3)
+    grasp_tol_m: float = _f(0.05, "grasped if the estimate is within this of the tag (m): "
+                            "the 5 cm attention-mask radius (§6.3)", 0.001, 1.0)
+    pregrasp_height_m: float = _f(0.15, "grasp point: estimate raised by this (m)", 0.0, 1.0)
+    rotation_step_deg: float = _f(30.0, "orientation module rotation step (deg)", 1.0, 180.0)
+    max_rotations: int = _f(6, "rotations per vantage point before moving on", 0, 36)
+
+    def validate(self) -> None:
+        _check_len("env.action_extent_m", self.action_extent_m, 3)
+        _check_len("env.action_counts", self.action_counts, 3)
+        if any(int(c) < 1 for c in self.action_counts):
+            raise ConfigError("env.action_counts entries must be ≥ 1")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Pure-JAX DQN (§4.2, §6.3)."""
+
+    n_envs: int = _f(64, "parallel envs", 1, 1 << 22)
+    total_steps: int = _f(20000, "env steps in total (all envs)", 1, 1 << 40)
+    chunk_steps: int = _f(1000, "env steps per jitted chunk (logging, checkpoints)", 1, 1 << 30)
+    buffer_size: int = _f(20000, "replay capacity (transitions)", 1, 1 << 30)
+    min_buffer: int = _f(1000, "transitions before learning starts", 1, 1 << 30)
+    batch_size: int = _f(128, "minibatch (§6.3)", 1, 1 << 20)
+    lr: float = _f(1e-3, "Adam learning rate", 1e-7, 1.0)
+    gamma: float = _f(0.9, "discount (§6.3)", 0.0, 1.0)
+    eps_start: float = _f(1.0, "ε-greedy start", 0.0, 1.0)
+    eps_end: float = _f(0.05, "ε-greedy end", 0.0, 1.0)
+    eps_decay_frac: float = _f(0.5, "fraction of training over which ε decays", 0.0, 1.0)
+    target_period: int = _f(250, "updates between target-network syncs", 1, 1 << 30)
+    updates_per_step: int = _f(1, "gradient updates per vectorized env step", 1, 1000)
+    hidden: tuple = _f((256, 256), "Q-network hidden sizes")
+    double_dqn: bool = _f(True, "double-DQN targets")
+    n_seeds: int = _f(1, "seeds trained at once (vmapped)", 1, 4096)
+    seed: int = _f(0, "base seed", 0, 2**31 - 1)
+    feature_mask: str = _f("all", "features the policy sees: all or rf_only",
+                           choices=("all", "rf_only"))
+    out_dir: str = _f("runs/default", "run folder (config, metrics, checkpoints, plots)")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation of policies and the paper's experiments (§8, §9)."""
+
+    n_trials: int = _f(1000, "trials per cell", 1, 1 << 24)
+    seed: int = _f(1, "evaluation seed (scenes not seen in training)", 0, 2**31 - 1)
+    policy: str = _f("", "policy file (.npz) or run folder; empty: the shipped checkpoint")
+    out_dir: str = _f("reports/latest", "report folder")
+    experiments: tuple = _f(("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14",
+                             "table1", "table2"), "experiments to run")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; one section per stage."""
+
+    world: WorldConfig = field(default_factory=WorldConfig)
+    tool: ToolConfig = field(default_factory=ToolConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    rf: RFConfig = field(default_factory=RFConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    schema_version: int = _f(SCHEMA_VERSION, "config schema version")
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if dataclasses.is_dataclass(v) and hasattr(v, "validate"):
+                v.validate()
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    def replace(self, **sections: Any) -> Config:
+        return dataclasses.replace(self, **sections)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading and validation
+# --------------------------------------------------------------------------------------------
+
+
+def _check_len(name: str, v: Any, n: int, positive: bool = False) -> None:
+    if len(v) != n:
+        raise ConfigError(f"{name} must have {n} entries, got {len(v)}: {v}")
+    if positive and any(float(x) <= 0 for x in v):
+        raise ConfigError(f"{name} entries must be > 0, got {v}")
+
+
+def _check_range_pair(name: str, v: Any, lo: float, hi: float) -> None:
+    if len(v) != 2 or not (lo <= float(v[0]) <= float(v[1]) <= hi):
+        raise ConfigError(f"{name} must be a pair (low, high) with {lo} ≤ low ≤ high ≤ {hi}, "
+                          f"got {v}")
+
+
+def _type_of(cls: type, name: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    return hints[name]
+
+
+def _coerce(path: str, value: Any, typ: Any, f: dataclasses.Field) -> Any:
+    """Check one leaf value against its declared type and range; return the stored form."""
+    md = f.metadata
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path} must be true or false, got {value!r}")
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise ConfigError(f"{path} must be an integer, got {value!r}")
+    elif typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path} must be a number, got {value!r}")
+        value = float(value)
+    elif typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path} must be a string, got {value!r}")
+    elif typ is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path} must be a list, got {value!r}")
+        value = tuple(value)
+        default = f.default
+        if isinstance(default, tuple) and default:
+            kind = type(default[0])
+            for x in value:
+                if kind in (int, float) and (isinstance(x, bool) or
+                                             not isinstance(x, (int, float))):
+                    raise ConfigError(f"{path} must be a list of numbers, got {value!r}")
+                if kind is str and not isinstance(x, str):
+                    raise ConfigError(f"{path} must be a list of strings, got {value!r}")
+            if kind is float:
+                value = tuple(float(x) for x in value)
+            elif kind is int:
+                if any(isinstance(x, float) and not x.is_integer() for x in value):
+                    raise ConfigError(f"{path} must be a list of integers, got {value!r}")
+                value = tuple(int(x) for x in value)
+    lo, hi, choices = md.get("lo"), md.get("hi"), md.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{path}={value!r} is not allowed; choose one of {list(choices)}")
+    if typ in (int, float) and (lo is not None or hi is not None):
+        lo_ = -float("inf") if lo is None else lo
+        hi_ = float("inf") if hi is None else hi
+        if not (lo_ <= value <= hi_):
+            raise ConfigError(f"{path}={value!r} is out of range; allowed [{lo}, {hi}]")
+    return value
+
+
+def from_dict(cls: type, data: dict | None, path: str = "") -> Any:
+    """Build dataclass ``cls`` from a nested dict, validating every key and value."""
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or 'config'} must be a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = path or "the top level"
+        raise ConfigError(f"unknown key(s) {unknown} at {where}; valid keys: {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        f = fields[name]
+        typ = _type_of(cls, name)
+        sub = f"{path}.{name}" if path else name
+        if dataclasses.is_dataclass(typ):
+            kwargs[name] = from_dict(typ, value, sub)
+        else:
+            kwargs[name] = _coerce(sub, value, typ, f)
+    obj = cls(**kwargs)
+    return obj
+
+
+def to_dict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [to_dict(x) for x in obj]
+    return obj
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    key, raw = text.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"override {text!r} has an empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: cannot parse value: {e}") from None
+    return parts, value
+
+
+def _merge(base: dict, upd: dict) -> dict:
+    out = dict(base)
+    for k, v in upd.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_yaml(path: str | Path) -> dict:
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"config file {p} does not exist")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {p} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p} must hold a mapping at the top level")
+    base = data.pop("base", None)
+    if base is not None:
+        bp = (p.parent / base) if not Path(base).is_absolute() else Path(base)
+        data = _merge(load_yaml(bp), data)
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (),
+                data: dict | None = None) -> Config:
+    """Defaults ← YAML file (``base:`` key chains files) ← dict ← dotted overrides; validated."""
+    merged: dict = {}
+    if path is not None:
+        merged = load_yaml(path)
+    if data:
+        merged = _merge(merged, data)
+    for text in overrides:
+        parts, value = _parse_override(text)
+        d = merged
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ConfigError(f"override {text!r}: {p} is not a section")
+        d[parts[-1]] = value
+    cfg = from_dict(Config, merged)
+    cfg.validate()
+    return cfg
+
+
+def config_from_json(text: str) -> Config:
+    """Rebuild a config stored in an artifact (checkpoint, bank manifest, policy file)."""
+    return load_config(data=json.loads(text))
+
+
+def describe(cls: type = Config, prefix: str = "") -> list[str]:
+    """One line per key: dotted name, default, range and help (for ``rfusion config --help``)."""
+    lines = []
+    for f in dataclasses.fields(cls):
+        typ = _type_of(cls, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(typ):
+            lines += describe(typ, name + ".")
+            continue
+        md = f.metadata
+        rng = ""
+        if md.get("choices"):
+            rng = f" one of {list(md['choices'])}"
+        elif md.get("lo") is not None or md.get("hi") is not None:
+            rng = f" in [{md.get('lo')}, {md.get('hi')}]"
+        lines.append(f"{name} = {to_dict(f.default)!r}{rng}: {md.get('help', '')}")
+    return lines
+
+
+__all__ = [
+    "SCHEMA_VERSION", "Config", "ConfigError", "WorldConfig", "ToolConfig", "CameraConfig",
+    "RFConfig", "FusionConfig", "EnvConfig", "TrainConfig", "EvalConfig", "load_config",
+    "load_yaml", "from_dict", "to_dict", "config_from_json", "describe",
+]
+
+_ = types  # keep import for annotations on older Pythons

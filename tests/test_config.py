@@ -1,0 +1,62 @@
+import pytest
+
+from rfusion_jax.config import Config, ConfigError, describe, load_config
+
+
+def test_defaults_are_the_papers():
+    c = load_config()
+    assert c.rf.delta_m == 0.035
+    assert c.fusion.n_clusters == 4
+    assert (c.env.zeta, c.env.beta, c.env.eta) == (5.0, 1.0, 0.1)
+    assert c.train.gamma == 0.9
+    assert c.env.action_counts == (5, 5, 3)
+    assert c.rf.hops_mhz[0] == 950.0 and len(c.rf.hops_mhz) == 10
+
+
+def test_dotted_overrides_and_types():
+    c = load_config(overrides=["world.n_objects=20", "train.hidden=[64, 64]", "camera.noise=false"])
+    assert c.world.n_objects == 20 and c.train.hidden == (64, 64) and c.camera.noise is False
+
+
+@pytest.mark.parametrize("override, words", [
+    ("world.nope=1", ["unknown key", "n_objects"]),
+    ("nope.x=1", ["unknown key", "world"]),
+    ("world.n_objects=100", ["world.n_objects", "[1, 64]"]),
+    ("world.n_objects=abc", ["world.n_objects", "integer"]),
+    ("camera.fov_h_deg=500", ["camera.fov_h_deg", "range"]),
+    ("camera.width=2", ["camera.width", "[4, 1280]"]),
+    ("rf.band_mhz=[5000, 7000]", ["rf.band_mhz", "radio"]),
+    ("world.backend=gpu", ["world.backend", "mjx"]),
+    ("world.n_slots=10", ["n_objects", "n_slots"]),
+])
+def test_bad_values_name_the_field(override, words):
+    with pytest.raises(ConfigError) as e:
+        load_config(overrides=[override])
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_yaml_roundtrip(tmp_path):
+    c = load_config(overrides=["world.n_objects=12"])
+    p = tmp_path / "c.yaml"
+    p.write_text(c.to_yaml())
+    assert load_config(p) == c
+    assert isinstance(c, Config)
+    assert any(line.startswith("rf.delta_m") for line in describe())
+
+
+def test_yaml_base_chain(tmp_path):
+    (tmp_path / "a.yaml").write_text("world:\n  n_objects: 12\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\ntrain:\n  lr: 0.01\n")
+    c = load_config(tmp_path / "b.yaml")
+    assert c.world.n_objects == 12 and c.train.lr == 0.01
+
+
+def test_shipped_configs_load():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    files = [p for p in root.rglob("*.yaml") if "sweep" not in p.parts]
+    assert files
+    for p in files:
+        load_config(p)
