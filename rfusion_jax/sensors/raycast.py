@@ -1,0 +1,363 @@
+"""Batched analytic ray casting of a MuJoCo scene into a pinhole depth image (pure JAX).
+
+The static part of the scene (which geoms, their types, their slots, convex-mesh planes) is
+read once from a ``mujoco.MjModel`` into :class:`Geoms`; the dynamic part (world poses, sizes,
+active mask) is passed per call, so one jitted renderer serves every scene of a bank and the
+caller vmaps it over envs.
+
+Why it is fast (see ``rfusion_jax/bench/sensors.py`` for the measurement):
+
+* everything is expressed in the **camera frame with the camera at the origin**, so per
+  pixel and geom only a few dot products with the ray remain; all per-geom terms (centers,
+  axes, ``|c|^2 - r^2``, mesh plane offsets) are computed once per image;
+* geom types are grouped **statically** (from the model), so each type's closed form runs on
+  its own geoms only and there is no per-pixel type branching;
+* a convex mesh is cast as the intersection of its half-spaces (coplanar faces merged);
+* the whole image is one fused elementwise + min-reduction computation, in float32;
+* geoms whose bounding sphere misses the view frustum are masked out per image, and pixels are
+  culled per tile against the bounding spheres (see ``render_depth``'s ``tile``).
+
+Distances follow ``mj_ray``: a ray starting inside a solid reports its exit point.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+# mjtGeom values (stable across MuJoCo versions)
+PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH = 0, 1, 2, 3, 4, 5, 6, 7
+SUPPORTED = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX, MESH)
+_TYPE_ORDER = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX, MESH)
+_NAMES = {
+    PLANE: "plane",
+    HFIELD: "hfield",
+    SPHERE: "sphere",
+    CAPSULE: "capsule",
+    ELLIPSOID: "ellipsoid",
+    CYLINDER: "cylinder",
+    BOX: "box",
+    MESH: "mesh",
+}
+_BIG = 1e10
+
+
+class Geoms(NamedTuple):
+    """Static description of the geoms a camera sees (NumPy arrays; G = geoms cast).
+
+    ``ids`` are MuJoCo geom ids, ordered by type (plane, sphere, capsule, ellipsoid, box,
+    mesh); ``counts`` gives how many of each, in that order. Dynamic arrays passed to
+    :func:`render_depth` are indexed by MuJoCo geom id (``ngeom`` rows).
+    """
+
+    ids: np.ndarray  # (G,) int32 MuJoCo geom ids, grouped by type
+    gtype: np.ndarray  # (G,) int32 mjtGeom of each
+    slot: np.ndarray  # (G,) int32 object slot of each, -1 for table / static scenery
+    counts: tuple  # geoms per type in _TYPE_ORDER (static Python ints)
+    mesh_planes: np.ndarray  # (Nm, F, 4) float32 half-spaces n.x <= e in the geom frame
+    mesh_rbound: np.ndarray  # (Nm,) float32 radius of the mesh about the geom origin (m)
+    ngeom: int  # rows of the model's geom arrays
+
+
+def _mesh_planes(verts: np.ndarray) -> np.ndarray:
+    """Half-space planes (K, 4) = (n, e), n.x <= e, of the convex hull of ``verts``."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(verts.astype(np.float64)).equations  # n.x + off <= 0 inside
+    planes = np.concatenate([eq[:, :3], -eq[:, 3:]], 1)
+    # merge coplanar triangles: same plane up to rounding
+    key = np.round(planes * 1e6).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return planes[np.sort(first)]
+
+
+def geoms_from_model(mj_model: Any, geom_slot: Any, geom_mask: Any = None) -> Geoms:
+    """Read the static part of a scene from a ``mujoco.MjModel``.
+
+    Args:
+      mj_model: the compiled model.
+      geom_slot: (ngeom,) int object slot of each geom, -1 for the table and scenery.
+      geom_mask: optional (ngeom,) bool, geoms to cast (default: every visible geom, i.e.
+        ``rgba`` alpha > 0 as ``mj_ray`` does; pass a mask to leave out the robot or tool).
+
+    Raises ValueError for a geom type the proxy cannot cast (cylinder, height field, SDF).
+    """
+    m = mj_model
+    geom_slot = np.asarray(geom_slot, np.int32).reshape(-1)
+    if geom_slot.shape != (m.ngeom,):
+        raise ValueError(f"geom_slot has {geom_slot.shape[0]} entries, the model {m.ngeom} geoms")
+    if geom_mask is None:
+        alpha = np.where(
+            m.geom_matid >= 0,
+            m.mat_rgba[np.maximum(m.geom_matid, 0), 3] if m.nmat else m.geom_rgba[:, 3],
+            m.geom_rgba[:, 3],
+        )
+        geom_mask = alpha > 0
+    geom_mask = np.asarray(geom_mask, bool)
+    types = np.asarray(m.geom_type)
+    bad = [i for i in np.nonzero(geom_mask)[0] if types[i] not in SUPPORTED]
+    if bad:
+        names = sorted({_NAMES.get(int(types[i]), str(types[i])) for i in bad})
+        raise ValueError(
+            f"depth proxy cannot cast geom type(s) {names} (geoms {bad[:5]}...); "
+            "use sphere, capsule, ellipsoid, box, plane or convex mesh, or "
+            "leave them out with geom_mask"
+        )
+    ids, counts = [], []
+    for t in _TYPE_ORDER:
+        sel = np.nonzero(geom_mask & (types == t))[0]
+        ids.append(sel)
+        counts.append(len(sel))
+    ids = np.concatenate(ids).astype(np.int32)
+    mesh_ids = ids[len(ids) - counts[-1] :]
+    planes = []
+    for g in mesh_ids:
+        k = int(m.geom_dataid[g])
+        a, n = int(m.mesh_vertadr[k]), int(m.mesh_vertnum[k])
+        planes.append(_mesh_planes(np.asarray(m.mesh_vert[a : a + n])))
+    nf = max([len(p) for p in planes], default=1)
+    mp = np.zeros((len(planes), nf, 4), np.float32)
+    mp[..., 2], mp[..., 3] = 1.0, _BIG  # padding: a plane that never constrains
+    rb = np.zeros(len(planes), np.float32)
+    for i, (g, p) in enumerate(zip(mesh_ids, planes, strict=True)):
+        mp[i, : len(p)] = p
+        k = int(m.geom_dataid[g])
+        a, n = int(m.mesh_vertadr[k]), int(m.mesh_vertnum[k])
+        rb[i] = np.linalg.norm(m.mesh_vert[a : a + n], axis=1).max()
+    return Geoms(
+        ids=ids,
+        gtype=types[ids].astype(np.int32),
+        slot=geom_slot[ids],
+        counts=tuple(counts),
+        mesh_planes=mp,
+        mesh_rbound=rb,
+        ngeom=int(m.ngeom),
+    )
+
+
+def geom_rbound(geoms: Geoms, size: Any) -> Any:
+    """Bounding-sphere radius (G,) of each cast geom from its MuJoCo ``size`` (G, 3)."""
+    import jax.numpy as jnp
+
+    t = jnp.asarray(geoms.gtype)
+    s = size
+    r = jnp.where(t == SPHERE, s[:, 0], 0.0)
+    r = jnp.where(t == CAPSULE, s[:, 0] + s[:, 1], r)
+    r = jnp.where(t == ELLIPSOID, jnp.max(s, axis=1), r)
+    r = jnp.where(t == BOX, jnp.linalg.norm(s, axis=1), r)
+    r = jnp.where(t == PLANE, _BIG, r)
+    nm = geoms.counts[-1]
+    if nm:
+        r = r.at[len(geoms.ids) - nm :].set(jnp.asarray(geoms.mesh_rbound))
+    return r
+
+
+def _root(b: Any, c: Any) -> Any:
+    """Nearest t >= 0 with t^2 - 2 b t + c = 0 (unit ray), exit root if inside; inf if none."""
+    import jax.numpy as jnp
+
+    disc = b * b - c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    t0, t1 = b - sq, b + sq
+    t = jnp.where(t0 >= 0, t0, t1)
+    return jnp.where((disc >= 0) & (t >= 0), t, jnp.inf)
+
+
+def _slab_hit(t_near: Any, t_far: Any) -> Any:
+    import jax.numpy as jnp
+
+    t = jnp.where(t_near >= 0, t_near, t_far)
+    return jnp.where((t_near <= t_far) & (t_far >= 0), t, jnp.inf)
+
+
+def _safe(x: Any) -> Any:
+    import jax.numpy as jnp
+
+    return jnp.where(jnp.abs(x) < 1e-12, jnp.where(x < 0, -1e-12, 1e-12), x)
+
+
+def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
+    """Ray distances (P, G) from the camera origin to each cast geom (inf = miss).
+
+    c (G,3): geom centers, ax (G,3,3): geom axes as columns, both in the camera frame;
+    size (G,3): MuJoCo sizes; rays (P,3): unit directions in the camera frame.
+    """
+    import jax.numpy as jnp
+
+    out = []
+    off = 0
+    n_pl, n_sp, n_ca, n_el, n_bx, n_me = geoms.counts
+    sl = {}
+    for name, n in zip(("pl", "sp", "ca", "el", "bx", "me"), geoms.counts, strict=True):
+        sl[name] = slice(off, off + n)
+        off += n
+    if n_pl:
+        a, s = ax[sl["pl"]], size[sl["pl"]]
+        loc = jnp.einsum("gij,gi->gj", a, c[sl["pl"]])  # center along the plane's axes
+        dz = rays @ a[:, :, 2].T  # (P, n)
+        t = loc[:, 2] / _safe(dz)  # origin in geom frame is -loc
+        px = -loc[:, 0] + t * (rays @ a[:, :, 0].T)
+        py = -loc[:, 1] + t * (rays @ a[:, :, 1].T)
+        ok = (dz <= -1e-15) & (t >= 0)
+        ok &= (s[:, 0] <= 0) | (jnp.abs(px) <= s[:, 0])
+        ok &= (s[:, 1] <= 0) | (jnp.abs(py) <= s[:, 1])
+        out.append(jnp.where(ok, t, jnp.inf))
+    if n_sp:
+        cs, s = c[sl["sp"]], size[sl["sp"]]
+        b = rays @ cs.T
+        out.append(_root(b, jnp.sum(cs * cs, 1) - s[:, 0] ** 2))
+    if n_ca:
+        cs, a, s = c[sl["ca"]], ax[sl["ca"], :, 2], size[sl["ca"]]
+        r, h = s[:, 0], s[:, 1]
+        b = rays @ cs.T  # (P, n)
+        da = rays @ a.T
+        ca = jnp.sum(cs * a, 1)
+        cc = jnp.sum(cs * cs, 1)
+        # infinite cylinder about the axis: (1 - da^2) t^2 - 2 (b - da ca) t + cc - ca^2 - r^2
+        A = 1.0 - da * da
+        B = b - da * ca
+        C = cc - ca * ca - r * r
+        disc = B * B - A * C
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        Ai = 1.0 / jnp.maximum(A, 1e-12)
+        t0, t1 = (B - sq) * Ai, (B + sq) * Ai
+        z0, z1 = t0 * da - ca, t1 * da - ca
+        ok0 = (t0 >= 0) & (jnp.abs(z0) <= h)
+        ok1 = (t1 >= 0) & (jnp.abs(z1) <= h)
+        tc = jnp.where(ok0, t0, jnp.where(ok1, t1, jnp.inf))
+        tc = jnp.where((disc >= 0) & (A > 1e-12), tc, jnp.inf)
+        hd = h * da
+        t_top = _root(b + hd, cc + 2 * h * ca + h * h - r * r)
+        t_bot = _root(b - hd, cc - 2 * h * ca + h * h - r * r)
+        out.append(jnp.minimum(tc, jnp.minimum(t_top, t_bot)))
+    if n_el:
+        cs, a, s = c[sl["el"]], ax[sl["el"]], size[sl["el"]]
+        o = -jnp.einsum("gij,gi->gj", a, cs) / s  # (n,3) scaled local origin
+        d = jnp.einsum("pi,gij->pgj", rays, a) / s  # (P,n,3) scaled local direction
+        qa = jnp.sum(d * d, -1)
+        qb = -jnp.sum(d * o, -1) / qa
+        qc = (jnp.sum(o * o, -1) - 1.0) / qa
+        out.append(_root(qb, qc))
+    if n_bx:
+        cs, a, s = c[sl["bx"]], ax[sl["bx"]], size[sl["bx"]]
+        ca = jnp.einsum("gij,gi->gj", a, cs)  # (n,3) box center along its axes
+        tn, tf = -jnp.inf, jnp.inf
+        for i in range(3):
+            inv = 1.0 / _safe(rays @ a[:, :, i].T)  # (P, n)
+            t1, t2 = (ca[:, i] - s[:, i]) * inv, (ca[:, i] + s[:, i]) * inv
+            tn = jnp.maximum(tn, jnp.minimum(t1, t2))
+            tf = jnp.minimum(tf, jnp.maximum(t1, t2))
+        out.append(_slab_hit(tn, tf))
+    if n_me:
+        cs, a = c[sl["me"]], ax[sl["me"]]
+        pl = jnp.asarray(geoms.mesh_planes)  # (n, F, 4)
+        nc = jnp.einsum("gij,gfj->gfi", a, pl[..., :3])  # plane normals in camera frame
+        num = pl[..., 3] + jnp.einsum("gfi,gi->gf", nc, cs)  # (n, F)
+        den = jnp.einsum("pi,gfi->pgf", rays, nc)  # (P, n, F)
+        t = num / _safe(den)
+        tn = jnp.max(jnp.where(den < 0, t, -jnp.inf), -1)
+        tf = jnp.min(jnp.where(den < 0, jnp.inf, t), -1)
+        out.append(_slab_hit(tn, tf))
+    return jnp.concatenate(out, axis=1)
+
+
+def _camera_frame(
+    geoms: Geoms, xpos: Any, xmat: Any, size: Any, cam_pos: Any, cam_rot: Any
+) -> tuple:
+    import jax.numpy as jnp
+
+    ids = jnp.asarray(geoms.ids)
+    c = (xpos[ids] - cam_pos) @ cam_rot  # R^T (x - p), (G, 3)
+    ax = jnp.einsum("ji,gjk->gik", cam_rot, xmat[ids].reshape(-1, 3, 3))  # R^T X, (G, 3, 3)
+    return c, ax, size[ids]
+
+
+def render_depth(
+    geoms: Geoms,
+    xpos: Any,
+    xmat: Any,
+    size: Any,
+    active: Any,
+    cam_pos: Any,
+    cam_rot: Any,
+    rays: Any,
+    min_range_m: float,
+    max_range_m: float,
+    with_normals: bool = False,
+) -> tuple:
+    """Depth and segmentation of one scene from one camera (noise-free).
+
+    Args:
+      geoms: static scene description (:func:`geoms_from_model`).
+      xpos (ngeom, 3), xmat (ngeom, 3, 3) or (ngeom, 9): world geom poses (m).
+      size (ngeom, 3): MuJoCo ``geom_size`` (m); active (ngeom,) bool: geoms present.
+      cam_pos (3,), cam_rot (3, 3): camera origin and world-from-camera rotation.
+      rays (H, W, 3): unit ray directions in the camera frame (``geometry.pixel_rays``).
+      min_range_m, max_range_m: depths outside [min, max] are missing.
+      with_normals: also return unit surface normals (H, W, 3) in the camera frame.
+
+    Returns:
+      depth (H, W) float32, z along the optical axis (m), 0 = missing;
+      seg (H, W) int32, object slot hit by each pixel, -1 for table/none/missing;
+      [normals (H, W, 3) float32 if ``with_normals``].
+    """
+    import jax.numpy as jnp
+
+    H, W = rays.shape[:2]
+    r = jnp.asarray(rays, jnp.float32).reshape(-1, 3)
+    c, ax, s = _camera_frame(
+        geoms,
+        xpos.astype(jnp.float32),
+        xmat.astype(jnp.float32),
+        size.astype(jnp.float32),
+        jnp.asarray(cam_pos, jnp.float32),
+        jnp.asarray(cam_rot, jnp.float32),
+    )
+    act = jnp.asarray(active)[jnp.asarray(geoms.ids)]
+    t = cast_distances(geoms, c, ax, s, r)  # (P, G)
+    t = jnp.where(act[None, :], t, jnp.inf)
+    win = jnp.argmin(t, axis=1)
+    tmin = jnp.take_along_axis(t, win[:, None], 1)[:, 0]
+    depth = tmin * r[:, 2]
+    ok = jnp.isfinite(tmin) & (depth >= min_range_m) & (depth <= max_range_m)
+    slot = jnp.asarray(geoms.slot)[win]
+    depth = jnp.where(ok, depth, 0.0).reshape(H, W)
+    seg = jnp.where(ok, slot, -1).reshape(H, W).astype(jnp.int32)
+    if not with_normals:
+        return depth, seg
+    n = hit_normals(geoms, c, ax, s, r, jnp.where(ok, tmin, 0.0), win)
+    return depth, seg, n.reshape(H, W, 3)
+
+
+def hit_normals(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any, t: Any, win: Any) -> Any:
+    """Unit outward normals (P, 3), camera frame, of geom ``win`` (P,) hit at distance t (P,)."""
+    import jax.numpy as jnp
+
+    p = rays * t[:, None]
+    cw, aw, sw = c[win], ax[win], size[win]  # (P,3), (P,3,3), (P,3)
+    loc = jnp.einsum("pij,pi->pj", aw, p - cw)  # hit point in the geom frame
+    typ = jnp.asarray(geoms.gtype)[win]
+    n_loc = jnp.zeros_like(loc).at[:, 2].set(1.0)  # plane
+    n_loc = jnp.where((typ == SPHERE)[:, None], loc, n_loc)
+    zc = jnp.clip(loc[:, 2], -sw[:, 1], sw[:, 1])
+    n_loc = jnp.where(
+        (typ == CAPSULE)[:, None],
+        loc - jnp.stack([jnp.zeros_like(zc), jnp.zeros_like(zc), zc], -1),
+        n_loc,
+    )
+    n_loc = jnp.where((typ == ELLIPSOID)[:, None], loc / jnp.maximum(sw, 1e-9) ** 2, n_loc)
+    rel = jnp.abs(loc) / jnp.maximum(sw, 1e-9)
+    face = jnp.argmax(rel, -1)
+    nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
+    n_loc = jnp.where((typ == BOX)[:, None], nb, n_loc)
+    nm = geoms.counts[-1]
+    if nm:
+        first = len(geoms.ids) - nm
+        mi = jnp.clip(win - first, 0, nm - 1)
+        pl = jnp.asarray(geoms.mesh_planes)[mi]  # (P, F, 4)
+        k = jnp.argmax(jnp.einsum("pfi,pi->pf", pl[..., :3], loc) - pl[..., 3], -1)
+        nme = jnp.take_along_axis(pl[..., :3], k[:, None, None], 1)[:, 0]
+        n_loc = jnp.where((typ == MESH)[:, None], nme, n_loc)
+    n = jnp.einsum("pij,pj->pi", aw, n_loc)
+    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
