@@ -212,8 +212,15 @@ class EnvConfig:
     zeta: float = _f(5.0, "reward ζ for a grasp (§4.2)", -1e3, 1e3)
     beta: float = _f(1.0, "reward β per metre traveled", -1e3, 1e3)
     eta: float = _f(0.1, "reward η per vantage point", -1e3, 1e3)
+    # "Grasped" (reward §4.2, footnote 8) is decided from the estimate alone: the grasp network
+    # picks inside a 5 cm circular attention mask around it (§5, §6.3), so an estimate within
+    # the mask radius of the tag puts the tag under the mask. Distance is to the closest point
+    # of the tag rectangle, as the paper measures error (§7).
     grasp_tol_m: float = _f(0.05, "grasped if the estimate is within this of the tag (m): "
                             "the 5 cm attention-mask radius (§6.3)", 0.001, 1.0)
+    pile_clearance_m: float = _f(0.20, "the tool stays this far above the top of the pile (m); "
+                                 "≥ camera.min_range_m so the pile stays in depth range",
+                                 0.0, 1.0)
     pregrasp_height_m: float = _f(0.15, "grasp point: estimate raised by this (m)", 0.0, 1.0)
     rotation_step_deg: float = _f(30.0, "orientation module rotation step (deg)", 1.0, 180.0)
     max_rotations: int = _f(6, "rotations per vantage point before moving on", 0, 36)
@@ -259,6 +266,11 @@ class EvalConfig:
     seed: int = _f(1, "evaluation seed (scenes not seen in training)", 0, 2**31 - 1)
     policy: str = _f("", "policy file (.npz) or run folder; empty: the shipped checkpoint")
     out_dir: str = _f("reports/latest", "report folder")
+    # Array baseline (§9.2a): the paper's 55 × 40 cm aperture; DESIGN puts the long side along
+    # the workspace's long axis (world y: workspace_m = 0.7 × 1.0), so x spans 40, y spans 55.
+    array_span_xy_m: tuple = _f((0.40, 0.55), "array baseline: 3x3 grid span in x, y (m)")
+    array_height_m: float = _f(0.50, "array baseline: tool height above the table (m)",
+                               0.0, 2.0)
     experiments: tuple = _f(("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14",
                              "table1", "table2"), "experiments to run")
 

@@ -1,0 +1,131 @@
+"""Brax-style wrappers over the retrieval env: vmap and auto-reset.
+
+``AutoReset`` draws a *fresh* scene with a fresh key whenever an episode ends (it never
+replays a cached first state, the habit DESIGN/STYLE warn about). The reset key is split off
+the state's own key, so a run is a pure function of the keys given to ``reset``.
+
+On the step that ends an episode the returned state holds:
+
+* ``obs``: the new episode's first observation; ``info['terminal_obs']``: the finished
+  episode's last observation (for the replay buffer's next-obs);
+* ``reward``, ``done`` (True) and ``metrics``: those of the finished episode, for logging;
+* ``data``: the new episode.
+
+``BatchedAutoReset`` has the same semantics on a batch of envs but resets only the envs that
+finished, gathered into a fixed-size slice (a static budget) instead of resetting every env
+under a mask; if more envs finish than the budget holds, it falls back to resetting all. Its
+results equal ``vmap(AutoReset(env).step)`` exactly (same keys, same draws).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+
+def _split_reset_key(state: Any) -> tuple[Any, Any]:
+    key, reset_key = jax.random.split(state.data.key)
+    return state.replace(data=state.data.replace(key=key)), reset_key
+
+
+def _select(done: jax.Array, a: Any, b: Any) -> Any:
+    """``a`` where ``done`` else ``b``, leafwise; ``done`` () or (B,) broadcasts on the left."""
+
+    def sel(x, y):
+        d = jnp.reshape(done, done.shape + (1,) * (x.ndim - done.ndim))
+        return jnp.where(d, x, y)
+
+    return jax.tree_util.tree_map(sel, a, b)
+
+
+class Wrapper:
+    """Forwards attributes (``obs_size``, ``num_actions``, ``feature_layout``...) to the env."""
+
+    def __init__(self, env: Any):
+        self.env = env
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self) -> Any:
+        return getattr(self.env, "unwrapped", self.env)
+
+
+class VmapWrapper(Wrapper):
+    """``reset(keys (B, 2))`` / ``step(states, actions (B,))`` over a batch of envs."""
+
+    def reset(self, key: jax.Array) -> Any:
+        return jax.vmap(self.env.reset)(key)
+
+    def step(self, state: Any, action: jax.Array) -> Any:
+        return jax.vmap(self.env.step)(state, action)
+
+
+class AutoReset(Wrapper):
+    """Single-env auto-reset (the caller vmaps); see the module docstring."""
+
+    def reset(self, key: jax.Array) -> Any:
+        return self.env.reset(key)
+
+    def step(self, state: Any, action: jax.Array) -> Any:
+        state, reset_key = _split_reset_key(state)
+        nxt = self.env.step(state, action)
+        fresh = self.env.reset(reset_key)
+        return _finish(nxt, fresh, nxt.done)
+
+
+def _finish(nxt: Any, fresh: Any, done: jax.Array) -> Any:
+    """Episode bookkeeping shared by both auto-reset wrappers."""
+    data = _select(done, fresh.data, nxt.data)
+    obs = _select(done, fresh.obs, nxt.obs)
+    info = dict(nxt.info)
+    info["terminal_obs"] = nxt.obs
+    return nxt.replace(data=data, obs=obs, info=info)
+
+
+class BatchedAutoReset(Wrapper):
+    """Auto-reset over a batch that resets only finished envs (see the module docstring).
+
+    ``env`` is the single env; ``reset``/``step`` take batched keys, states and actions.
+    ``reset_frac`` sets the budget: ``ceil(reset_frac * B)`` resets per step (at least 1).
+    """
+
+    def __init__(self, env: Any, reset_frac: float = 0.25):
+        super().__init__(env)
+        if not 0.0 < reset_frac <= 1.0:
+            raise ValueError(f"reset_frac must be in (0, 1], got {reset_frac}")
+        self.reset_frac = float(reset_frac)
+
+    def reset(self, key: jax.Array) -> Any:
+        return jax.vmap(self.env.reset)(key)
+
+    def step(self, state: Any, action: jax.Array) -> Any:
+        state, reset_key = jax.vmap(_split_reset_key)(state)
+        nxt = jax.vmap(self.env.step)(state, action)
+        done = nxt.done
+        b = done.shape[0]
+        m = max(1, min(b, math.ceil(self.reset_frac * b)))
+
+        def reset_all(_):
+            return jax.vmap(self.env.reset)(reset_key)
+
+        def reset_some(_):
+            # The first m envs in "finished first" order (a permutation, no duplicates); an
+            # unfinished env in the slice gets a reset that the select in _finish discards.
+            idx = jnp.argsort(~done, stable=True)[:m]
+            part = jax.vmap(self.env.reset)(reset_key[idx])
+            # reset and step return the same State structure, so nxt is a full-batch template
+            return jax.tree_util.tree_map(lambda full, p: full.at[idx].set(p), nxt, part)
+
+        # under an outer vmap (seeds) this cond becomes a select: both branches run
+        fresh = jax.lax.cond(jnp.sum(done) > m, reset_all, reset_some, None)
+        return _finish(nxt, fresh, done)
+
+
+__all__ = ["Wrapper", "VmapWrapper", "AutoReset", "BatchedAutoReset"]
