@@ -256,6 +256,24 @@ class TrainConfig:
     feature_mask: str = _f("all", "features the policy sees: all or rf_only",
                            choices=("all", "rf_only"))
     out_dir: str = _f("runs/default", "run folder (config, metrics, checkpoints, plots)")
+    n_devices: int = _f(0, "devices the envs are sharded over (0: all local devices)", 0, 4096)
+    max_grad_norm: float = _f(10.0, "gradient clipping by global norm", 1e-6, 1e6)
+    checkpoint_every: int = _f(1, "chunks between checkpoints", 1, 1 << 30)
+    eval_episodes: int = _f(256, "greedy episodes on held-out scenes at the end of a run",
+                            0, 1 << 24)
+
+    def validate(self) -> None:
+        if self.eps_end > self.eps_start:
+            raise ConfigError(f"train.eps_end={self.eps_end} must be ≤ train.eps_start="
+                              f"{self.eps_start}")
+        if self.min_buffer > self.buffer_size:
+            raise ConfigError(f"train.min_buffer={self.min_buffer} exceeds train.buffer_size="
+                              f"{self.buffer_size}: learning would never start")
+        if self.buffer_size < self.n_envs:
+            raise ConfigError(f"train.buffer_size={self.buffer_size} must be ≥ train.n_envs="
+                              f"{self.n_envs} (one replay row holds one step of every env)")
+        if not self.hidden or any(int(h) < 1 for h in self.hidden):
+            raise ConfigError(f"train.hidden={self.hidden} must list positive layer widths")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,356 @@
+"""DQN as one jitted program: ``make_train(cfg, env)`` → ``init`` / ``run_chunk`` / ``train``.
+
+The whole training run is pure JAX: env steps (vmapped over ``n_envs``), ε-greedy acting, the
+replay ring buffer, double-DQN updates with Adam and a periodically synced target network. A
+run is ``n_chunks`` calls of ``run_chunk``, each a ``lax.scan`` over ``chunk_len`` vectorized env
+steps that returns per-step metrics stacked for logging; between chunks Python logs, checks for
+NaNs and checkpoints. ``train(keys)`` runs all chunks inside one jitted program.
+
+Many agents at once: every array of :class:`TrainState` has a leading agent axis and the chunk
+is ``jax.vmap``-ed over it. Hyperparameters that do not change shapes (learning rate, discount,
+ε schedule, target period, reward weights ζ/β/η) live in the state as :class:`HParams` data, so
+seeds and such hyperparameters are trained by one program. Each agent's key is
+``fold_in(PRNGKey(train.seed), agent_index)``: its own stream, independent of how many agents run
+(PureJaxRL overwrote the seed keys with one dummy key; here nothing is shared).
+
+Data parallel: with several devices the env axis of the env state and of the replay buffer is
+sharded over a 1-D mesh (``NamedSharding``, axis ``"data"``); the program keeps its global
+meaning, so the compiler inserts the collectives (the minibatch gather and the gradient
+reduction). The same global batch on 1 or D devices gives the same result up to float
+reduction order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from rfusion_jax.agents import replay
+from rfusion_jax.agents.networks import QNetwork, init_params, make_network
+
+MESH_AXIS = "data"
+#: episode metrics that the reward is rebuilt from (the env's §4.2 terminal reward)
+REWARD_METRICS = ("success", "travel_m", "vantage_points")
+
+
+@flax.struct.dataclass
+class HParams:
+    """Per-agent hyperparameters as data (each a scalar per agent; vmappable)."""
+
+    lr: jax.Array  # Adam step size
+    gamma: jax.Array  # discount
+    eps_start: jax.Array  # ε at step 0
+    eps_end: jax.Array  # ε after the decay
+    eps_decay_steps: jax.Array  # vectorized env steps over which ε decays linearly
+    target_period: jax.Array  # int32: gradient updates between target syncs
+    zeta: jax.Array  # reward for a grasp (§4.2)
+    beta: jax.Array  # reward cost per metre traveled
+    eta: jax.Array  # reward cost per vantage point
+
+
+@flax.struct.dataclass
+class Transition:
+    obs: jax.Array  # (obs_size,) float32
+    action: jax.Array  # () int32
+    reward: jax.Array  # () float32
+    next_obs: jax.Array  # (obs_size,) float32: the terminal obs when done
+    done: jax.Array  # () bool
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a run needs to continue bit-exactly (checkpointed whole)."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+    replay: replay.ReplayState
+    env_state: Any  # leaves (n_envs, ...)
+    ep_return: jax.Array  # (n_envs,) float32: return of the running episode
+    ep_len: jax.Array  # (n_envs,) int32
+    key: jax.Array  # (2,) uint32
+    step: jax.Array  # () int32: vectorized env steps done
+    n_updates: jax.Array  # () int32: gradient updates done
+    hp: HParams
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    """Derived sizes, checked up front."""
+
+    n_envs: int
+    chunk_len: int  # vectorized steps per chunk
+    n_chunks: int
+    rows: int  # replay rows (capacity = rows * n_envs)
+    n_devices: int
+
+    @property
+    def env_steps_per_chunk(self) -> int:
+        return self.chunk_len * self.n_envs
+
+    @property
+    def total_env_steps(self) -> int:
+        return self.n_chunks * self.env_steps_per_chunk
+
+
+def derive_sizes(tc: Any, n_devices: int) -> Sizes:
+    """Chunk and buffer sizes from ``cfg.train``; raises ValueError naming the field."""
+    n = tc.n_envs
+    if n % n_devices:
+        raise ValueError(f"train.n_envs={n} must divide evenly over {n_devices} devices "
+                         f"(set train.n_envs to a multiple of {n_devices} or train.n_devices)")
+    if tc.buffer_size < n:
+        raise ValueError(f"train.buffer_size={tc.buffer_size} must hold at least one row of "
+                         f"train.n_envs={n} transitions")
+    if tc.min_buffer > tc.buffer_size:
+        raise ValueError(f"train.min_buffer={tc.min_buffer} exceeds train.buffer_size="
+                         f"{tc.buffer_size}: learning would never start")
+    chunk_len = max(1, tc.chunk_steps // n)
+    n_chunks = max(1, -(-tc.total_steps // (chunk_len * n)))
+    return Sizes(n_envs=n, chunk_len=chunk_len, n_chunks=n_chunks,
+                 rows=replay.replay_rows(tc.buffer_size, n), n_devices=n_devices)
+
+
+def default_hparams(cfg: Any, n_agents: int, total_vec_steps: int) -> HParams:
+    """The config's hyperparameters broadcast to ``n_agents`` agents (edit per agent for sweeps)."""
+    tc, ec = cfg.train, cfg.env
+    f = lambda v: jnp.full((n_agents,), v, jnp.float32)  # noqa: E731
+    return HParams(lr=f(tc.lr), gamma=f(tc.gamma), eps_start=f(tc.eps_start),
+                   eps_end=f(tc.eps_end),
+                   eps_decay_steps=f(max(1.0, tc.eps_decay_frac * total_vec_steps)),
+                   target_period=jnp.full((n_agents,), tc.target_period, jnp.int32),
+                   zeta=f(ec.zeta), beta=f(ec.beta), eta=f(ec.eta))
+
+
+def agent_keys(seed: int, n_agents: int, first: int = 0) -> jax.Array:
+    """Key of agent ``i`` = ``fold_in(PRNGKey(seed), first + i)``: ``(n_agents, 2) uint32``."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(first, first + n_agents))
+
+
+def epsilon(hp: HParams, step: jax.Array) -> jax.Array:
+    """Linear ε schedule over vectorized env steps."""
+    frac = jnp.clip(step.astype(jnp.float32) / hp.eps_decay_steps, 0.0, 1.0)
+    return hp.eps_start + frac * (hp.eps_end - hp.eps_start)
+
+
+def episode_reward(env_reward: jax.Array, done: jax.Array, metrics: dict, hp: HParams
+                   ) -> jax.Array:
+    """The §4.2 reward with this agent's ζ, β, η: ``success·(ζ − β·travel − η·N)`` at episode end.
+
+    Rebuilt from the env's per-episode metrics when it reports them (so reward weights are
+    per-agent data); otherwise the env's own reward.
+    """
+    if not all(k in metrics for k in REWARD_METRICS):
+        return env_reward.astype(jnp.float32)
+    r = metrics["success"] * (hp.zeta - hp.beta * metrics["travel_m"]
+                              - hp.eta * metrics["vantage_points"])
+    return jnp.where(done, r, 0.0).astype(jnp.float32)
+
+
+def make_mesh(n_devices: int = 0) -> Mesh:
+    """1-D mesh over the first ``n_devices`` local devices (0: all)."""
+    devs = jax.local_devices()
+    n = len(devs) if n_devices <= 0 else n_devices
+    if n > len(devs):
+        raise ValueError(f"train.n_devices={n_devices} but only {len(devs)} local devices exist")
+    return Mesh(np.array(devs[:n]), (MESH_AXIS,))
+
+
+class Trainer:
+    """What :func:`make_train` returns: sizes, jitted ``init`` / ``run_chunk`` / ``train``.
+
+    Arrays of the state carry a leading agent axis of length ``n_agents``.
+    """
+
+    def __init__(self, cfg: Any, env: Any, n_agents: int, mesh: Mesh,
+                 obs_mask: jax.Array | None = None):
+        tc = cfg.train
+        self.cfg, self.env, self.n_agents, self.mesh = cfg, env, int(n_agents), mesh
+        self.sizes = derive_sizes(tc, mesh.devices.size)
+        self.net: QNetwork = make_network(tc.hidden, env.num_actions)
+        self.obs_size, self.num_actions = int(env.obs_size), int(env.num_actions)
+        self.obs_mask = None if obs_mask is None else jnp.asarray(obs_mask, jnp.float32)
+        self.optimizer = optax.chain(optax.clip_by_global_norm(tc.max_grad_norm),
+                                     optax.scale_by_adam())
+        self._single_init = self._make_single_init()
+        self._single_chunk = self._make_single_chunk()
+        abstract = jax.eval_shape(self._batched_init, jnp.zeros((self.n_agents, 2), jnp.uint32),
+                                  default_hparams(cfg, self.n_agents, self.total_vec_steps))
+        self.state_sharding = self.shardings_for(abstract)
+        rep = NamedSharding(mesh, P())
+        self.init = jax.jit(self._batched_init, out_shardings=self.state_sharding)
+        self.run_chunk = jax.jit(jax.vmap(self._single_chunk), in_shardings=(self.state_sharding,),
+                                 out_shardings=(self.state_sharding, rep), donate_argnums=0)
+        self.train = jax.jit(self._train_all, out_shardings=(self.state_sharding, rep))
+
+    # ---------------------------------------------------------------- sizes and layout
+    @property
+    def total_vec_steps(self) -> int:
+        return self.sizes.n_chunks * self.sizes.chunk_len
+
+    def default_hparams(self) -> HParams:
+        return default_hparams(self.cfg, self.n_agents, self.total_vec_steps)
+
+    def shardings_for(self, state: TrainState) -> TrainState:
+        """NamedShardings: env axis of env state, episode stats and replay sharded; rest replicated.
+
+        Agent axis 0 is never sharded (agents are vmapped on every device).
+        """
+        def spec(path: tuple, leaf: Any) -> NamedSharding:
+            name = jax.tree_util.keystr(path[:1])
+            nd = len(leaf.shape)
+            if name in (".env_state", ".ep_return", ".ep_len") and nd >= 2:
+                return NamedSharding(self.mesh, P(None, MESH_AXIS))
+            if name == ".replay" and nd >= 3:
+                return NamedSharding(self.mesh, P(None, None, MESH_AXIS))
+            return NamedSharding(self.mesh, P())
+        return jax.tree_util.tree_map_with_path(spec, state)
+
+    def q_values(self, params: Any, obs: jax.Array) -> jax.Array:
+        """``obs (..., obs_size) -> (..., num_actions)``, with the feature mask applied."""
+        if self.obs_mask is not None:
+            obs = obs * self.obs_mask
+        return self.net.apply(params, obs)
+
+    # ---------------------------------------------------------------- init
+    def _make_single_init(self) -> Callable:
+        env, sizes = self.env, self.sizes
+
+        def init_one(key: jax.Array, hp: HParams) -> TrainState:
+            key, k_net, k_env = jax.random.split(key, 3)
+            params = init_params(self.net, k_net, self.obs_size)
+            env_state = jax.vmap(env.reset)(jax.random.split(k_env, sizes.n_envs))
+            example = Transition(obs=jnp.zeros((self.obs_size,), jnp.float32),
+                                 action=jnp.zeros((), jnp.int32), reward=jnp.zeros((), jnp.float32),
+                                 next_obs=jnp.zeros((self.obs_size,), jnp.float32),
+                                 done=jnp.zeros((), bool))
+            return TrainState(
+                params=params, target_params=params, opt_state=self.optimizer.init(params),
+                replay=replay.init(example, sizes.rows, sizes.n_envs), env_state=env_state,
+                ep_return=jnp.zeros((sizes.n_envs,), jnp.float32),
+                ep_len=jnp.zeros((sizes.n_envs,), jnp.int32), key=key,
+                step=jnp.zeros((), jnp.int32), n_updates=jnp.zeros((), jnp.int32), hp=hp)
+        return init_one
+
+    def _batched_init(self, keys: jax.Array, hp: HParams) -> TrainState:
+        return jax.vmap(self._single_init)(keys, hp)
+
+    # ---------------------------------------------------------------- one chunk
+    def _make_single_chunk(self) -> Callable:
+        env, tc, sizes, opt = self.env, self.cfg.train, self.sizes, self.optimizer
+        batch_size, double = int(tc.batch_size), bool(tc.double_dqn)
+
+        def loss_fn(params: Any, target_params: Any, batch: Transition, gamma: jax.Array):
+            q = self.q_values(params, batch.obs)
+            q_a = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
+            q_next_t = self.q_values(target_params, batch.next_obs)
+            if double:
+                a_star = jnp.argmax(self.q_values(params, batch.next_obs), axis=-1)
+            else:
+                a_star = jnp.argmax(q_next_t, axis=-1)
+            q_next = jnp.take_along_axis(q_next_t, a_star[:, None], axis=-1)[:, 0]
+            target = batch.reward + gamma * (1.0 - batch.done.astype(jnp.float32)) * q_next
+            td = q_a - jax.lax.stop_gradient(target)
+            return jnp.mean(optax.huber_loss(td)), jnp.mean(q_a)
+
+        def update(ts: TrainState, key: jax.Array) -> tuple[TrainState, tuple]:
+            batch = replay.sample(ts.replay, key, batch_size)
+            (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                ts.params, ts.target_params, batch, ts.hp.gamma)
+            updates, opt_state = opt.update(grads, ts.opt_state, ts.params)
+            params = optax.apply_updates(
+                ts.params, jax.tree.map(lambda u: -ts.hp.lr * u, updates))
+            n_updates = ts.n_updates + 1
+            sync = (n_updates % ts.hp.target_period) == 0
+            target = jax.tree.map(lambda p, t: jnp.where(sync, p, t), params, ts.target_params)
+            return ts.replace(params=params, target_params=target, opt_state=opt_state,
+                              n_updates=n_updates), (loss, q_mean)
+
+        def maybe_update(ts: TrainState, key: jax.Array) -> tuple[TrainState, tuple]:
+            ready = replay.size(ts.replay) >= tc.min_buffer
+            skip = lambda ts, key: (ts, (jnp.float32(0), jnp.float32(0)))  # noqa: E731
+            return jax.lax.cond(ready, update, skip, ts, key)
+
+        def vec_step(ts: TrainState, _: Any) -> tuple[TrainState, dict]:
+            key, k_rand, k_explore, k_upd = jax.random.split(ts.key, 4)
+            obs = ts.env_state.obs
+            greedy = jnp.argmax(self.q_values(ts.params, obs), axis=-1).astype(jnp.int32)
+            rand_a = jax.random.randint(k_rand, (sizes.n_envs,), 0, self.num_actions, jnp.int32)
+            eps = epsilon(ts.hp, ts.step)
+            action = jnp.where(jax.random.uniform(k_explore, (sizes.n_envs,)) < eps, rand_a,
+                               greedy)
+            nxt = jax.vmap(env.step)(ts.env_state, action)
+            done = nxt.done.astype(bool)
+            reward = episode_reward(nxt.reward, done, nxt.metrics, ts.hp)
+            next_obs = jnp.where(done[:, None], nxt.info["terminal_obs"], nxt.obs)
+            buf = replay.insert(ts.replay, Transition(obs=obs, action=action, reward=reward,
+                                                      next_obs=next_obs, done=done))
+            ep_return = ts.ep_return + reward
+            ep_len = ts.ep_len + 1
+            ts = ts.replace(replay=buf, env_state=nxt, key=key, step=ts.step + 1,
+                            ep_return=jnp.where(done, 0.0, ep_return),
+                            ep_len=jnp.where(done, 0, ep_len))
+            ts, (loss, q_mean) = jax.lax.scan(
+                maybe_update, ts, jax.random.split(k_upd, tc.updates_per_step))
+            d = done.astype(jnp.float32)
+            m = {"loss": jnp.mean(loss), "q_mean": jnp.mean(q_mean), "epsilon": eps,
+                 "episodes": jnp.sum(d), "return_sum": jnp.sum(d * ep_return),
+                 "length_sum": jnp.sum(d * ep_len), "n_updates": ts.n_updates,
+                 "finite": jnp.isfinite(loss).all()}
+            for name, v in nxt.metrics.items():
+                m[f"{name}_sum"] = jnp.sum(d * v.astype(jnp.float32))
+            return ts, m
+
+        def chunk(ts: TrainState) -> tuple[TrainState, dict]:
+            ts, m = jax.lax.scan(vec_step, ts, None, length=sizes.chunk_len)
+            leaves = jax.tree.leaves(ts.params)
+            m["params_finite"] = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))
+            return ts, m
+        return chunk
+
+    def _train_all(self, keys: jax.Array, hp: HParams) -> tuple[TrainState, dict]:
+        ts = self._batched_init(keys, hp)
+        chunk = jax.vmap(self._single_chunk)
+        return jax.lax.scan(lambda s, _: chunk(s), ts, None, length=self.sizes.n_chunks)
+
+
+def make_train(cfg: Any, env: Any, n_agents: int | None = None, n_devices: int | None = None,
+               obs_mask: Any = None) -> Trainer:
+    """Build the jitted training program for ``env`` under ``cfg.train``.
+
+    ``n_agents`` defaults to ``train.n_seeds``; ``n_devices`` to ``train.n_devices`` (0: all
+    local devices). ``obs_mask`` (obs_size,) multiplies observations (feature masking). Use
+    ``t.init(agent_keys(seed, n), t.default_hparams())`` then ``t.run_chunk(state)`` repeatedly,
+    or ``t.train(keys, hparams)`` for the whole run in one call.
+    """
+    n_agents = cfg.train.n_seeds if n_agents is None else n_agents
+    n_devices = cfg.train.n_devices if n_devices is None else n_devices
+    return Trainer(cfg, env, n_agents, make_mesh(n_devices), obs_mask=obs_mask)
+
+
+def summarize_chunk(m: dict) -> dict:
+    """Per-chunk scalars for logging from the stacked metrics ``(n_agents, chunk_len)``.
+
+    Means over the agent axis too; episode means weight each finished episode equally.
+    """
+    m = jax.device_get(m)
+    eps = float(np.sum(m["episodes"]))
+    out = {"loss": float(np.mean(m["loss"][..., -1])), "q_mean": float(np.mean(m["q_mean"][..., -1])),
+           "epsilon": float(np.mean(m["epsilon"][..., -1])), "episodes": eps,
+           "n_updates": int(np.max(m["n_updates"]))}
+    for k, v in m.items():
+        if k.endswith("_sum") and eps > 0:
+            name = "return" if k == "return_sum" else k[: -len("_sum")]
+            out[name] = float(np.sum(v) / eps)
+    out["finite"] = bool(np.all(m["finite"]) and np.all(m["params_finite"]))
+    return out
