@@ -139,10 +139,14 @@ class RFConfig:
                               0.0, 1.0)
     outlier_rate: float = _f(0.10, "probability a range is a multipath outlier", 0.0, 1.0)
     outlier_halfwidth_m: float = _f(0.20, "outliers are uniform over ±this (m)", 0.0, 5.0)
-    calibration_file: str = _f("", "JSON with fitted noise parameters; empty: the values above")
+    calibration_file: str = _f("", "JSON with fitted noise parameters ('packaged': "
+                               "rfusion_jax/data/rf_calibration.json); empty: the values above, "
+                               "whose defaults are the packaged fit")
     tx_power_dbm: float = _f(0.0, "link budget reference: SNR of an aligned tag at ref range",
                              -50.0, 50.0)
-    snr_ref_db: float = _f(10.0, "SNR (dB) of an aligned, unoccluded tag at ref_range_m",
+    snr_ref_db: float = _f(7.0, "SNR (dB) of an aligned, unoccluded tag with both antennas at "
+                           "ref_range_m: a few dB above threshold at typical standoff, so a tag "
+                           "at 30° stays valid and 60-120° fail without rotation (DESIGN.md)",
                            -20.0, 60.0)
     ref_range_m: float = _f(0.45, "reference one-way range for snr_ref_db (m)", 0.05, 5.0)
     path_loss_exp: float = _f(2.0, "one-way path-loss exponent (backscatter: 2x in dB)", 1.0, 6.0)
@@ -156,12 +160,26 @@ class RFConfig:
     radio_band_mhz: tuple = _f((47.0, 6000.0), "what the radio can tune (BladeRF 2.0, MHz)")
     hop_step_mhz: float = _f(27.0, "hop step (MHz) (§6.1)", 0.1, 1000.0)
     low_hops_more_than: int = _f(5, "repeat the sweep if more than this many hops are low "
-                                 "(paper says 10, but 10 hops exist; half the hops by default)",
-                                 0, 1000)
+                                 "(§6.1 says 10, but its 950-1200 MHz / 27 MHz plan has 10 hops, "
+                                 "so 'more than 10' never fires; 5 = half the hops keeps the rule "
+                                 "live and leaves ≥ 5 hops, ≥ 108 MHz, for ranging); must be < "
+                                 "the number of hops", 0, 1000)
     max_repeats: int = _f(4, "sweep repeats before moving on (§6.1)", 0, 100)
     multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
     multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
-    multipath_rel_amp: tuple = _f((0.05, 0.5), "tap amplitude relative to LOS")
+    multipath_rel_amp: tuple = _f((0.05, 0.5), "tap amplitude relative to LOS (log-uniform)")
+    integration_gain_db: float = _f(20.0, "level 2: processing gain of a per-hop channel "
+                                    "estimate over the tag's reply samples (dB)", 0.0, 60.0)
+    hop_snr_jitter_db: float = _f(2.0, "level 2: per-sweep, per-hop SNR jitter (dB std): "
+                                  "interference, tag power-up; why a repeated sweep can help",
+                                  0.0, 20.0)
+    min_good_hops: int = _f(3, "level 2: a sweep needs at least this many hops ≥ threshold",
+                            2, 1000)
+    max_range_m: float = _f(4.0, "level 2 estimator: round-trip search range (m); < the "
+                            "ambiguity c / hop_step (27 MHz: 11.1 m)", 0.1, 1000.0)
+    range_grid_m: float = _f(0.02, "level 2 estimator: coarse grid step (m); well inside the "
+                             "main lobe c / bandwidth", 1e-4, 10.0)
+    refine_iters: int = _f(3, "level 2 estimator: phase-slope refinement iterations", 0, 50)
 
     def validate(self) -> None:
         _check_range_pair("rf.band_mhz", self.band_mhz, 1.0, 1e5)
@@ -173,6 +191,26 @@ class RFConfig:
             raise ConfigError("rf.hop_step_mhz is wider than rf.band_mhz: fewer than 2 hops")
         _check_range_pair("rf.multipath_excess_m", self.multipath_excess_m, 0.0, 100.0)
         _check_range_pair("rf.multipath_rel_amp", self.multipath_rel_amp, 0.0, 10.0)
+        n_hops = len(self.hops_mhz)
+        if self.low_hops_more_than >= n_hops:
+            raise ConfigError(f"rf.low_hops_more_than={self.low_hops_more_than} must be < the "
+                              f"number of hops ({n_hops}), else the repeat rule never fires")
+        if self.min_good_hops > n_hops:
+            raise ConfigError(f"rf.min_good_hops={self.min_good_hops} exceeds the number of "
+                              f"hops ({n_hops})")
+        c = 299_792_458.0
+        ambiguity_m = c / (self.hop_step_mhz * 1e6)
+        if self.max_range_m >= ambiguity_m:
+            raise ConfigError(f"rf.max_range_m={self.max_range_m} must be < the hop plan's "
+                              f"ambiguity c / rf.hop_step_mhz = {ambiguity_m:.2f} m")
+        lobe_m = c / ((self.hops_mhz[-1] - self.hops_mhz[0]) * 1e6)
+        if self.range_grid_m > lobe_m / 4:
+            raise ConfigError(f"rf.range_grid_m={self.range_grid_m} must be ≤ a quarter of the "
+                              f"main lobe c / bandwidth = {lobe_m:.3f} m")
+        if self.calibration_file and self.calibration_file != "packaged":
+            if not Path(self.calibration_file).exists():
+                raise ConfigError(f"rf.calibration_file={self.calibration_file!r} does not "
+                                  "exist; use '' (the rf.* values) or 'packaged'")
 
     @property
     def hops_mhz(self) -> tuple:
