@@ -42,13 +42,21 @@ class ToyEnv:
     obs_size = 5
     num_actions = 9
 
-    def __init__(self, step_m: float = 0.15, tol_m: float = 0.12, max_steps: int = 8,
-                 zeta: float = 5.0, beta: float = 1.0, eta: float = 0.1):
+    def __init__(
+        self,
+        step_m: float = 0.15,
+        tol_m: float = 0.12,
+        max_steps: int = 8,
+        zeta: float = 5.0,
+        beta: float = 1.0,
+        eta: float = 0.1,
+    ):
         self.step_m, self.tol_m, self.max_steps = step_m, tol_m, max_steps
         self.zeta, self.beta, self.eta = zeta, beta, eta
         g = np.array([-1.0, 0.0, 1.0])
-        self.moves = jnp.asarray(np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-                                 * step_m, jnp.float32)
+        self.moves = jnp.asarray(
+            np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2) * step_m, jnp.float32
+        )
 
     def _obs(self, d: ToyData) -> jax.Array:
         frac = d.t.astype(jnp.float32) / self.max_steps
@@ -56,18 +64,31 @@ class ToyEnv:
 
     def _metrics(self, success, travel, err, t) -> dict:
         f = jnp.float32
-        return {"success": success.astype(f), "travel_m": travel.astype(f),
-                "error_m": err.astype(f), "vantage_points": t.astype(f)}
+        return {
+            "success": success.astype(f),
+            "travel_m": travel.astype(f),
+            "error_m": err.astype(f),
+            "vantage_points": t.astype(f),
+        }
 
     def reset(self, key: jax.Array) -> ToyState:
         key, k_pos, k_tgt = jax.random.split(key, 3)
-        d = ToyData(key=key, pos=jax.random.uniform(k_pos, (2,)),
-                    target=jax.random.uniform(k_tgt, (2,)), t=jnp.zeros((), jnp.int32),
-                    travel_m=jnp.zeros((), jnp.float32))
+        d = ToyData(
+            key=key,
+            pos=jax.random.uniform(k_pos, (2,)),
+            target=jax.random.uniform(k_tgt, (2,)),
+            t=jnp.zeros((), jnp.int32),
+            travel_m=jnp.zeros((), jnp.float32),
+        )
         z = jnp.zeros((), jnp.float32)
-        return ToyState(data=d, obs=self._obs(d), reward=z, done=jnp.zeros((), bool),
-                        metrics=self._metrics(z, z, z, z),
-                        info={"terminal_obs": self._obs(d)})
+        return ToyState(
+            data=d,
+            obs=self._obs(d),
+            reward=z,
+            done=jnp.zeros((), bool),
+            metrics=self._metrics(z, z, z, z),
+            info={"terminal_obs": self._obs(d)},
+        )
 
     def step(self, state: ToyState, action: jax.Array) -> ToyState:
         d = state.data
@@ -79,8 +100,13 @@ class ToyEnv:
         done = success | (t >= self.max_steps)
         reward = jnp.where(success, self.zeta - self.beta * travel - self.eta * t, 0.0)
         d = d.replace(pos=new, t=t, travel_m=travel)
-        return state.replace(data=d, obs=self._obs(d), reward=reward.astype(jnp.float32),
-                             done=done, metrics=self._metrics(success, travel, err, t))
+        return state.replace(
+            data=d,
+            obs=self._obs(d),
+            reward=reward.astype(jnp.float32),
+            done=done,
+            metrics=self._metrics(success, travel, err, t),
+        )
 
 
 def greedy_action(env: ToyEnv, obs: jax.Array) -> jax.Array:

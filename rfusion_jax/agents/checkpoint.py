@@ -52,10 +52,18 @@ def save(path: str | Path, state: Any, cfg: Any = None, step: int = 0, **extra: 
             keys[name] = str(jax.random.key_impl(x))
             x = jax.random.key_data(x)
         arrays[f"a{i:05d}"] = np.asarray(jax.device_get(x))
-    meta = artifact_meta(cfg, format=FORMAT, format_version=FORMAT_VERSION, step=int(step),
-                         leaves=[{"path": n, "shape": list(a.shape), "dtype": str(a.dtype)}
-                                 for n, a in zip(names, arrays.values(), strict=True)],
-                         prng_keys=keys, **extra)
+    meta = artifact_meta(
+        cfg,
+        format=FORMAT,
+        format_version=FORMAT_VERSION,
+        step=int(step),
+        leaves=[
+            {"path": n, "shape": list(a.shape), "dtype": str(a.dtype)}
+            for n, a in zip(names, arrays.values(), strict=True)
+        ],
+        prng_keys=keys,
+        **extra,
+    )
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -74,9 +82,11 @@ def read_meta(path: str | Path) -> dict:
     except (OSError, KeyError, ValueError) as e:
         raise CheckpointError(f"{p} is not a readable rfusion_jax checkpoint: {e}") from None
     if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{p} has format {meta.get('format')!r} v"
-                              f"{meta.get('format_version')}; this code reads {FORMAT!r} v"
-                              f"{FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{p} has format {meta.get('format')!r} v"
+            f"{meta.get('format_version')}; this code reads {FORMAT!r} v"
+            f"{FORMAT_VERSION}"
+        )
     return meta
 
 
@@ -93,21 +103,27 @@ def restore(path: str | Path, template: Any, shardings: Any = None) -> tuple[Any
     if stored != names:
         missing = sorted(set(names) - set(stored))[:5]
         extra = sorted(set(stored) - set(names))[:5]
-        raise CheckpointError(f"{path} holds a different state structure (missing {missing}, "
-                              f"unexpected {extra}); was it written with another config?")
-    shard_leaves = (jax.tree.leaves(shardings) if shardings is not None
-                    else [None] * len(tleaves))
+        raise CheckpointError(
+            f"{path} holds a different state structure (missing {missing}, "
+            f"unexpected {extra}); was it written with another config?"
+        )
+    shard_leaves = jax.tree.leaves(shardings) if shardings is not None else [None] * len(tleaves)
     out = []
     with np.load(path) as z:
         for i, (name, t) in enumerate(zip(names, tleaves, strict=True)):
             a = z[f"a{i:05d}"]
             key_impl = meta["prng_keys"].get(name)
             tshape, tdtype = tuple(t.shape), str(t.dtype)
-            ok = (tuple(a.shape[: len(tshape)]) == tshape if key_impl else
-                  tuple(a.shape) == tshape and str(a.dtype) == tdtype)
+            ok = (
+                tuple(a.shape[: len(tshape)]) == tshape
+                if key_impl
+                else tuple(a.shape) == tshape and str(a.dtype) == tdtype
+            )
             if not ok:
-                raise CheckpointError(f"{path}: leaf {name} is {a.dtype}{list(a.shape)}, the run "
-                                      f"expects {tdtype}{list(tshape)} (config changed?)")
+                raise CheckpointError(
+                    f"{path}: leaf {name} is {a.dtype}{list(a.shape)}, the run "
+                    f"expects {tdtype}{list(tshape)} (config changed?)"
+                )
             x = jax.random.wrap_key_data(a, impl=key_impl) if key_impl else a
             s = shard_leaves[i]
             out.append(jax.device_put(x, s) if s is not None else jax.numpy.asarray(x))

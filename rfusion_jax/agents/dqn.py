@@ -106,29 +106,46 @@ def derive_sizes(tc: Any, n_devices: int) -> Sizes:
     """Chunk and buffer sizes from ``cfg.train``; raises ValueError naming the field."""
     n = tc.n_envs
     if n % n_devices:
-        raise ValueError(f"train.n_envs={n} must divide evenly over {n_devices} devices "
-                         f"(set train.n_envs to a multiple of {n_devices} or train.n_devices)")
+        raise ValueError(
+            f"train.n_envs={n} must divide evenly over {n_devices} devices "
+            f"(set train.n_envs to a multiple of {n_devices} or train.n_devices)"
+        )
     if tc.buffer_size < n:
-        raise ValueError(f"train.buffer_size={tc.buffer_size} must hold at least one row of "
-                         f"train.n_envs={n} transitions")
+        raise ValueError(
+            f"train.buffer_size={tc.buffer_size} must hold at least one row of "
+            f"train.n_envs={n} transitions"
+        )
     if tc.min_buffer > tc.buffer_size:
-        raise ValueError(f"train.min_buffer={tc.min_buffer} exceeds train.buffer_size="
-                         f"{tc.buffer_size}: learning would never start")
+        raise ValueError(
+            f"train.min_buffer={tc.min_buffer} exceeds train.buffer_size="
+            f"{tc.buffer_size}: learning would never start"
+        )
     chunk_len = max(1, tc.chunk_steps // n)
     n_chunks = max(1, -(-tc.total_steps // (chunk_len * n)))
-    return Sizes(n_envs=n, chunk_len=chunk_len, n_chunks=n_chunks,
-                 rows=replay.replay_rows(tc.buffer_size, n), n_devices=n_devices)
+    return Sizes(
+        n_envs=n,
+        chunk_len=chunk_len,
+        n_chunks=n_chunks,
+        rows=replay.replay_rows(tc.buffer_size, n),
+        n_devices=n_devices,
+    )
 
 
 def default_hparams(cfg: Any, n_agents: int, total_vec_steps: int) -> HParams:
     """The config's hyperparameters broadcast to ``n_agents`` agents (edit per agent for sweeps)."""
     tc, ec = cfg.train, cfg.env
     f = lambda v: jnp.full((n_agents,), v, jnp.float32)  # noqa: E731
-    return HParams(lr=f(tc.lr), gamma=f(tc.gamma), eps_start=f(tc.eps_start),
-                   eps_end=f(tc.eps_end),
-                   eps_decay_steps=f(max(1.0, tc.eps_decay_frac * total_vec_steps)),
-                   target_period=jnp.full((n_agents,), tc.target_period, jnp.int32),
-                   zeta=f(ec.zeta), beta=f(ec.beta), eta=f(ec.eta))
+    return HParams(
+        lr=f(tc.lr),
+        gamma=f(tc.gamma),
+        eps_start=f(tc.eps_start),
+        eps_end=f(tc.eps_end),
+        eps_decay_steps=f(max(1.0, tc.eps_decay_frac * total_vec_steps)),
+        target_period=jnp.full((n_agents,), tc.target_period, jnp.int32),
+        zeta=f(ec.zeta),
+        beta=f(ec.beta),
+        eta=f(ec.eta),
+    )
 
 
 def agent_keys(seed: int, n_agents: int, first: int = 0) -> jax.Array:
@@ -143,8 +160,7 @@ def epsilon(hp: HParams, step: jax.Array) -> jax.Array:
     return hp.eps_start + frac * (hp.eps_end - hp.eps_start)
 
 
-def episode_reward(env_reward: jax.Array, done: jax.Array, metrics: dict, hp: HParams
-                   ) -> jax.Array:
+def episode_reward(env_reward: jax.Array, done: jax.Array, metrics: dict, hp: HParams) -> jax.Array:
     """The §4.2 reward with this agent's ζ, β, η: ``success·(ζ − β·travel − η·N)`` at episode end.
 
     Rebuilt from the env's per-episode metrics when it reports them (so reward weights are
@@ -152,8 +168,9 @@ def episode_reward(env_reward: jax.Array, done: jax.Array, metrics: dict, hp: HP
     """
     if not all(k in metrics for k in REWARD_METRICS):
         return env_reward.astype(jnp.float32)
-    r = metrics["success"] * (hp.zeta - hp.beta * metrics["travel_m"]
-                              - hp.eta * metrics["vantage_points"])
+    r = metrics["success"] * (
+        hp.zeta - hp.beta * metrics["travel_m"] - hp.eta * metrics["vantage_points"]
+    )
     return jnp.where(done, r, 0.0).astype(jnp.float32)
 
 
@@ -172,25 +189,34 @@ class Trainer:
     Arrays of the state carry a leading agent axis of length ``n_agents``.
     """
 
-    def __init__(self, cfg: Any, env: Any, n_agents: int, mesh: Mesh,
-                 obs_mask: jax.Array | None = None):
+    def __init__(
+        self, cfg: Any, env: Any, n_agents: int, mesh: Mesh, obs_mask: jax.Array | None = None
+    ):
         tc = cfg.train
         self.cfg, self.env, self.n_agents, self.mesh = cfg, env, int(n_agents), mesh
         self.sizes = derive_sizes(tc, mesh.devices.size)
         self.net: QNetwork = make_network(tc.hidden, env.num_actions)
         self.obs_size, self.num_actions = int(env.obs_size), int(env.num_actions)
         self.obs_mask = None if obs_mask is None else jnp.asarray(obs_mask, jnp.float32)
-        self.optimizer = optax.chain(optax.clip_by_global_norm(tc.max_grad_norm),
-                                     optax.scale_by_adam())
+        self.optimizer = optax.chain(
+            optax.clip_by_global_norm(tc.max_grad_norm), optax.scale_by_adam()
+        )
         self._single_init = self._make_single_init()
         self._single_chunk = self._make_single_chunk()
-        abstract = jax.eval_shape(self._batched_init, jnp.zeros((self.n_agents, 2), jnp.uint32),
-                                  default_hparams(cfg, self.n_agents, self.total_vec_steps))
+        abstract = jax.eval_shape(
+            self._batched_init,
+            jnp.zeros((self.n_agents, 2), jnp.uint32),
+            default_hparams(cfg, self.n_agents, self.total_vec_steps),
+        )
         self.state_sharding = self.shardings_for(abstract)
         rep = NamedSharding(mesh, P())
         self.init = jax.jit(self._batched_init, out_shardings=self.state_sharding)
-        self.run_chunk = jax.jit(jax.vmap(self._single_chunk), in_shardings=(self.state_sharding,),
-                                 out_shardings=(self.state_sharding, rep), donate_argnums=0)
+        self.run_chunk = jax.jit(
+            jax.vmap(self._single_chunk),
+            in_shardings=(self.state_sharding,),
+            out_shardings=(self.state_sharding, rep),
+            donate_argnums=0,
+        )
         self.train = jax.jit(self._train_all, out_shardings=(self.state_sharding, rep))
 
     # ---------------------------------------------------------------- sizes and layout
@@ -206,6 +232,7 @@ class Trainer:
 
         Agent axis 0 is never sharded (agents are vmapped on every device).
         """
+
         def spec(path: tuple, leaf: Any) -> NamedSharding:
             name = jax.tree_util.keystr(path[:1])
             nd = len(leaf.shape)
@@ -214,6 +241,7 @@ class Trainer:
             if name == ".replay" and nd >= 3:
                 return NamedSharding(self.mesh, P(None, None, MESH_AXIS))
             return NamedSharding(self.mesh, P())
+
         return jax.tree_util.tree_map_with_path(spec, state)
 
     def q_values(self, params: Any, obs: jax.Array) -> jax.Array:
@@ -230,16 +258,27 @@ class Trainer:
             key, k_net, k_env = jax.random.split(key, 3)
             params = init_params(self.net, k_net, self.obs_size)
             env_state = jax.vmap(env.reset)(jax.random.split(k_env, sizes.n_envs))
-            example = Transition(obs=jnp.zeros((self.obs_size,), jnp.float32),
-                                 action=jnp.zeros((), jnp.int32), reward=jnp.zeros((), jnp.float32),
-                                 next_obs=jnp.zeros((self.obs_size,), jnp.float32),
-                                 done=jnp.zeros((), bool))
+            example = Transition(
+                obs=jnp.zeros((self.obs_size,), jnp.float32),
+                action=jnp.zeros((), jnp.int32),
+                reward=jnp.zeros((), jnp.float32),
+                next_obs=jnp.zeros((self.obs_size,), jnp.float32),
+                done=jnp.zeros((), bool),
+            )
             return TrainState(
-                params=params, target_params=params, opt_state=self.optimizer.init(params),
-                replay=replay.init(example, sizes.rows, sizes.n_envs), env_state=env_state,
+                params=params,
+                target_params=params,
+                opt_state=self.optimizer.init(params),
+                replay=replay.init(example, sizes.rows, sizes.n_envs),
+                env_state=env_state,
                 ep_return=jnp.zeros((sizes.n_envs,), jnp.float32),
-                ep_len=jnp.zeros((sizes.n_envs,), jnp.int32), key=key,
-                step=jnp.zeros((), jnp.int32), n_updates=jnp.zeros((), jnp.int32), hp=hp)
+                ep_len=jnp.zeros((sizes.n_envs,), jnp.int32),
+                key=key,
+                step=jnp.zeros((), jnp.int32),
+                n_updates=jnp.zeros((), jnp.int32),
+                hp=hp,
+            )
+
         return init_one
 
     def _batched_init(self, keys: jax.Array, hp: HParams) -> TrainState:
@@ -266,15 +305,16 @@ class Trainer:
         def update(ts: TrainState, key: jax.Array) -> tuple[TrainState, tuple]:
             batch = replay.sample(ts.replay, key, batch_size)
             (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                ts.params, ts.target_params, batch, ts.hp.gamma)
+                ts.params, ts.target_params, batch, ts.hp.gamma
+            )
             updates, opt_state = opt.update(grads, ts.opt_state, ts.params)
-            params = optax.apply_updates(
-                ts.params, jax.tree.map(lambda u: -ts.hp.lr * u, updates))
+            params = optax.apply_updates(ts.params, jax.tree.map(lambda u: -ts.hp.lr * u, updates))
             n_updates = ts.n_updates + 1
             sync = (n_updates % ts.hp.target_period) == 0
             target = jax.tree.map(lambda p, t: jnp.where(sync, p, t), params, ts.target_params)
-            return ts.replace(params=params, target_params=target, opt_state=opt_state,
-                              n_updates=n_updates), (loss, q_mean)
+            return ts.replace(
+                params=params, target_params=target, opt_state=opt_state, n_updates=n_updates
+            ), (loss, q_mean)
 
         def maybe_update(ts: TrainState, key: jax.Array) -> tuple[TrainState, tuple]:
             ready = replay.size(ts.replay) >= tc.min_buffer
@@ -287,26 +327,39 @@ class Trainer:
             greedy = jnp.argmax(self.q_values(ts.params, obs), axis=-1).astype(jnp.int32)
             rand_a = jax.random.randint(k_rand, (sizes.n_envs,), 0, self.num_actions, jnp.int32)
             eps = epsilon(ts.hp, ts.step)
-            action = jnp.where(jax.random.uniform(k_explore, (sizes.n_envs,)) < eps, rand_a,
-                               greedy)
+            action = jnp.where(jax.random.uniform(k_explore, (sizes.n_envs,)) < eps, rand_a, greedy)
             nxt = jax.vmap(env.step)(ts.env_state, action)
             done = nxt.done.astype(bool)
             reward = episode_reward(nxt.reward, done, nxt.metrics, ts.hp)
             next_obs = jnp.where(done[:, None], nxt.info["terminal_obs"], nxt.obs)
-            buf = replay.insert(ts.replay, Transition(obs=obs, action=action, reward=reward,
-                                                      next_obs=next_obs, done=done))
+            buf = replay.insert(
+                ts.replay,
+                Transition(obs=obs, action=action, reward=reward, next_obs=next_obs, done=done),
+            )
             ep_return = ts.ep_return + reward
             ep_len = ts.ep_len + 1
-            ts = ts.replace(replay=buf, env_state=nxt, key=key, step=ts.step + 1,
-                            ep_return=jnp.where(done, 0.0, ep_return),
-                            ep_len=jnp.where(done, 0, ep_len))
+            ts = ts.replace(
+                replay=buf,
+                env_state=nxt,
+                key=key,
+                step=ts.step + 1,
+                ep_return=jnp.where(done, 0.0, ep_return),
+                ep_len=jnp.where(done, 0, ep_len),
+            )
             ts, (loss, q_mean) = jax.lax.scan(
-                maybe_update, ts, jax.random.split(k_upd, tc.updates_per_step))
+                maybe_update, ts, jax.random.split(k_upd, tc.updates_per_step)
+            )
             d = done.astype(jnp.float32)
-            m = {"loss": jnp.mean(loss), "q_mean": jnp.mean(q_mean), "epsilon": eps,
-                 "episodes": jnp.sum(d), "return_sum": jnp.sum(d * ep_return),
-                 "length_sum": jnp.sum(d * ep_len), "n_updates": ts.n_updates,
-                 "finite": jnp.isfinite(loss).all()}
+            m = {
+                "loss": jnp.mean(loss),
+                "q_mean": jnp.mean(q_mean),
+                "epsilon": eps,
+                "episodes": jnp.sum(d),
+                "return_sum": jnp.sum(d * ep_return),
+                "length_sum": jnp.sum(d * ep_len),
+                "n_updates": ts.n_updates,
+                "finite": jnp.isfinite(loss).all(),
+            }
             for name, v in nxt.metrics.items():
                 m[f"{name}_sum"] = jnp.sum(d * v.astype(jnp.float32))
             return ts, m
@@ -316,6 +369,7 @@ class Trainer:
             leaves = jax.tree.leaves(ts.params)
             m["params_finite"] = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))
             return ts, m
+
         return chunk
 
     def _train_all(self, keys: jax.Array, hp: HParams) -> tuple[TrainState, dict]:
@@ -324,8 +378,13 @@ class Trainer:
         return jax.lax.scan(lambda s, _: chunk(s), ts, None, length=self.sizes.n_chunks)
 
 
-def make_train(cfg: Any, env: Any, n_agents: int | None = None, n_devices: int | None = None,
-               obs_mask: Any = None) -> Trainer:
+def make_train(
+    cfg: Any,
+    env: Any,
+    n_agents: int | None = None,
+    n_devices: int | None = None,
+    obs_mask: Any = None,
+) -> Trainer:
     """Build the jitted training program for ``env`` under ``cfg.train``.
 
     ``n_agents`` defaults to ``train.n_seeds``; ``n_devices`` to ``train.n_devices`` (0: all
@@ -345,9 +404,16 @@ def summarize_chunk(m: dict) -> dict:
     """
     m = jax.device_get(m)
     eps = float(np.sum(m["episodes"]))
-    out = {"loss": float(np.mean(m["loss"][..., -1])), "q_mean": float(np.mean(m["q_mean"][..., -1])),
-           "epsilon": float(np.mean(m["epsilon"][..., -1])), "episodes": eps,
-           "n_updates": int(np.max(m["n_updates"]))}
+    out = {
+        "loss": float(np.mean(m["loss"])),
+        "q_mean": float(np.mean(m["q_mean"][..., -1])),
+        "epsilon": float(np.mean(m["epsilon"][..., -1])),
+        "episodes": eps,
+        "n_updates": int(np.max(m["n_updates"])),
+    }
+    per_agent = np.sum(m["episodes"], axis=-1)
+    if per_agent.size > 1 and np.all(per_agent > 0):
+        out["return_per_agent"] = [float(x) for x in np.sum(m["return_sum"], -1) / per_agent]
     for k, v in m.items():
         if k.endswith("_sum") and eps > 0:
             name = "return" if k == "return_sum" else k[: -len("_sum")]

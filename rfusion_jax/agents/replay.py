@@ -37,19 +37,23 @@ def replay_rows(capacity: int, n_envs: int) -> int:
 
 def init(example: Any, rows: int, n_envs: int) -> ReplayState:
     """An empty buffer shaped after ``example`` (one transition, unbatched)."""
-    data = jax.tree.map(lambda x: jnp.zeros((rows, n_envs) + jnp.shape(x), jnp.asarray(x).dtype),
-                        example)
-    return ReplayState(data=data, pos=jnp.zeros((), jnp.int32),
-                       rows_filled=jnp.zeros((), jnp.int32))
+    data = jax.tree.map(
+        lambda x: jnp.zeros((rows, n_envs) + jnp.shape(x), jnp.asarray(x).dtype), example
+    )
+    return ReplayState(
+        data=data, pos=jnp.zeros((), jnp.int32), rows_filled=jnp.zeros((), jnp.int32)
+    )
 
 
 def insert(state: ReplayState, batch: Any) -> ReplayState:
     """Write one row: ``batch`` leaves are ``(n_envs, ...)``."""
     rows = jax.tree.leaves(state.data)[0].shape[0]
-    data = jax.tree.map(lambda buf, x: buf.at[state.pos].set(x.astype(buf.dtype)), state.data,
-                        batch)
-    return ReplayState(data=data, pos=(state.pos + 1) % rows,
-                       rows_filled=jnp.minimum(state.rows_filled + 1, rows))
+    data = jax.tree.map(
+        lambda buf, x: buf.at[state.pos].set(x.astype(buf.dtype)), state.data, batch
+    )
+    return ReplayState(
+        data=data, pos=(state.pos + 1) % rows, rows_filled=jnp.minimum(state.rows_filled + 1, rows)
+    )
 
 
 def size(state: ReplayState) -> jax.Array:

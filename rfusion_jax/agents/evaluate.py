@@ -1,0 +1,86 @@
+"""Greedy evaluation of trained Q-networks: one episode per env, metrics at its end.
+
+Runs ``n_episodes`` envs side by side from fresh resets (keys split from ``key``), acting
+greedily, for ``max_steps`` steps; each env's metrics are taken at its *first* episode end
+(the auto-reset env starts a new episode afterwards, which is ignored).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def max_episode_steps(env: Any, cfg: Any) -> int:
+    """Longest episode in env steps: ``env.max_episode_steps``, else max_vantage_points + 1."""
+    n = getattr(env, "max_episode_steps", None)
+    return int(n) if n is not None else int(cfg.env.max_vantage_points) + 1
+
+
+def make_rollout(
+    env: Any,
+    policy: Callable[[Any, jax.Array, jax.Array], jax.Array],
+    n_episodes: int,
+    max_steps: int,
+) -> Callable:
+    """Jitted ``rollout(policy_params, key) -> metrics`` with ``(n_episodes,)`` arrays.
+
+    ``policy(params, obs (n, obs_size), key) -> actions (n,) int32``. Returned metrics are the
+    env's per-episode metrics plus ``return`` (the env's reward summed to the episode end) and
+    ``finished`` (1.0 where the episode ended within ``max_steps``).
+    """
+
+    def rollout(params: Any, key: jax.Array) -> dict:
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, n_episodes))
+        zeros = jnp.zeros((n_episodes,), jnp.float32)
+        metrics0 = {k: zeros for k in jax.eval_shape(lambda s: s.metrics, state)}
+        carry0 = (state, jnp.zeros((n_episodes,), bool), zeros, metrics0)
+
+        def body(carry, k):
+            state, finished, ret, metrics = carry
+            action = policy(params, state.obs, k)
+            nxt = jax.vmap(env.step)(state, action)
+            first = nxt.done & ~finished
+            ret = jnp.where(finished, ret, ret + nxt.reward)
+            metrics = {
+                n: jnp.where(first, nxt.metrics[n].astype(jnp.float32), v)
+                for n, v in metrics.items()
+            }
+            return (nxt, finished | nxt.done, ret, metrics), None
+
+        (_, finished, ret, metrics), _ = jax.lax.scan(
+            body, carry0, jax.random.split(k_act, max_steps)
+        )
+        return {**metrics, "return": ret, "finished": finished.astype(jnp.float32)}
+
+    return jax.jit(rollout)
+
+
+def greedy_policy(q_fn: Callable[[Any, jax.Array], jax.Array]) -> Callable:
+    """``policy(params, obs, key)`` that takes ``argmax_a Q``."""
+    return lambda params, obs, key: jnp.argmax(q_fn(params, obs), -1).astype(jnp.int32)
+
+
+def random_policy(num_actions: int) -> Callable:
+    """Uniformly random actions (the lower yardstick of "it learns")."""
+    return lambda params, obs, key: jax.random.randint(
+        key, obs.shape[:1], 0, num_actions, jnp.int32
+    )
+
+
+def summarize(metrics: dict) -> dict:
+    """Means and medians of an evaluation (numpy floats), over finished episodes."""
+    m = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+    fin = m["finished"] > 0.5
+    out = {"episodes": int(fin.size), "finished_frac": float(np.mean(fin))}
+    for k, v in m.items():
+        if k == "finished" or not fin.any():
+            continue
+        out[f"{k}_mean"] = float(np.mean(v[fin]))
+        out[f"{k}_median"] = float(np.median(v[fin]))
+    return out

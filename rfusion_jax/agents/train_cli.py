@@ -1,0 +1,236 @@
+"""``rfusion train``: run the jitted DQN chunk by chunk with logging, checkpoints and resume.
+
+A run folder (``train.out_dir``) holds ``config.yaml`` (the resolved config), ``metrics.jsonl``
+(one record per chunk), ``checkpoints/ckpt-<chunk>.npz`` (the whole train state, the newest
+two kept), ``curves.png`` and, at the end, ``policy.npz``/``policy.json`` (the exported policy
+of agent 0) and ``eval.json`` (greedy episodes on held-out scenes).
+
+``--resume`` restores the newest checkpoint and continues: because the train state holds every
+key and the replay buffer, the resumed run is bit-exact equal to an uninterrupted one. A NaN or
+inf in the loss or the parameters stops the run without overwriting the last good checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from rfusion_jax.agents import checkpoint as ckpt
+from rfusion_jax.agents import dqn
+from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, max_episode_steps, summarize
+from rfusion_jax.agents.plots import plot_curves, read_metrics
+from rfusion_jax.common import atomic_write, print_table
+
+
+class TrainingDiverged(RuntimeError):
+    """A NaN/inf appeared in the loss or the parameters; the message names the last good state."""
+
+
+@dataclasses.dataclass
+class RunResult:
+    state: Any  # final TrainState (agent axis first)
+    records: list  # metrics.jsonl records of this run folder
+    out_dir: Path
+    checkpoint: Path | None
+    policy: Path | None = None
+    eval: dict | None = None
+
+
+def _bar(total: int, initial: int, desc: str):
+    from tqdm.auto import tqdm
+
+    disable = os.environ.get("RFUSION_NO_PROGRESS", "") == "1"
+    return tqdm(
+        total=total,
+        initial=initial,
+        desc=desc,
+        unit="step",
+        unit_scale=True,
+        dynamic_ncols=True,
+        disable=disable,
+    )
+
+
+def _keep_records(path: Path, upto_chunk: int) -> list[dict]:
+    """Metrics records of chunks < ``upto_chunk`` (drops chunks done after the last checkpoint)."""
+    recs = [r for r in read_metrics(path) if r["chunk"] < upto_chunk]
+    atomic_write(path, "".join(json.dumps(r) + "\n" for r in recs))
+    return recs
+
+
+def run_training(
+    cfg: Any,
+    env: Any,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    trainer: dqn.Trainer | None = None,
+    hparams: dqn.HParams | None = None,
+    max_chunks: int | None = None,
+    eval_env: Any = None,
+    inject: Any = None,
+) -> RunResult:
+    """Train under ``cfg`` on ``env``; see the module docstring for the run folder.
+
+    ``max_chunks``: stop after this many chunks of this call (simulates a killed run).
+    ``eval_env``: env over held-out scenes for the final greedy evaluation (skipped if None or
+    ``train.eval_episodes`` is 0). ``inject(state, chunk) -> state``: test hook applied before
+    each chunk (e.g. to inject a NaN).
+    """
+    out = Path(out_dir or cfg.train.out_dir)
+    ck_dir = out / "checkpoints"
+    metrics_path = out / "metrics.jsonl"
+    tr = trainer or dqn.make_train(cfg, env)
+    sizes = tr.sizes
+    if resume:
+        last = ckpt.latest(ck_dir)
+        if last is None:
+            raise FileNotFoundError(
+                f"--resume: no checkpoint in {ck_dir}; start the run without --resume"
+            )
+        template = jax.eval_shape(tr.init, dqn.agent_keys(0, tr.n_agents), tr.default_hparams())
+        state, meta = ckpt.restore(last, template, tr.state_sharding)
+        start = int(meta["chunk"])
+        records = _keep_records(metrics_path, start)
+    else:
+        if ckpt.latest(ck_dir) is not None:
+            raise FileExistsError(
+                f"{out} already holds checkpoints: pass --resume to continue "
+                "that run, or set train.out_dir to a new folder"
+            )
+        hp = tr.default_hparams() if hparams is None else hparams
+        state = tr.init(dqn.agent_keys(cfg.train.seed, tr.n_agents), hp)
+        start, records, last = 0, [], None
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(metrics_path, "")
+    atomic_write(out / "config.yaml", cfg.to_yaml())
+    end = sizes.n_chunks if max_chunks is None else min(sizes.n_chunks, start + max_chunks)
+    bar = _bar(sizes.total_env_steps, start * sizes.env_steps_per_chunk, "train")
+    t_run = time.perf_counter()
+    try:
+        for c in range(start, end):
+            if inject is not None:
+                state = inject(state, c)
+            t0 = time.perf_counter()
+            state, m = tr.run_chunk(state)
+            s = dqn.summarize_chunk(m)  # device_get: blocks until the chunk is done
+            dt = time.perf_counter() - t0
+            if not s.pop("finite"):
+                where = f"the last good checkpoint is {last}" if last else "no checkpoint was saved"
+                raise TrainingDiverged(
+                    f"NaN/inf in the loss or the Q-network parameters during chunk {c} (env "
+                    f"steps {c * sizes.env_steps_per_chunk}–{(c + 1) * sizes.env_steps_per_chunk}"
+                    f"); training stopped and {where}. Lower train.lr or train.max_grad_norm, "
+                    "check the env's observations for non-finite values, then rerun "
+                    "(--resume continues from that checkpoint)."
+                )
+            rec = {
+                "chunk": c,
+                "env_steps": (c + 1) * sizes.env_steps_per_chunk,
+                "wall_s": time.perf_counter() - t_run,
+                "chunk_s": dt,
+                "env_steps_per_s": sizes.env_steps_per_chunk / dt,
+                **s,
+            }
+            records.append(rec)
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            bar.update(sizes.env_steps_per_chunk)
+            bar.set_postfix(
+                {
+                    k: f"{rec[k]:.3g}"
+                    for k in ("env_steps_per_s", "return", "success", "error_m")
+                    if k in rec
+                }
+            )
+            if (c + 1) % cfg.train.checkpoint_every == 0 or c + 1 == sizes.n_chunks:
+                last = ckpt.save(
+                    ckpt.checkpoint_path(ck_dir, c + 1),
+                    state,
+                    cfg,
+                    step=(c + 1) * sizes.env_steps_per_chunk,
+                    chunk=c + 1,
+                )
+                ckpt.prune(ck_dir, keep=2)
+    finally:
+        bar.close()
+    plot_curves(records, out / "curves.png", title=f"DQN · {out.name}")
+    result = RunResult(state=state, records=records, out_dir=out, checkpoint=last)
+    if end == sizes.n_chunks:
+        result.policy, result.eval = _finish(cfg, tr, state, out, eval_env)
+    return result
+
+
+def _finish(
+    cfg: Any, tr: dqn.Trainer, state: Any, out: Path, eval_env: Any
+) -> tuple[Path, dict | None]:
+    from rfusion_jax.export import export_policy
+
+    params = jax.tree.map(lambda x: x[0], state.params)
+    policy = export_policy(out / "policy.npz", params, cfg, tr.env, obs_mask=tr.obs_mask)
+    ev = None
+    n = cfg.train.eval_episodes
+    if eval_env is not None and n > 0:
+        roll = make_rollout(
+            eval_env, greedy_policy(tr.q_values), n, max_episode_steps(eval_env, cfg)
+        )
+        ev = summarize(roll(params, jax.random.PRNGKey(cfg.eval.seed)))
+        atomic_write(out / "eval.json", json.dumps(ev, indent=1) + "\n")
+    return policy, ev
+
+
+def build_envs(cfg: Any) -> tuple[Any, Any]:
+    """The training env (training scenes) and an env over held-out scenes for evaluation."""
+    try:
+        from rfusion_jax.env import make_env
+    except ImportError as e:
+        raise FileNotFoundError(f"the retrieval env is not available ({e})") from None
+    from rfusion_jax.env import load_banks  # type: ignore[attr-defined]
+    from rfusion_jax.env.wrappers import AutoReset
+
+    train_bank, eval_bank = load_banks(cfg)
+    return AutoReset(make_env(cfg, train_bank)), AutoReset(make_env(cfg, eval_bank))
+
+
+def main(cfg: Any, args: Any) -> int:
+    from rfusion_jax.common import enable_compilation_cache
+
+    enable_compilation_cache()
+    env, eval_env = build_envs(cfg)
+    tr = dqn.make_train(cfg, env)
+    s = tr.sizes
+    print(
+        f"rfusion train: {s.n_envs} envs × {s.chunk_len} steps × {s.n_chunks} chunks = "
+        f"{s.total_env_steps} env steps, {tr.n_agents} agent(s) on {s.n_devices} device(s); "
+        f"run folder {cfg.train.out_dir}",
+        file=sys.stderr,
+    )
+    try:
+        res = run_training(
+            cfg, env, resume=bool(getattr(args, "resume", False)), trainer=tr, eval_env=eval_env
+        )
+    except TrainingDiverged as e:
+        print(f"rfusion train: {e}", file=sys.stderr)
+        return 3
+    rows = [
+        ("env steps", res.records[-1]["env_steps"] if res.records else 0),
+        ("wall s", res.records[-1]["wall_s"] if res.records else 0.0),
+    ]
+    for k in ("return", "success", "error_m", "travel_m", "env_steps_per_s"):
+        if res.records and k in res.records[-1]:
+            rows.append((f"last chunk {k}", float(res.records[-1][k])))
+    for k, v in (res.eval or {}).items():
+        rows.append((f"eval {k}", v))
+    rows += [
+        ("checkpoint", str(res.checkpoint)),
+        ("policy", str(res.policy)),
+        ("curves", str(res.out_dir / "curves.png")),
+    ]
+    print_table("rfusion train", rows)
+    return 0

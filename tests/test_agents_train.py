@@ -1,0 +1,160 @@
+"""The jitted DQN on the toy env: determinism, vmapped seeds, resume, sharding, NaN guard, learning.
+
+Compiled programs are shared through module fixtures (compile time dominates on CPU).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy_env import greedy_action, make_toy_env
+
+from rfusion_jax.agents import checkpoint as ckpt
+from rfusion_jax.agents import dqn
+from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, random_policy, summarize
+from rfusion_jax.agents.train_cli import TrainingDiverged, run_training
+from rfusion_jax.config import load_config
+
+TINY = [
+    "train.n_envs=8",
+    "train.chunk_steps=160",
+    "train.total_steps=640",
+    "train.buffer_size=640",
+    "train.min_buffer=64",
+    "train.batch_size=32",
+    "train.hidden=[32,32]",
+    "train.target_period=20",
+    "train.n_devices=1",
+    "train.eval_episodes=0",
+    "train.lr=0.003",
+]
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(tree))]
+
+
+def _assert_equal(a, b):
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def _run(tr, state, n=None):
+    for _ in range(tr.sizes.n_chunks if n is None else n):
+        state, _ = tr.run_chunk(state)
+    return state
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_toy_env()
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(overrides=TINY)
+
+
+@pytest.fixture(scope="module")
+def tr1(cfg, env):
+    return dqn.make_train(cfg, env, n_agents=1)
+
+
+@pytest.fixture(scope="module")
+def tr2(cfg, env):
+    return dqn.make_train(cfg, env, n_agents=2)
+
+
+def test_same_seed_same_params_seeds_differ_vmapped_equal_alone(cfg, tr1, tr2):
+    hp = tr2.default_hparams()
+    hp = hp.replace(lr=jnp.array([cfg.train.lr, 0.5 * cfg.train.lr]))  # vmapped hyperparameter
+    a = _run(tr2, tr2.init(dqn.agent_keys(3, 2), hp))
+    b = _run(tr2, tr2.init(dqn.agent_keys(3, 2), hp))
+    _assert_equal(a.params, b.params)
+    p0, p1 = (jax.tree.map(lambda x, i=i: x[i], a.params) for i in (0, 1))
+    assert any(not np.array_equal(x, y) for x, y in zip(_leaves(p0), _leaves(p1), strict=True))
+    # agent 1 of the vmapped run == the same seed and lr trained alone
+    hp1 = jax.tree.map(lambda x: x[1:], hp)
+    alone = _run(tr1, tr1.init(dqn.agent_keys(3, 1, first=1), hp1))
+    for x, y in zip(
+        _leaves(jax.tree.map(lambda x: x[1:], a.params)), _leaves(alone.params), strict=True
+    ):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    assert int(a.n_updates[0]) > 0 and int(a.step[0]) == tr2.total_vec_steps
+
+
+def test_resume_is_bit_exact(cfg, env, tr1, tmp_path):
+    full = run_training(cfg, env, tmp_path / "full", trainer=tr1)
+    part = run_training(cfg, env, tmp_path / "killed", trainer=tr1, max_chunks=2)
+    assert part.policy is None and len(part.records) == 2
+    with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:  # a chunk lost in the kill
+        f.write('{"chunk": 2, "env_steps": 0}\n')
+    resumed = run_training(cfg, env, tmp_path / "killed", trainer=tr1, resume=True)
+    _assert_equal(full.state, resumed.state)
+    assert [r["chunk"] for r in resumed.records] == [0, 1, 2, 3]
+    assert resumed.policy.exists() and (tmp_path / "killed" / "curves.png").exists()
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_training(cfg, env, tmp_path / "full", trainer=tr1)
+
+
+def test_nan_guard_stops_at_last_good_checkpoint(cfg, env, tr1, tmp_path):
+    def inject(state, chunk):
+        if chunk == 2:
+            state = state.replace(params=jax.tree.map(lambda x: x * jnp.nan, state.params))
+        return state
+
+    with pytest.raises(TrainingDiverged, match=r"chunk 2.*ckpt-0000000002"):
+        run_training(cfg, env, tmp_path, trainer=tr1, inject=inject)
+    assert ckpt.latest(tmp_path / "checkpoints").name == "ckpt-0000000002.npz"
+    template = jax.eval_shape(tr1.init, dqn.agent_keys(0, 1), tr1.default_hparams())
+    good, _ = ckpt.restore(ckpt.latest(tmp_path / "checkpoints"), template)
+    assert all(np.isfinite(x).all() for x in _leaves(good.params))
+
+
+def test_sharded_over_two_devices_equals_one(cfg, env, tr1):
+    if len(jax.devices()) < 2:
+        pytest.skip("needs 2 devices (conftest sets 4 virtual CPU devices)")
+    tr_2dev = dqn.make_train(cfg, env, n_agents=1, n_devices=2)
+    keys, hp = dqn.agent_keys(5, 1), tr1.default_hparams()
+    s2 = _run(tr_2dev, tr_2dev.init(keys, hp))
+    assert len(s2.env_state.obs.sharding.device_set) == 2
+    s1 = _run(tr1, tr1.init(keys, hp))
+    for x, y in zip(_leaves(s1.params), _leaves(s2.params), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(
+        np.asarray(s1.replay.data.action), np.asarray(s2.replay.data.action)
+    )
+
+
+def test_tiny_run_learns(env):
+    cfg = load_config(
+        overrides=[
+            "train.n_envs=16",
+            "train.chunk_steps=4000",
+            "train.total_steps=24000",
+            "train.buffer_size=8000",
+            "train.min_buffer=500",
+            "train.batch_size=64",
+            "train.hidden=[64,64]",
+            "train.target_period=100",
+            "train.n_devices=1",
+            "train.lr=0.001",
+            "train.eps_decay_frac=0.4",
+        ]
+    )
+    tr = dqn.make_train(cfg, env, n_agents=1)
+    state = _run(tr, tr.init(dqn.agent_keys(0, 1), tr.default_hparams()))
+    params = jax.tree.map(lambda x: x[0], state.params)
+    n, steps, key = 512, 9, jax.random.PRNGKey(12345)  # held-out: a key never used in training
+    inner = env.unwrapped
+    ret = {}
+    for name, pol in (
+        ("learned", greedy_policy(tr.q_values)),
+        ("random", random_policy(9)),
+        ("scripted", lambda p, obs, k: greedy_action(inner, obs)),
+    ):
+        ret[name] = summarize(make_rollout(env, pol, n, steps)(params, key))["return_mean"]
+    gap_closed = (ret["learned"] - ret["random"]) / (ret["scripted"] - ret["random"])
+    assert gap_closed >= 0.5, ret
