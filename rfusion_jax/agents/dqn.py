@@ -174,6 +174,23 @@ def episode_reward(env_reward: jax.Array, done: jax.Array, metrics: dict, hp: HP
     return jnp.where(done, r, 0.0).astype(jnp.float32)
 
 
+def batched_env_fns(env: Any) -> tuple[Callable, Callable]:
+    """``reset(keys (B, 2))`` and ``step(states, actions (B,))`` over a batch of envs.
+
+    A single-env ``env`` (e.g. ``AutoReset``) is vmapped; an env that is batched already
+    (``VmapWrapper``, ``BatchedAutoReset``: it resets only the envs that finished) is used as is.
+    """
+    try:
+        from rfusion_jax.env.wrappers import BatchedAutoReset, VmapWrapper
+
+        batched = isinstance(env, (BatchedAutoReset, VmapWrapper))
+    except ImportError:  # pragma: no cover - agents used without the retrieval env package
+        batched = False
+    if batched:
+        return env.reset, env.step
+    return jax.vmap(env.reset), jax.vmap(env.step)
+
+
 def make_mesh(n_devices: int = 0) -> Mesh:
     """1-D mesh over the first ``n_devices`` local devices (0: all)."""
     devs = jax.local_devices()
@@ -198,6 +215,7 @@ class Trainer:
         self.net: QNetwork = make_network(tc.hidden, env.num_actions)
         self.obs_size, self.num_actions = int(env.obs_size), int(env.num_actions)
         self.obs_mask = None if obs_mask is None else jnp.asarray(obs_mask, jnp.float32)
+        self.reset_batch, self.step_batch = batched_env_fns(env)
         self.optimizer = optax.chain(
             optax.clip_by_global_norm(tc.max_grad_norm), optax.scale_by_adam()
         )
@@ -252,12 +270,12 @@ class Trainer:
 
     # ---------------------------------------------------------------- init
     def _make_single_init(self) -> Callable:
-        env, sizes = self.env, self.sizes
+        sizes = self.sizes
 
         def init_one(key: jax.Array, hp: HParams) -> TrainState:
             key, k_net, k_env = jax.random.split(key, 3)
             params = init_params(self.net, k_net, self.obs_size)
-            env_state = jax.vmap(env.reset)(jax.random.split(k_env, sizes.n_envs))
+            env_state = self.reset_batch(jax.random.split(k_env, sizes.n_envs))
             example = Transition(
                 obs=jnp.zeros((self.obs_size,), jnp.float32),
                 action=jnp.zeros((), jnp.int32),
@@ -286,7 +304,7 @@ class Trainer:
 
     # ---------------------------------------------------------------- one chunk
     def _make_single_chunk(self) -> Callable:
-        env, tc, sizes, opt = self.env, self.cfg.train, self.sizes, self.optimizer
+        tc, sizes, opt = self.cfg.train, self.sizes, self.optimizer
         batch_size, double = int(tc.batch_size), bool(tc.double_dqn)
 
         def loss_fn(params: Any, target_params: Any, batch: Transition, gamma: jax.Array):
@@ -328,7 +346,7 @@ class Trainer:
             rand_a = jax.random.randint(k_rand, (sizes.n_envs,), 0, self.num_actions, jnp.int32)
             eps = epsilon(ts.hp, ts.step)
             action = jnp.where(jax.random.uniform(k_explore, (sizes.n_envs,)) < eps, rand_a, greedy)
-            nxt = jax.vmap(env.step)(ts.env_state, action)
+            nxt = self.step_batch(ts.env_state, action)
             done = nxt.done.astype(bool)
             reward = episode_reward(nxt.reward, done, nxt.metrics, ts.hp)
             next_obs = jnp.where(done[:, None], nxt.info["terminal_obs"], nxt.obs)
@@ -372,7 +390,13 @@ class Trainer:
 
         return chunk
 
-    def _train_all(self, keys: jax.Array, hp: HParams) -> tuple[TrainState, dict]:
+    def _train_all(self, keys: jax.Array, hp: HParams | None = None) -> tuple[TrainState, dict]:
+        """The whole run in one program: init, then ``n_chunks`` chunks under ``lax.scan``.
+
+        ``keys`` (n_agents, 2) (see :func:`agent_keys`); ``hp`` defaults to the config's.
+        Returns the final state and metrics stacked ``(n_chunks, n_agents, chunk_len)``.
+        """
+        hp = self.default_hparams() if hp is None else hp
         ts = self._batched_init(keys, hp)
         chunk = jax.vmap(self._single_chunk)
         return jax.lax.scan(lambda s, _: chunk(s), ts, None, length=self.sizes.n_chunks)

@@ -1,0 +1,161 @@
+"""``rfusion bench train``: wall time to a policy that meets the quality target, and seeds scaling.
+
+Quality target (issue "Pure-JAX DQN"): over ``eval`` episodes on held-out scenes, the greedy
+policy's median traveled distance ≤ ``TRAVEL_RATIO`` × the 9-point array baseline's (same scenes,
+same run) at a median localization error ≤ ``ERROR_CM`` cm. The clock starts before the first
+compile and stops when an evaluation after a chunk meets the target, so ``wall_s_to_target``
+includes compilation and the evaluations; building/loading the pile banks is reported apart.
+
+Then ``ratios.sixteen_seeds_vs_one_wall``: wall time of the same chunks for 16 vmapped seeds ÷
+one seed, measured back to back after both are compiled.
+
+Figures: ``wall_s_to_target`` (-1 when the target was not reached within the run's steps),
+``travel_ratio_vs_array``, ``median_error_cm`` (of the last evaluated policy), and the rest
+named below. ``--quick``: small sizes for a CPU smoke run (the target is not expected).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+
+from rfusion_jax.agents import dqn
+from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, max_episode_steps, summarize
+from rfusion_jax.common import print_table, write_bench
+
+TRAVEL_RATIO = 0.5
+ERROR_CM = 1.5
+QUICK = [
+    "train.n_envs=16",
+    "train.total_steps=1024",
+    "train.chunk_steps=256",
+    "train.buffer_size=1024",
+    "train.min_buffer=128",
+    "train.batch_size=64",
+    "train.hidden=[64,64]",
+    "train.eval_episodes=64",
+    "train.n_devices=1",
+]
+
+
+def array_reference(cfg: Any, eval_env: Any, n_episodes: int, key: jax.Array) -> dict:
+    """The 9-point array baseline on ``n_episodes`` held-out episodes: summary dict."""
+    from rfusion_jax.eval.baselines import evaluate_array
+
+    return summarize(evaluate_array(cfg, eval_env, n_episodes, key))
+
+
+def _meets(ev: dict, array: dict) -> tuple[bool, float, float]:
+    ratio = ev["travel_m_median"] / max(array["travel_m_median"], 1e-9)
+    err_cm = 100.0 * ev["error_m_median"]
+    return (ratio <= TRAVEL_RATIO and err_cm <= ERROR_CM), ratio, err_cm
+
+
+def _seeds_wall(cfg: Any, env: Any, n_chunks: int) -> dict:
+    """Wall time of ``n_chunks`` chunks with 1 and with 16 vmapped seeds (compiled first)."""
+    out = {}
+    for n in (1, 16):
+        tr = dqn.make_train(cfg, env, n_agents=n)
+        state = tr.init(dqn.agent_keys(cfg.train.seed, n), tr.default_hparams())
+        t0 = time.perf_counter()
+        state, m = tr.run_chunk(state)
+        jax.block_until_ready(m)
+        out[f"compile_and_first_chunk_s_{n}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(n_chunks):
+            state, m = tr.run_chunk(state)
+        jax.block_until_ready((state, m))
+        out[f"wall_s_{n}_seeds"] = time.perf_counter() - t0
+        del state
+    return out
+
+
+def main(cfg: Any, args: Any) -> int:
+    from rfusion_jax.agents.train_cli import build_envs
+    from rfusion_jax.common import enable_compilation_cache
+    from rfusion_jax.config import load_config
+
+    enable_compilation_cache()
+    quick = bool(getattr(args, "quick", False))
+    if quick:
+        cfg = load_config(data=cfg.to_dict(), overrides=QUICK)
+    tc = cfg.train
+    t0 = time.perf_counter()
+    env, eval_env = build_envs(cfg)
+    bank_s = time.perf_counter() - t0
+    n_eval = tc.eval_episodes if quick else max(1000, tc.eval_episodes)
+    key_eval = jax.random.PRNGKey(cfg.eval.seed)
+    t0 = time.perf_counter()
+    array = array_reference(cfg, eval_env, n_eval, key_eval)
+    array_s = time.perf_counter() - t0
+
+    t_start = time.perf_counter()
+    tr = dqn.make_train(cfg, env, n_agents=1)
+    state = tr.init(dqn.agent_keys(tc.seed, 1), tr.default_hparams())
+    roll = make_rollout(
+        eval_env, greedy_policy(tr.q_values), n_eval, max_episode_steps(eval_env, cfg)
+    )
+    eval_every = max(1, tr.sizes.n_chunks // 8)
+    reached, wall_to_target, steps_to_target, ev, train_s = False, -1.0, -1, None, 0.0
+    history = []
+    for c in range(tr.sizes.n_chunks):
+        tc0 = time.perf_counter()
+        state, m = tr.run_chunk(state)
+        jax.block_until_ready(m)
+        train_s += time.perf_counter() - tc0
+        if (c + 1) % eval_every and c + 1 != tr.sizes.n_chunks:
+            continue
+        params = jax.tree.map(lambda x: x[0], state.params)
+        ev = summarize(roll(params, key_eval))
+        ok, ratio, err_cm = _meets(ev, array)
+        steps = (c + 1) * tr.sizes.env_steps_per_chunk
+        history.append(
+            {
+                "env_steps": steps,
+                "wall_s": time.perf_counter() - t_start,
+                "travel_ratio": ratio,
+                "median_error_cm": err_cm,
+                "return_mean": ev.get("return_mean"),
+            }
+        )
+        if ok:
+            reached, wall_to_target, steps_to_target = True, time.perf_counter() - t_start, steps
+            break
+    _, ratio, err_cm = _meets(ev, array)
+    seeds = _seeds_wall(cfg, env, n_chunks=1 if quick else 2)
+    figures = {
+        "wall_s_to_target": wall_to_target,
+        "target_reached": float(reached),
+        "env_steps_to_target": float(steps_to_target),
+        "travel_ratio_vs_array": ratio,
+        "median_error_cm": err_cm,
+        "policy_travel_m_median": ev["travel_m_median"],
+        "policy_success_mean": ev.get("success_mean", -1.0),
+        "array_travel_m_median": array["travel_m_median"],
+        "array_error_cm_median": 100.0 * array["error_m_median"],
+        "train_env_steps_per_s": history[-1]["env_steps"] / max(train_s, 1e-9),
+        "bank_s": bank_s,
+        "array_eval_s": array_s,
+        "eval_episodes": float(n_eval),
+        **seeds,
+    }
+    ratios = {"sixteen_seeds_vs_one_wall": seeds["wall_s_16_seeds"] / seeds["wall_s_1_seeds"]}
+    path = write_bench(
+        "train",
+        figures,
+        ratios,
+        config=cfg.to_dict(),
+        out_dir=args.out,
+        extra={
+            "quick": quick,
+            "history": history,
+            "target": {"travel_ratio_max": TRAVEL_RATIO, "median_error_cm_max": ERROR_CM},
+        },
+    )
+    print_table(
+        "bench train",
+        [(k, float(v)) for k, v in {**figures, **ratios}.items()] + [("json", str(path))],
+    )
+    return 0
