@@ -177,6 +177,12 @@ def _safe(x: Any) -> Any:
     return jnp.where(jnp.abs(x) < 1e-12, jnp.where(x < 0, -1e-12, 1e-12), x)
 
 
+def _dot3(rays: Any, v: Any) -> Any:
+    """rays (P, 3) . v (..., 3) → (P, ...), written out so XLA fuses it (no dot kernel)."""
+    e = (slice(None),) + (None,) * (v.ndim - 1)
+    return rays[e + (0,)] * v[..., 0] + rays[e + (1,)] * v[..., 1] + rays[e + (2,)] * v[..., 2]
+
+
 def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
     """Ray distances (P, G) from the camera origin to each cast geom (inf = miss).
 
@@ -195,23 +201,23 @@ def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
     if n_pl:
         a, s = ax[sl["pl"]], size[sl["pl"]]
         loc = jnp.einsum("gij,gi->gj", a, c[sl["pl"]])  # center along the plane's axes
-        dz = rays @ a[:, :, 2].T  # (P, n)
+        dz = _dot3(rays, a[:, :, 2])  # (P, n)
         t = loc[:, 2] / _safe(dz)  # origin in geom frame is -loc
-        px = -loc[:, 0] + t * (rays @ a[:, :, 0].T)
-        py = -loc[:, 1] + t * (rays @ a[:, :, 1].T)
+        px = -loc[:, 0] + t * _dot3(rays, a[:, :, 0])
+        py = -loc[:, 1] + t * _dot3(rays, a[:, :, 1])
         ok = (dz <= -1e-15) & (t >= 0)
         ok &= (s[:, 0] <= 0) | (jnp.abs(px) <= s[:, 0])
         ok &= (s[:, 1] <= 0) | (jnp.abs(py) <= s[:, 1])
         out.append(jnp.where(ok, t, jnp.inf))
     if n_sp:
         cs, s = c[sl["sp"]], size[sl["sp"]]
-        b = rays @ cs.T
+        b = _dot3(rays, cs)
         out.append(_root(b, jnp.sum(cs * cs, 1) - s[:, 0] ** 2))
     if n_ca:
         cs, a, s = c[sl["ca"]], ax[sl["ca"], :, 2], size[sl["ca"]]
         r, h = s[:, 0], s[:, 1]
-        b = rays @ cs.T  # (P, n)
-        da = rays @ a.T
+        b = _dot3(rays, cs)  # (P, n)
+        da = _dot3(rays, a)
         ca = jnp.sum(cs * a, 1)
         cc = jnp.sum(cs * cs, 1)
         # infinite cylinder about the axis: (1 - da^2) t^2 - 2 (b - da ca) t + cc - ca^2 - r^2
@@ -234,7 +240,9 @@ def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
     if n_el:
         cs, a, s = c[sl["el"]], ax[sl["el"]], size[sl["el"]]
         o = -jnp.einsum("gij,gi->gj", a, cs) / s  # (n,3) scaled local origin
-        d = jnp.einsum("pi,gij->pgj", rays, a) / s  # (P,n,3) scaled local direction
+        d = (
+            jnp.stack([_dot3(rays, a[:, :, j]) for j in range(3)], -1) / s
+        )  # (P,n,3) scaled local direction
         qa = jnp.sum(d * d, -1)
         qb = -jnp.sum(d * o, -1) / qa
         qc = (jnp.sum(o * o, -1) - 1.0) / qa
@@ -244,7 +252,7 @@ def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
         ca = jnp.einsum("gij,gi->gj", a, cs)  # (n,3) box center along its axes
         tn, tf = -jnp.inf, jnp.inf
         for i in range(3):
-            inv = 1.0 / _safe(rays @ a[:, :, i].T)  # (P, n)
+            inv = 1.0 / _safe(_dot3(rays, a[:, :, i]))  # (P, n)
             t1, t2 = (ca[:, i] - s[:, i]) * inv, (ca[:, i] + s[:, i]) * inv
             tn = jnp.maximum(tn, jnp.minimum(t1, t2))
             tf = jnp.minimum(tf, jnp.maximum(t1, t2))
@@ -254,7 +262,7 @@ def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
         pl = jnp.asarray(geoms.mesh_planes)  # (n, F, 4)
         nc = jnp.einsum("gij,gfj->gfi", a, pl[..., :3])  # plane normals in camera frame
         num = pl[..., 3] + jnp.einsum("gfi,gi->gf", nc, cs)  # (n, F)
-        den = jnp.einsum("pi,gfi->pgf", rays, nc)  # (P, n, F)
+        den = _dot3(rays, nc)  # (P, n, F)
         t = num / _safe(den)
         tn = jnp.max(jnp.where(den < 0, t, -jnp.inf), -1)
         tf = jnp.min(jnp.where(den < 0, jnp.inf, t), -1)

@@ -72,6 +72,8 @@ def pile_model(n_objects: int = 35, seed: int = 0, table: str = "plane") -> tupl
                 quat=[0.7071068, 0, 0.7071068, 0],
                 material="m",
             )
+    for geom in spec.geoms:  # render-only model: no contacts (MJX lacks ellipsoid-box)
+        geom.contype, geom.conaffinity = 0, 0
     m = spec.compile()
     slot = np.full(m.ngeom, -1, np.int32)
     for gi in range(m.ngeom):

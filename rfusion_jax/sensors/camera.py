@@ -1,0 +1,138 @@
+"""Wrist depth camera proxy: pinhole geometry, ray-cast depth + segmentation, D415 noise.
+
+Frames and pixel conventions are those of :mod:`rfusion_jax.geometry` (OpenCV pinhole on the
+tool, depth = z along the optical axis in metres, 0 = missing). The ray caster is
+:mod:`rfusion_jax.sensors.raycast`; this module binds it to a config and adds the noise model.
+
+Public API::
+
+    geoms = geoms_from_cell(cell)               # or raycast.geoms_from_model(mj_model, slot)
+    camera = make_camera(cfg.camera, cfg.tool, geoms)
+    depth, seg = camera(key, xpos, xmat, size, active, tool_pos_m, yaw_rad)   # one env
+    jax.vmap(camera)(keys, xpos, xmat, size, active, tool_pos_m, yaw_rad)      # batched
+
+D415 noise (``camera.noise``): depth std ``noise_z2_coef * z^2``; pixels seen at grazing
+incidence (``|cos| < grazing_cos`` between the surface normal and the ray) go missing; pixels on
+a segmentation boundary (object/object or object/table) go missing with probability
+``edge_dropout``; depths outside [min_range_m, max_range_m] are missing. Segmentation is the
+ground truth of what each ray hit (range-limited, unaffected by the noise): the real camera has
+none, and in simulation it only decides what a grasp picks up.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from rfusion_jax import geometry as geo
+from rfusion_jax.sensors.raycast import Geoms, geoms_from_model, render_depth
+
+__all__ = [
+    "Geoms",
+    "add_d415_noise",
+    "geoms_from_cell",
+    "geoms_from_model",
+    "make_camera",
+    "render_depth",
+    "seg_edges",
+]
+
+
+def geoms_from_cell(cell: Any) -> Geoms:
+    """Static geoms of a :class:`rfusion_jax.world.scene.Cell` seen by the wrist camera.
+
+    Casts the object slots and the table; leaves out the robot's visual geoms (the camera
+    rides on the arm and looks down, away from it).
+    """
+    m = cell.model
+    slot = np.asarray(cell.geom_slot)
+    table = np.asarray(m.geom_type) == 0  # plane
+    return geoms_from_model(m, slot, geom_mask=(slot >= 0) | table)
+
+
+def seg_edges(seg: Any) -> Any:
+    """(H, W) bool: pixels whose segmentation differs from a 4-neighbour's."""
+    import jax.numpy as jnp
+
+    p = jnp.pad(seg, 1, mode="edge")
+    c = p[1:-1, 1:-1]
+    return (p[:-2, 1:-1] != c) | (p[2:, 1:-1] != c) | (p[1:-1, :-2] != c) | (p[1:-1, 2:] != c)
+
+
+def add_d415_noise(key: Any, depth: Any, seg: Any, normals: Any, rays: Any, cam_cfg: Any) -> Any:
+    """D415-like noise on a clean depth image.
+
+    Args:
+      key: PRNG key (same key → same image).
+      depth (H, W) m, 0 = missing; seg (H, W) int slot ids (-1 table/none).
+      normals (H, W, 3): unit surface normals, camera frame (or None to skip grazing dropout).
+      rays (H, W, 3): unit ray directions, camera frame.
+      cam_cfg: ``CameraConfig`` (noise_z2_coef, grazing_cos, edge_dropout, min/max range).
+    Returns the noisy depth (H, W) float32, 0 = missing.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    k_z, k_edge = jax.random.split(key)
+    valid = depth > 0
+    z = depth + cam_cfg.noise_z2_coef * depth * depth * jax.random.normal(k_z, depth.shape)
+    if normals is not None and cam_cfg.grazing_cos > 0:
+        cos = jnp.abs(jnp.sum(normals * rays, -1))
+        valid &= cos >= cam_cfg.grazing_cos
+    if cam_cfg.edge_dropout > 0:
+        drop = jax.random.uniform(k_edge, depth.shape) < cam_cfg.edge_dropout
+        valid &= ~(seg_edges(seg) & drop)
+    valid &= (z >= cam_cfg.min_range_m) & (z <= cam_cfg.max_range_m)
+    return jnp.where(valid, z, 0.0).astype(jnp.float32)
+
+
+def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms) -> Callable:
+    """Bind the camera config, tool frame and static geoms into a pure per-env camera.
+
+    Returns ``camera(key, xpos, xmat, size, active, tool_pos_m, yaw_rad) -> (depth, seg)``:
+    xpos (ngeom, 3), xmat (ngeom, 3, 3), size (ngeom, 3) world geom poses and MuJoCo sizes;
+    active (ngeom,) bool; tool_pos_m (3,), yaw_rad () the tool pose (``geometry`` frames).
+    depth (H, W) float32 m (0 = missing), seg (H, W) int32 slot ids (-1 table/none/missing).
+    jit/vmap friendly; with ``cam_cfg.noise`` off the key is unused and the image exact.
+    """
+    import jax.numpy as jnp
+
+    rays = jnp.asarray(geo.pixel_rays_of(cam_cfg, normalize=True))
+    lo, hi = float(cam_cfg.min_range_m), float(cam_cfg.max_range_m)
+    noisy = bool(cam_cfg.noise)
+    # noise pushes depth across the range limits: cast a little wider, clip after the noise
+    margin = 4.0 * cam_cfg.noise_z2_coef * hi * hi if noisy else 0.0
+    grazing = noisy and cam_cfg.grazing_cos > 0
+
+    def camera(
+        key: Any, xpos: Any, xmat: Any, size: Any, active: Any, tool_pos_m: Any, yaw_rad: Any
+    ) -> tuple:
+        cam_pos, cam_rot = geo.camera_pose(
+            jnp.asarray(tool_pos_m, jnp.float32),
+            jnp.asarray(yaw_rad, jnp.float32),
+            tool_cfg,
+            xp=jnp,
+        )
+        out = render_depth(
+            geoms,
+            xpos,
+            xmat,
+            size,
+            active,
+            cam_pos,
+            cam_rot,
+            rays,
+            max(lo - margin, 0.0),
+            hi + margin,
+            with_normals=grazing,
+        )
+        depth, seg = out[0], out[1]
+        if not noisy:
+            return depth, seg
+        depth = add_d415_noise(key, depth, seg, out[2] if grazing else None, rays, cam_cfg)
+        # segmentation stays the range-limited truth
+        return depth, jnp.where((out[0] >= lo) & (out[0] <= hi), seg, -1)
+
+    return camera
