@@ -74,6 +74,16 @@ class WorldConfig:
     batch_size: int = _f(256, "scenes settled at once", 1, 1 << 20)
     n_scenes: int = _f(200, "scenes in a training bank (§6.2 uses 200)", 1, 1 << 24)
     seed: int = _f(0, "bank seed", 0, 2**31 - 1)
+    damping_tau_lin_s: float = _f(2.0, "free-body linear damping time constant (s): a light "
+                                  "drag so piles come to rest", 0.01, 1e4)
+    damping_tau_ang_s: float = _f(0.3, "free-body angular damping time constant (s): stands in "
+                                  "for rolling resistance (balls and capsules stop rolling)",
+                                  0.01, 1e4)
+    eval_distractors: tuple = _f((5, 15), "distractors per evaluation scene (§7: 5-15)")
+    nlos_views: tuple = _f((4, 5), "grid of downward views (x, y) over the workspace, at the "
+                           "lowest and highest tool height, that must not see an NLOS target")
+    nlos_retries: int = _f(20, "resampling rounds for scenes whose LOS/NLOS property fails",
+                           0, 1000)
 
     def validate(self) -> None:
         if self.n_objects > self.n_slots:
@@ -86,6 +96,8 @@ class WorldConfig:
         _check_range_pair("world.drop_height_m", self.drop_height_m, 0.0, 2.0)
         _check_range_pair("world.size_scale", self.size_scale, 0.1, 5.0)
         _check_range_pair("world.density_kg_m3", self.density_kg_m3, 1.0, 20000.0)
+        _check_range_pair("world.eval_distractors", self.eval_distractors, 0, self.n_slots - 1)
+        _check_len("world.nlos_views", self.nlos_views, 2, positive=True)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,218 @@
+"""Initial (pre-drop) states of scenes: training scenes (paper §6.2) and the five evaluation
+scenario types (§7, DESIGN settled readings). NumPy with an explicit ``Generator``.
+
+Objects are dropped from random poses around random pile centers. Drop positions never overlap
+(bounding spheres): each object takes a random height in ``world.drop_height_m`` and is raised
+just above whatever it would intersect, so a big pile becomes a loose column that collapses.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from rfusion_jax.world.objects import OBJECT_TYPES, object_radius, sample_tags
+from rfusion_jax.world.scene import Cell, slot_scale_ok
+
+SCENARIOS = ("los_scattered", "los_1_pile", "nlos_1_pile", "nlos_2_piles", "nlos_big_small_pile")
+NLOS_SCENARIOS = (2, 3, 4)
+_RADIUS = np.array([object_radius(t) for t in OBJECT_TYPES])
+# Types that hide others well (large and flat) and types small enough to be hidden.
+OCCLUDER_TYPES = tuple(i for i, t in enumerate(OBJECT_TYPES)
+                       if t.name in ("notebook", "glove", "chalk_box", "sponge", "plastic_bottle"))
+HIDEABLE_TYPES = tuple(i for i, t in enumerate(OBJECT_TYPES)
+                       if t.name in ("stress_ball", "marker_pen", "sponge", "chalk_box",
+                                     "thread_skein", "sock", "tape_roll"))
+
+
+class InitialScenes(NamedTuple):
+    """Pre-drop scenes, leading axis S: poses (S, N, 3)/(S, N, 4) wxyz, obj_scale,
+    obj_density (S, N), active (S, N) bool, tag pose in the body frame (S, N, 3) x3,
+    target (S,) int (-1: any active object), scenario (S,) int (-1: training)."""
+
+    obj_pos: np.ndarray
+    obj_quat: np.ndarray
+    obj_scale: np.ndarray
+    obj_density: np.ndarray
+    active: np.ndarray
+    tag_pos_local: np.ndarray
+    tag_axis_local: np.ndarray
+    tag_width_local: np.ndarray
+    target: np.ndarray
+    scenario: np.ndarray
+
+
+def random_quat(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Uniform random unit quaternions (n, 4) wxyz."""
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _inset_bounds(cfg: Any, margin_m: float = 0.08) -> tuple[np.ndarray, np.ndarray]:
+    w = cfg.world
+    c = np.asarray(w.workspace_center_xy_m)
+    h = np.asarray(w.workspace_m[:2]) / 2 - margin_m
+    return c - h, c + h
+
+
+def _lowest_clear_z(xy: np.ndarray, z: np.ndarray, r: np.ndarray, p: np.ndarray, zi: float,
+                    ri: float) -> float:
+    """Lowest height ≥ zi where a sphere (p, ri) clears spheres (xy, z, r)."""
+    dxy2 = np.sum((xy - p) ** 2, -1)
+    need = (r + ri + 2e-3) ** 2
+    for _ in range(len(z) + 1):
+        hit = (dxy2 + (z - zi) ** 2) < need
+        if not hit.any():
+            break
+        zi = float(np.max(z[hit] + np.sqrt(np.maximum(need[hit] - dxy2[hit], 0.0))))
+    return zi
+
+
+def place_drops(rng: np.random.Generator, xy: np.ndarray, radius_m: np.ndarray,
+                z_lo: float, z_hi: float, jitter_m: float = 0.0, tries: int = 6) -> tuple:
+    """Drop positions for objects around ``xy`` (n, 2), in order: a random height in
+    [z_lo, z_hi], raised until the bounding spheres ``radius_m`` (n,) clear every earlier
+    object; of ``tries`` positions jittered by N(0, jitter_m) the lowest wins (piles stay low).
+    Returns xy (n, 2) and z (n,)."""
+    n = xy.shape[0]
+    out_xy, z = np.array(xy, np.float64), np.zeros(n)
+    for i in range(n):
+        zi = max(rng.uniform(z_lo, z_hi), radius_m[i])
+        cands = xy[i] + np.concatenate([np.zeros((1, 2)),
+                                        rng.normal(0, jitter_m, (tries - 1, 2))])
+        best = (np.inf, xy[i])
+        for p in cands if jitter_m > 0 else cands[:1]:
+            zc = _lowest_clear_z(out_xy[:i], z[:i], radius_m[:i], p, zi, radius_m[i])
+            if zc < best[0]:
+                best = (zc, p)
+        z[i], out_xy[i] = best
+    return out_xy, z
+
+
+def _scene_arrays(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> dict:
+    w = cfg.world
+    N = cell.n_slots
+    scale = slot_scale_ok(cell, rng.uniform(*w.size_scale, size=(n, N)))
+    density = rng.uniform(*w.density_kg_m3, size=(n, N))
+    pos = np.broadcast_to(cell.parked_pos, (n, N, 3)).astype(np.float64).copy()
+    quat = np.broadcast_to(cell.parked_quat, (n, N, 4)).astype(np.float64).copy()
+    tp, ta, tw = sample_tags(np.broadcast_to(cell.slot_type, (n, N)), scale,
+                             rng.uniform(size=(n, N)), rng.uniform(0, 2 * np.pi, size=(n, N)))
+    return dict(obj_pos=pos, obj_quat=quat, obj_scale=scale, obj_density=density,
+                active=np.zeros((n, N), bool), tag_pos_local=tp, tag_axis_local=ta,
+                tag_width_local=tw)
+
+
+def _drop(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots: np.ndarray,
+          xy: np.ndarray, jitter_m: float = 0.0) -> None:
+    """Drop ``slots`` (in this order) at ``xy`` into scene ``s`` of arrays ``a``."""
+    lo, hi = _inset_bounds(cfg)
+    xy = np.clip(xy, lo, hi)
+    r = _RADIUS[cell.slot_type[slots]] * a["obj_scale"][s, slots]
+    z0 = cfg.world.table_height_m
+    xy, z = place_drops(rng, xy, r, z0 + cfg.world.drop_height_m[0],
+                        z0 + cfg.world.drop_height_m[1], jitter_m=jitter_m)
+    xy = np.clip(xy, lo, hi)
+    a["obj_pos"][s, slots] = np.concatenate([xy, z[:, None]], 1)
+    a["obj_quat"][s, slots] = random_quat(rng, len(slots))
+    a["active"][s, slots] = True
+
+
+def training_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> InitialScenes:
+    """§6.2: ``world.n_objects`` objects in 0-3 piles (``world.min_piles..max_piles``)."""
+    w = cfg.world
+    a = _scene_arrays(cell, cfg, rng, n)
+    lo, hi = _inset_bounds(cfg)
+    for s in range(n):
+        slots = rng.permutation(cell.n_slots)[:w.n_objects]
+        n_piles = int(rng.integers(w.min_piles, w.max_piles + 1))
+        if n_piles == 0:
+            xy = rng.uniform(lo, hi, size=(len(slots), 2))
+        else:
+            centers = rng.uniform(lo, hi, size=(n_piles, 2))
+            which = rng.integers(0, n_piles, size=len(slots))
+            xy = centers[which] + rng.normal(0, w.pile_radius_m, size=(len(slots), 2))
+        _drop(cell, cfg, rng, a, s, slots, xy, jitter_m=w.pile_radius_m / 2)
+    return InitialScenes(**a, target=-np.ones(n, np.int32), scenario=-np.ones(n, np.int32))
+
+
+def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.ndarray,
+                target_xy_m: np.ndarray | None = None) -> InitialScenes:
+    """§7: one target and 5-15 distractors (``world.eval_distractors``) per scene.
+
+    scenario (S,) ids into :data:`SCENARIOS`. NLOS scenes drop the target first at a pile center
+    with large flat occluders straight above it; LOS pile scenes drop it last. ``target_xy_m``
+    (S, 2) or (2,), optional: where the target (and its pile) goes. Visibility is *checked*
+    after settling (``nlos.target_visibility``), not assumed.
+    """
+    scenario = np.asarray(scenario, np.int32)
+    n = scenario.shape[0]
+    a = _scene_arrays(cell, cfg, rng, n)
+    lo, hi = _inset_bounds(cfg)
+    target = np.zeros(n, np.int32)
+    d_lo, d_hi = cfg.world.eval_distractors
+    by_type = [np.flatnonzero(cell.slot_type == t) for t in range(len(OBJECT_TYPES))]
+    for s in range(n):
+        sc = int(scenario[s])
+        nlos = sc in NLOS_SCENARIOS
+        pool = [t for t in (HIDEABLE_TYPES if nlos else range(len(OBJECT_TYPES)))
+                if len(by_type[t])]
+        tgt = int(rng.choice(by_type[int(rng.choice(pool))]))
+        rest = rng.permutation(np.setdiff1d(np.arange(cell.n_slots), [tgt]))
+        k = int(rng.integers(d_lo, d_hi + 1))
+        occ = [i for i in rest if cell.slot_type[i] in OCCLUDER_TYPES][:2 if nlos else 0]
+        others = [i for i in rest if i not in occ][:max(k - len(occ), 0)]
+        t_xy = (rng.uniform(lo, hi) if target_xy_m is None
+                else np.broadcast_to(np.asarray(target_xy_m, np.float64), (n, 2))[s])
+        n_piles = {0: 0, 1: 1, 2: 1, 3: 2, 4: 2}[sc]
+        centers = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(max(n_piles - 1, 0),
+                                                                         2))])
+        sigma = cfg.world.pile_radius_m
+        if n_piles == 0:
+            slots = np.array([tgt] + others)
+            xy = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(len(others), 2))])
+        else:
+            if sc == 4:  # big + small pile; the target's pile is either, at random
+                n_small = max(2, len(others) // 4)
+                big_first = bool(rng.integers(0, 2))
+                which = np.zeros(len(others), int)
+                small = np.arange(len(others)) < n_small
+                which[small if big_first else ~small] = 1
+            else:
+                which = rng.integers(0, n_piles, size=len(others))
+            o_xy = centers[which] + rng.normal(0, sigma, size=(len(others), 2))
+            if nlos:
+                slots = np.array([tgt] + occ + others, int)
+                occ_xy = t_xy + rng.normal(0, 0.01, size=(len(occ), 2))
+                xy = np.concatenate([t_xy[None] + rng.normal(0, 0.005, (1, 2)), occ_xy, o_xy])
+            else:
+                slots = np.array(others + [tgt], int)
+                xy = np.concatenate([o_xy, t_xy[None] + rng.normal(0, sigma / 2, (1, 2))])
+        _drop(cell, cfg, rng, a, s, slots, xy)
+        if nlos:  # the target starts low, under its occluders
+            a["obj_pos"][s, tgt, 2] = (cfg.world.table_height_m +
+                                       _RADIUS[cell.slot_type[tgt]] * a["obj_scale"][s, tgt])
+        target[s] = tgt
+    return InitialScenes(**a, target=target, scenario=scenario)
+
+
+def fix_tag_orientation(obj_quat: np.ndarray, tag_pos: np.ndarray, tag_axis: np.ndarray,
+                        tag_width: np.ndarray, angle_rad: float) -> tuple:
+    """Turn a tag (in its object's frame) so its dipole lies horizontal at ``angle_rad`` from the
+    world x axis (Table 1: 0-150°) for the object's current pose ``obj_quat`` (..., 4).
+
+    The tag keeps its center; its width axis is re-orthogonalized against the new dipole.
+    Returns (tag_pos, tag_axis, tag_width) in the body frame.
+    """
+    from rfusion_jax.world.objects import quat_to_mat
+
+    R = quat_to_mat(obj_quat)  # world from body
+    d_world = np.array([np.cos(angle_rad), np.sin(angle_rad), 0.0])
+    axis = np.einsum("...ji,j->...i", R, d_world)
+    w = tag_width - np.sum(tag_width * axis, -1, keepdims=True) * axis
+    bad = np.linalg.norm(w, axis=-1, keepdims=True) < 1e-6
+    alt = np.cross(axis, np.array([0.0, 0.0, 1.0]))
+    w = np.where(bad, alt, w)
+    w = w / np.linalg.norm(w, axis=-1, keepdims=True)
+    return tag_pos, axis.astype(np.float32), w.astype(np.float32)

@@ -1,0 +1,149 @@
+"""Drop-and-settle and declutter on MuJoCo C: ``mujoco.rollout`` over per-scene models, all host
+threads. The CPU twin of ``piles`` (MJX) and the reference the MJX path is validated against.
+
+Scenes run in chunks of ``world.settle_check_every`` steps; after each chunk a scene whose
+active objects all move slower than ``world.rest_speed_m_s`` stops (it is at rest) and the rest
+go on, up to ``world.settle_steps``. Never imports JAX.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from typing import Any, NamedTuple
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from rfusion_jax.world.objects import OBJECT_TYPES, object_radius
+from rfusion_jax.world.scene import Cell, scene_mjmodel
+
+_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+class SettleResult(NamedTuple):
+    """Settled states and diagnostics, leading axis S scenes.
+
+    qpos (S, nq); steps (S,) int physics steps taken; at_rest (S,) bool; max_speed_m_s (S,)
+    fastest active object at the end (|v| + |ω| r); max_penetration_m (S,) deepest contact
+    (≥ 0); contacts_per_object (S,) penetrating contacts touching active objects per active
+    object (a contact between two objects counts for both).
+    """
+
+    qpos: np.ndarray
+    steps: np.ndarray
+    at_rest: np.ndarray
+    max_speed_m_s: np.ndarray
+    max_penetration_m: np.ndarray
+    contacts_per_object: np.ndarray
+
+
+def slot_radius(cell: Cell, obj_scale: np.ndarray) -> np.ndarray:
+    """Bounding radius (S, N) m of every slot's object about its body origin."""
+    r = np.array([object_radius(OBJECT_TYPES[t]) for t in cell.slot_type])
+    return r * np.asarray(obj_scale)
+
+
+def object_speeds(cell: Cell, qvel: np.ndarray, radius_m: np.ndarray) -> np.ndarray:
+    """Speed bound (..., N) m/s of each slot: |linear velocity| + |angular velocity| * radius."""
+    adr = cell.slot_dof_adr
+    idx = adr[:, None] + np.arange(6)
+    v = qvel[..., idx]
+    return (np.linalg.norm(v[..., :3], axis=-1) + np.linalg.norm(v[..., 3:], axis=-1) * radius_m)
+
+
+def _offsets(model: Any) -> tuple[int, int, int]:
+    t = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
+    return t, t + model.nq, mujoco.mj_stateSize(model, _SPEC)
+
+
+def contact_stats(model: Any, data: Any, cell: Cell, active: np.ndarray) -> tuple[float, float]:
+    """(max penetration m, contacts per active object) of a forwarded MjData."""
+    if data.ncon == 0:
+        return 0.0, 0.0
+    dist = data.contact.dist[:data.ncon]
+    geom = data.contact.geom[:data.ncon]
+    slot = cell.geom_slot[geom]  # (ncon, 2)
+    act = np.where(slot >= 0, active[np.maximum(slot, 0)], False)
+    pen = dist < 0
+    n_act = max(int(active.sum()), 1)
+    count = float((act & pen[:, None]).sum()) / n_act
+    depth = float(np.max(np.where(pen & act.any(1), -dist, 0.0), initial=0.0))
+    return depth, count
+
+
+def settle_c(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray, obj_scale:
+             np.ndarray, world_cfg: Any, nthread: int | None = None,
+             max_steps: int | None = None) -> SettleResult:
+    """Drop-and-settle S scenes from ``qpos0`` (S, nq) with per-scene ``fields``
+    (``scene.scene_model_fields``); ``active`` and ``obj_scale`` (S, N)."""
+    S = qpos0.shape[0]
+    nthread = nthread or os.cpu_count() or 1
+    models = [scene_mjmodel(cell, fields, s) for s in range(S)]
+    base = cell.model
+    t_off, v_off, nstate = _offsets(base)
+    datas = [mujoco.MjData(base) for _ in range(min(nthread, max(S, 1)))]
+    state = np.zeros((S, nstate))
+    d = datas[0]
+    for s in range(S):
+        mujoco.mj_resetData(models[s], d)
+        d.qpos[:] = qpos0[s]
+        mujoco.mj_getState(models[s], d, state[s], _SPEC)
+    radius = slot_radius(cell, obj_scale)
+    steps = np.zeros(S, np.int64)
+    rest = np.zeros(S, bool)
+    speed = np.full(S, np.inf)
+    limit = world_cfg.settle_steps if max_steps is None else max_steps
+    chunk = max(1, min(world_cfg.settle_check_every, limit))
+    warm = np.zeros((S, base.nv))
+    with rollout.Rollout(nthread=len(datas)) as runner:
+        while True:
+            todo = np.flatnonzero(~rest & (steps < limit))
+            if todo.size == 0:
+                break
+            n = int(min(chunk, limit - steps[todo].min()))
+            out, _ = runner.rollout([models[s] for s in todo], datas, state[todo], nstep=n,
+                                    initial_warmstart=warm[todo])
+            state[todo] = out[:, -1]
+            steps[todo] += n
+            qvel = state[todo, v_off:v_off + base.nv]
+            sp = np.where(active[todo], object_speeds(cell, qvel, radius[todo]), 0.0).max(-1)
+            speed[todo] = sp
+            rest[todo] = sp < world_cfg.rest_speed_m_s
+    qpos = state[:, t_off:t_off + base.nq].copy()
+    pen = np.zeros(S)
+    cpo = np.zeros(S)
+    for s in range(S):
+        mujoco.mj_setState(models[s], d, state[s], _SPEC)
+        mujoco.mj_forward(models[s], d)
+        pen[s], cpo[s] = contact_stats(models[s], d, cell, active[s])
+    return SettleResult(qpos, steps, rest, speed, pen, cpo)
+
+
+def step_rate_c(cell: Cell, fields: dict, qpos0: np.ndarray, nstep: int,
+                nthread: int | None = None) -> float:
+    """World-steps/s of MuJoCo C with ``nthread`` threads on these scenes (no rest checks)."""
+    import time
+
+    S = qpos0.shape[0]
+    nthread = nthread or os.cpu_count() or 1
+    models = [scene_mjmodel(cell, fields, s) for s in range(S)]
+    datas = [mujoco.MjData(cell.model) for _ in range(nthread)]
+    _, _, nstate = _offsets(cell.model)
+    state = np.zeros((S, nstate))
+    d = datas[0]
+    for s in range(S):
+        mujoco.mj_resetData(models[s], d)
+        d.qpos[:] = qpos0[s]
+        mujoco.mj_getState(models[s], d, state[s], _SPEC)
+    with rollout.Rollout(nthread=nthread) as runner:
+        runner.rollout(models, datas, state, nstep=2)  # warm the pool
+        t0 = time.perf_counter()
+        runner.rollout(models, datas, state, nstep=nstep)
+        dt = time.perf_counter() - t0
+    return S * nstep / dt
+
+
+def copy_model(model: Any) -> Any:
+    return copy.copy(model)
