@@ -234,21 +234,40 @@ class RFConfig:
 class FusionConfig:
     """Dense RF-visual fusion, clusters, features and localization (§3, §4.1, §4.3)."""
 
-    ring_tol_m: float = _f(0.06, "ring tolerance for candidates (m): a tail quantile of the "
-                           "noise model (≈p97), not δ", 0.001, 1.0)
-    max_disagree: int = _f(1, "a candidate may disagree with at most this many measurements",
-                           0, 100)
+    ring_tol_m: float = _f(0.06, "tight ring tolerance (m): ≈4σ of the noise core, not δ; "
+                           "a candidate may disagree with a few rings at this width", 0.001, 1.0)
+    ring_tol_wide_m: float = _f(0.20, "wide ring tolerance (m): the noise model's outlier "
+                                "extent, so even one ring narrows candidates at keep_prob",
+                                0.001, 2.0)
+    keep_prob: float = _f(0.99, "per-step probability, under the rf noise model, that the true "
+                          "tag survives the rings (sets the allowed disagreements)", 0.5, 0.9999)
+    max_disagree: int = _f(-1, "allowed disagreements per ring tier: -1 derives them from "
+                           "keep_prob and the rf noise model; ≥0 fixes them", -1, 100)
+    unseen_height_m: float = _f(1.0, "out-of-view voxels up to this height above the table are "
+                                "candidates (one voxel: the paper's extended table plane; "
+                                "default: every unseen voxel, so raised out-of-view tags survive)",
+                                0.0, 10.0)
+    carve_margin_m: float = _f(0.01, "free-space carving keeps this margin (m) in front of the "
+                               "observed surface, on top of half a voxel diagonal", 0.0, 0.5)
+    dop_cap: float = _f(30.0, "RF-DOP sigma cap: the value used while DOP is undefined", 1.0, 1e6)
+    stop_same_point_m: float = _f(0.01, "vantage points closer than this (m) count as one", 0.0, 1.0)
     keep_frac: float = _f(0.4, "subsampling: fraction of dense points kept ('by 60%')", 0.01, 1.0)
     voxel_m: float = _f(0.02, "candidate grid resolution over the workspace (m)", 0.002, 0.2)
     n_clusters: int = _f(4, "k of k-means (footnote 2)", 1, 64)
     kmeans_iters: int = _f(8, "fixed k-means iterations", 1, 200)
     irls_iters: int = _f(10, "robust least-squares iterations", 1, 200)
     huber_m: float = _f(0.02, "robust loss scale (m)", 1e-4, 1.0)
-    outlier_m: float = _f(0.08, "residuals beyond this are rejected (m)", 1e-3, 10.0)
+    outlier_m: float = _f(0.05, "residuals beyond this are rejected (m): ≈3.5σ of the noise "
+                          "core", 1e-3, 10.0)
     stop_move_m: float = _f(0.04, "stop rule X: estimates within X (m) (§8.2)", 0.0, 1.0)
     stop_consecutive: int = _f(2, "stop rule k: the last k estimates agree (§8.2)", 1, 20)
     stop_min_points: int = _f(3, "the stop rule fires only after this many distinct points",
                               1, 100)
+
+    def validate(self) -> None:
+        if self.ring_tol_wide_m < self.ring_tol_m:
+            raise ConfigError(f"fusion.ring_tol_wide_m={self.ring_tol_wide_m} must be ≥ "
+                              f"fusion.ring_tol_m={self.ring_tol_m}")
 
 
 @dataclass(frozen=True)

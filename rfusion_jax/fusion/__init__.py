@@ -1,1 +1,92 @@
-"""rfusion_jax.fusion"""
+"""RF-visual fusion and localization (§3, §4.1, §4.3), written once against the Array API.
+
+The same functions run under NumPy (the robot runtime) and ``jax.numpy`` (the jitted env): the
+namespace comes from the arguments (``rfusion_jax.xp.xp_of``), random draws come in as
+arguments, shapes are static and counts are masks. Importing this package never imports JAX.
+
+Per vantage point: ``fuse`` (depth image + one range into the voxel grid) → ``candidates`` →
+``cluster_candidates`` (k-means centers C) → ``locate_fused`` (robust trilateration) →
+``encode_features`` (the observation) → ``stop_rule``.
+"""
+
+from rfusion_jax.fusion.cloud import (
+    FusionSpec,
+    FusionState,
+    Plane,
+    allowed_disagreements,
+    backproject,
+    candidates,
+    dense_mask,
+    fit_plane,
+    fuse,
+    fusion_spec,
+    init_fusion,
+    observe,
+    outlier_tail_prob,
+    ring_disagreement,
+    voxel_index,
+)
+from rfusion_jax.fusion.clusters import Clusters, cluster_candidates, kmeans
+from rfusion_jax.fusion.features import (
+    FEATURE_LAYOUT,
+    FEATURE_LAYOUT_VERSION,
+    VISUAL_FEATURES,
+    bbox_extent,
+    displacement,
+    encode_features,
+    feature_size,
+    feature_slices,
+    layout_meta,
+    rf_dop,
+    rf_only_mask,
+)
+from rfusion_jax.fusion.locate import (
+    Estimate,
+    candidate_box,
+    column_height_range,
+    count_distinct,
+    locate,
+    locate_fused,
+    stop_rule,
+    workspace_starts,
+)
+
+__all__ = [
+    "FEATURE_LAYOUT",
+    "FEATURE_LAYOUT_VERSION",
+    "VISUAL_FEATURES",
+    "Clusters",
+    "Estimate",
+    "FusionSpec",
+    "FusionState",
+    "Plane",
+    "allowed_disagreements",
+    "backproject",
+    "bbox_extent",
+    "candidate_box",
+    "candidates",
+    "cluster_candidates",
+    "column_height_range",
+    "count_distinct",
+    "dense_mask",
+    "displacement",
+    "encode_features",
+    "feature_size",
+    "feature_slices",
+    "fit_plane",
+    "fuse",
+    "fusion_spec",
+    "init_fusion",
+    "kmeans",
+    "layout_meta",
+    "locate",
+    "locate_fused",
+    "observe",
+    "outlier_tail_prob",
+    "rf_dop",
+    "rf_only_mask",
+    "ring_disagreement",
+    "stop_rule",
+    "voxel_index",
+    "workspace_starts",
+]

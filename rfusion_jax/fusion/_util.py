@@ -1,0 +1,90 @@
+"""Small Array-API helpers shared by the fusion modules. Never imports JAX.
+
+``fori`` is ``jax.lax.fori_loop`` when the namespace is ``jax.numpy`` (looked up in
+``sys.modules``, so JAX is only used when the caller already imported it and passed JAX
+arrays) and a plain Python loop under NumPy: fixed iteration counts compile once instead of
+being unrolled.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from rfusion_jax.xp import is_jax_namespace
+
+EPS = 1e-9
+
+
+def fori(xp: Any, n: int, body: Callable[[Any, Any], Any], init: Any) -> Any:
+    """``for i in range(n): carry = body(i, carry)``; ``lax.fori_loop`` under JAX."""
+    if is_jax_namespace(xp):
+        return sys.modules["jax"].lax.fori_loop(0, int(n), body, init)
+    carry = init
+    for i in range(int(n)):
+        carry = body(i, carry)
+    return carry
+
+
+def f32(xp: Any, a: Any) -> Any:
+    return xp.asarray(a, dtype=xp.float32)
+
+
+def norm(xp: Any, v: Any, axis: int = -1) -> Any:
+    """Euclidean norm with a finite gradient at 0."""
+    return xp.sqrt(xp.sum(v * v, axis=axis) + EPS * EPS)
+
+
+def det3(xp: Any, m: Any) -> Any:
+    """Determinant of (..., 3, 3)."""
+    return (
+        m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
+        - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
+        + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0])
+    )
+
+
+def adj3(xp: Any, m: Any) -> Any:
+    """Adjugate of (..., 3, 3): ``inv(m) = adj3(m) / det3(m)``."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    rows = [
+        xp.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
+        xp.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
+        xp.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1),
+    ]
+    return xp.stack(rows, -2)
+
+
+def solve3(xp: Any, m: Any, b: Any) -> tuple[Any, Any]:
+    """Solve (..., 3, 3) x = (..., 3) by the adjugate. Returns (x, ok); x = 0 where singular."""
+    det = det3(xp, m)
+    scale = xp.max(xp.abs(m), axis=(-2, -1)) + EPS
+    ok = xp.abs(det) > 1e-7 * scale**3
+    safe = xp.where(ok, det, xp.ones_like(det))
+    x = xp.einsum("...ij,...j->...i", adj3(xp, m), b) / safe[..., None]
+    return xp.where(ok[..., None], x, xp.zeros_like(x)), ok
+
+
+def take_rows(xp: Any, a: Any, idx: Any) -> Any:
+    """``a[..., idx, :]`` for a traced integer index array (clipped into range)."""
+    n = a.shape[-2]
+    idx = xp.clip(idx, 0, n - 1)
+    return xp.take(a, idx, axis=-2) if a.ndim == 2 else a[..., idx, :]
+
+
+def pick_index(xp: Any, weights_int: Any, u: Any) -> Any:
+    """Index drawn from integer weights (N,) by a uniform draw ``u`` in [0, 1).
+
+    The cumulative sum is integer, so NumPy and JAX pick the same index. 0 if all weights are 0.
+    """
+    c = xp.cumsum(weights_int)
+    total = c[-1]
+    target = xp.astype(
+        xp.floor(xp.asarray(u, dtype=xp.float32) * xp.astype(total, xp.float32)), c.dtype
+    )
+    target = xp.clip(target, 0, xp.maximum(total - 1, 0))
+    i = xp.searchsorted(c, target, side="right")
+    return xp.clip(i, 0, weights_int.shape[0] - 1)

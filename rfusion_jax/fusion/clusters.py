@@ -1,0 +1,113 @@
+"""Masked k-means over the candidates (§3, footnote 2): the cluster centers C.
+
+Fixed shapes: ``k`` centers always come back with a mask of the non-empty ones. Init is
+k-means++ with integer-quantized D² weights and one uniform draw per center (the caller draws
+them), so NumPy and JAX pick the same seeds; then ``fusion.kmeans_iters`` Lloyd iterations.
+An empty cluster keeps its previous center and is masked out. With no candidate at all the
+centers fall back to ``fallback_m`` (default the workspace center) and ``ok`` is False.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from rfusion_jax.fusion._util import f32, fori, pick_index
+from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec
+from rfusion_jax.geometry import workspace_bounds
+from rfusion_jax.xp import xp_of
+
+_QUANT = 255  # D² weight levels for the k-means++ picks (integer cumsum: exact in both)
+
+
+class Clusters(NamedTuple):
+    centers_m: Any  # (k, 3) cluster centers (m); empty clusters keep a defined position
+    mask: Any  # (k,) bool: non-empty clusters
+    counts: Any  # (k,) int32 members (of the points clustered)
+    ok: Any  # () bool: at least one candidate existed
+
+
+def _sqdist(xp: Any, p: Any, c: Any) -> Any:
+    """(P, 3), (k, 3) → (P, k) squared distances."""
+    d = p[:, None, :] - c[None, :, :]
+    return xp.sum(d * d, axis=-1)
+
+
+def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any = None) -> Clusters:
+    """Masked k-means. points_m (P, 3), mask (P,) bool, draws (k,) uniforms in [0, 1).
+
+    k = draws.shape[0]. Deterministic given the draws. Never NaN: empty clusters keep their
+    previous center, an empty point set gives ``fallback_m`` (3,) (default the origin).
+    """
+    xp = xp_of(points_m, mask, draws)
+    p = f32(xp, points_m)
+    m = xp.asarray(mask, dtype=xp.bool)
+    k = int(draws.shape[0])
+    mi = xp.astype(m, xp.int32)
+    n = xp.sum(mi)
+    fb = f32(xp, (0.0, 0.0, 0.0) if fallback_m is None else fallback_m)
+    # k-means++ seeding with quantized D² weights.
+    first = xp.take(p, pick_index(xp, mi, draws[0]), axis=0)
+    centers = [first]
+    mind = xp.sum((p - first[None, :]) ** 2, axis=-1)
+    for j in range(1, k):
+        dm = xp.where(m, mind, xp.zeros_like(mind))
+        top = xp.max(dm)
+        wq = xp.astype(xp.floor(dm / xp.maximum(top, 1e-12) * _QUANT), xp.int32)
+        wq = xp.where(m, wq, 0)
+        wq = xp.where(xp.sum(wq) > 0, wq, mi)
+        cj = xp.take(p, pick_index(xp, wq, draws[j]), axis=0)
+        centers.append(cj)
+        mind = xp.minimum(mind, xp.sum((p - cj[None, :]) ** 2, axis=-1))
+    c0 = xp.stack(centers, 0)
+    mf = xp.astype(m, xp.float32)
+
+    def assign(c: Any) -> Any:
+        return xp.argmin(_sqdist(xp, p, c), axis=-1)
+
+    def step(_: Any, c: Any) -> Any:
+        a = assign(c)
+        onehot = xp.astype(a[:, None] == xp.arange(k)[None, :], xp.float32) * mf[:, None]
+        cnt = xp.sum(onehot, axis=0)
+        s = xp.matrix_transpose(onehot) @ p
+        return xp.where(cnt[:, None] > 0, s / xp.maximum(cnt, 1.0)[:, None], c)
+
+    c = fori(xp, n_iters, step, c0)
+    a = assign(c)
+    counts = xp.sum(xp.astype((a[:, None] == xp.arange(k)[None, :]) & m[:, None], xp.int32), axis=0)
+    ok = n > 0
+    c = xp.where(ok, c, xp.broadcast_to(fb, c.shape))
+    cmask = (counts > 0) & ok
+    return Clusters(centers_m=c, mask=cmask, counts=xp.astype(counts, xp.int32), ok=ok)
+
+
+def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
+    """k-means over the candidates of ``state``, on the static ``keep_frac`` thinning.
+
+    draws (k,) uniforms in [0, 1), k = ``cfg.fusion.n_clusters``. When the thinning holds no
+    candidate but the full grid does (a tiny region), the centers are the mean of all
+    candidates (one cluster). No candidates: the workspace center, ``ok`` False.
+    """
+    xp = xp_of(state.vis, draws)
+    s = fusion_spec(cfg)
+    pts, mask = candidates(state, cfg)
+    lo, hi = workspace_bounds(cfg.world)
+    fb = f32(xp, (lo + hi) / 2.0)
+    thin = xp.asarray(s.thin_idx)
+    cl = kmeans(
+        xp.take(pts, thin, axis=0), xp.take(mask, thin, axis=0), draws, cfg.fusion.kmeans_iters, fb
+    )
+    mf = xp.astype(mask, xp.float32)
+    n_all = xp.sum(mf)
+    mean_all = xp.sum(pts * mf[:, None], axis=0) / xp.maximum(n_all, 1.0)
+    use_mean = (~cl.ok) & (n_all > 0)
+    k = int(draws.shape[0])
+    first = xp.arange(k) == 0
+    centers = xp.where(use_mean, xp.broadcast_to(mean_all, (k, 3)), cl.centers_m)
+    cmask = xp.where(use_mean, first, cl.mask)
+    counts = xp.where(use_mean, xp.where(first, xp.astype(n_all, xp.int32), 0), cl.counts)
+    return Clusters(
+        centers_m=centers, mask=cmask, counts=xp.astype(counts, xp.int32), ok=cl.ok | use_mean
+    )
+
+
+__all__ = ["Clusters", "kmeans", "cluster_candidates"]

@@ -1,0 +1,195 @@
+"""RF-visual encoding (§4.1): RF-DOP, the candidates' bounding box, the displacement vector and
+the rest of the state, as one flat, named, versioned feature vector.
+
+Every export records ``layout_meta()``; a policy trained on another layout version must not be
+loaded. Scales are O(1): lengths are divided by the workspace size (box), by 0.5 m (relative
+vectors), DOP sigmas enter as log10(σ)/log10(cap).
+
+RL-no-vision (``rf_only=True``): the same vector, visual entries (``VISUAL_FEATURES``) zeroed,
+and the DOP center x_u / displacement taken from the range-only estimate instead of the
+cluster centers C (DESIGN "settled readings").
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from rfusion_jax.fusion._util import adj3, det3, f32
+from rfusion_jax.fusion.cloud import FusionState, candidates
+from rfusion_jax.fusion.clusters import Clusters
+from rfusion_jax.fusion.locate import Estimate
+from rfusion_jax.geometry import workspace_bounds
+from rfusion_jax.xp import xp_of
+
+FEATURE_LAYOUT_VERSION = 1
+FEATURE_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("rf_dop", 3),  # log10(σx, σy, σz) / log10(dop_cap); cap while undefined (Eq. 3-5)
+    ("bbox", 3),  # ΔX, ΔY, ΔZ of the candidates / workspace size
+    ("displacement", 3),  # (p_gripper − mean C) / 0.5 m (Eq. 6)
+    ("tool_pos", 3),  # (tool position − workspace center) / (workspace size / 2)
+    ("tool_yaw", 2),  # cos, sin of the tool yaw
+    ("last_range", 2),  # last round trip d / 1 m (0 if invalid), its valid flag
+    ("counts", 2),  # valid ranges / T, distinct vantage points / T
+    ("estimate_rel", 3),  # (estimate − p_gripper) / 0.5 m
+    ("estimate_quality", 2),  # estimate ok flag, inlier RMS / fusion.huber_m (clipped at 5)
+    ("candidates", 2),  # any candidate flag, candidate fraction of the grid ** (1/3)
+    ("dop_ok", 1),  # RF-DOP defined (≥ 3 valid ranges, well-conditioned)
+)
+VISUAL_FEATURES = ("bbox", "candidates")
+_REL_SCALE_M = 0.5
+
+
+def feature_slices() -> dict[str, slice]:
+    out, i = {}, 0
+    for name, n in FEATURE_LAYOUT:
+        out[name] = slice(i, i + n)
+        i += n
+    return out
+
+
+def feature_size() -> int:
+    return sum(n for _, n in FEATURE_LAYOUT)
+
+
+def rf_only_mask() -> np.ndarray:
+    """(F,) float32: 1 for features an RF-only policy sees, 0 for the visual ones."""
+    m = np.ones(feature_size(), np.float32)
+    for name, sl in feature_slices().items():
+        if name in VISUAL_FEATURES:
+            m[sl] = 0.0
+    return m
+
+
+def layout_meta() -> dict:
+    """What exports store: version, ordered (name, size) pairs, the visual names."""
+    return {
+        "version": FEATURE_LAYOUT_VERSION,
+        "layout": [list(x) for x in FEATURE_LAYOUT],
+        "visual": list(VISUAL_FEATURES),
+        "size": feature_size(),
+    }
+
+
+def rf_dop(ant_m: Any, range_m: Any, valid: Any, x_u_m: Any, cap: float) -> tuple[Any, Any]:
+    """RF-DOP (σx, σy, σz) of Eq. 3–5 about x_u.
+
+    ant_m (T, 3) antenna (vantage) positions; range_m (T,) round trips, R_i = d_i / 2;
+    valid (T,) bool; x_u_m (3,). Returns (sigma (3,), ok ()); sigma = cap where undefined
+    (< 3 valid ranges, singular geometry) and clipped to cap otherwise.
+    """
+    xp = xp_of(ant_m, range_m, valid, x_u_m)
+    p, d = f32(xp, ant_m), f32(xp, range_m)
+    v = (
+        xp.asarray(valid, dtype=xp.bool)
+        & xp.isfinite(d)
+        & (d > 1e-6)
+        & xp.all(xp.isfinite(p), axis=-1)
+    )
+    half = xp.where(v, d / 2.0, xp.ones_like(d))
+    a = (p - f32(xp, x_u_m)[None, :]) / half[:, None]
+    a = xp.where(v[:, None], a, xp.zeros_like(a))
+    ata = xp.matrix_transpose(a) @ a
+    det = det3(xp, ata)
+    tr = xp.sum(xp.abs(ata)) + 1e-12
+    well = xp.abs(det) > 1e-7 * (tr / 3.0) ** 3
+    safe = xp.where(well, det, xp.ones_like(det))
+    q = adj3(xp, ata) / safe
+    var = xp.stack([q[0, 0], q[1, 1], q[2, 2]])
+    ok = well & (xp.sum(xp.astype(v, xp.int32)) >= 3) & xp.all(xp.isfinite(var)) & xp.all(var > 0)
+    sig = xp.sqrt(xp.where(var > 0, var, xp.ones_like(var)))
+    sig = xp.where(ok, xp.minimum(sig, cap), xp.full((3,), cap, dtype=xp.float32))
+    return sig, ok
+
+
+def bbox_extent(state: FusionState, cfg: Any) -> tuple[Any, Any]:
+    """(ΔX, ΔY, ΔZ) (3,) m spanned by the candidate voxel centers (+ one voxel), and any ()."""
+    xp = xp_of(state.vis)
+    pts, mask = candidates(state, cfg)
+    anyc = xp.any(mask)
+    lo = xp.min(xp.where(mask[:, None], pts, 1e9), axis=0)
+    hi = xp.max(xp.where(mask[:, None], pts, -1e9), axis=0)
+    ext = hi - lo + cfg.fusion.voxel_m
+    return xp.where(anyc, ext, xp.zeros_like(ext)), anyc
+
+
+def displacement(gripper_m: Any, centers_m: Any, mask: Any) -> Any:
+    """Eq. 6: mean over the masked cluster centers of (p_gripper − p_i) (3,). 0 if none."""
+    xp = xp_of(gripper_m, centers_m, mask)
+    w = xp.astype(xp.asarray(mask, dtype=xp.bool), xp.float32)
+    n = xp.sum(w)
+    mean = xp.sum(f32(xp, centers_m) * w[:, None], axis=0) / xp.maximum(n, 1.0)
+    return xp.where(n > 0, f32(xp, gripper_m) - mean, xp.zeros((3,), dtype=xp.float32))
+
+
+def encode_features(
+    state: FusionState,
+    clusters: Clusters,
+    estimate: Estimate,
+    tool_pos_m: Any,
+    tool_yaw_rad: Any,
+    ant_m: Any,
+    range_m: Any,
+    valid: Any,
+    last_range_m: Any,
+    last_valid: Any,
+    n_distinct: Any,
+    cfg: Any,
+    rf_only: bool = False,
+) -> Any:
+    """The observation vector (F,) float32 in ``FEATURE_LAYOUT`` order. Never NaN/Inf.
+
+    ant_m (T, 3) vantage antenna positions (tx/rx midpoints), range_m (T,), valid (T,): the
+    measurement history (T = history capacity, used to normalize counts). ``estimate`` is the
+    current localization (``locate_fused``, or ``locate`` for rf_only). ``rf_only`` is static.
+    """
+    xp = xp_of(state.vis, tool_pos_m, ant_m, range_m, estimate.pos_m)
+    fc = cfg.fusion
+    t_cap = float(ant_m.shape[0])
+    wlo, whi = workspace_bounds(cfg.world)
+    size = f32(xp, whi - wlo)
+    center = f32(xp, (wlo + whi) / 2)
+    tool = f32(xp, tool_pos_m)
+    est = f32(xp, estimate.pos_m)
+    ext, anyc = bbox_extent(state, cfg)
+    if rf_only:
+        x_u = est
+        disp = tool - est
+    else:
+        w = xp.astype(clusters.mask, xp.float32)
+        n = xp.sum(w)
+        mean_c = xp.sum(f32(xp, clusters.centers_m) * w[:, None], axis=0) / xp.maximum(n, 1.0)
+        x_u = xp.where(n > 0, mean_c, est)
+        disp = tool - x_u
+    cap = float(fc.dop_cap)
+    sig, dop_ok = rf_dop(ant_m, range_m, valid, x_u, cap)
+    dop_f = xp.log10(xp.clip(sig, 0.01, cap)) / math.log10(max(cap, 1.0 + 1e-6))
+    yaw = f32(xp, tool_yaw_rad)
+    n_valid = xp.sum(xp.astype(xp.asarray(valid, dtype=xp.bool), xp.float32))
+    lv = xp.asarray(last_valid, dtype=xp.bool) & xp.isfinite(f32(xp, last_range_m))
+    last_d = xp.where(lv, f32(xp, last_range_m), 0.0)
+    _, mask = candidates(state, cfg)
+    frac = xp.sum(xp.astype(mask, xp.float32)) / float(mask.shape[0])
+    eok = xp.asarray(estimate.ok, dtype=xp.bool)
+    rms = xp.clip(f32(xp, estimate.rms_m) / float(fc.huber_m), 0.0, 5.0)
+    b = lambda x: xp.astype(x, xp.float32)  # noqa: E731
+    parts = {
+        "rf_dop": dop_f,
+        "bbox": ext / size,
+        "displacement": disp / _REL_SCALE_M,
+        "tool_pos": (tool - center) / (size / 2.0),
+        "tool_yaw": xp.stack([xp.cos(yaw), xp.sin(yaw)]),
+        "last_range": xp.stack([last_d, b(lv)]),
+        "counts": xp.stack([n_valid / t_cap, f32(xp, n_distinct) / t_cap]),
+        "estimate_rel": (est - tool) / _REL_SCALE_M,
+        "estimate_quality": xp.stack([b(eok), rms]),
+        "candidates": xp.stack([b(anyc), frac ** (1.0 / 3.0)]),
+        "dop_ok": xp.reshape(b(dop_ok), (1,)),
+    }
+    vec = xp.concat([f32(xp, xp.reshape(parts[name], (n,))) for name, n in FEATURE_LAYOUT])
+    vec = xp.where(xp.isfinite(vec), vec, 0.0)
+    if rf_only:
+        vec = vec * f32(xp, rf_only_mask())
+    return vec

@@ -1,0 +1,279 @@
+"""Robust localization over the spheroid ranges (§4.3) and the stopping rule (§8.2).
+
+``locate`` is a multi-start Levenberg–Marquardt IRLS: each start runs ``fusion.irls_iters``
+damped Gauss–Newton steps on r_i(p) = |p − tx_i| + |p − rx_i| − d_i with Huber weights
+(scale ``fusion.huber_m``); in the second half of the iterations residuals beyond
+``fusion.outlier_m`` are rejected outright (weight 0, constant cost: a truncated Huber). A step
+is kept only if it lowers the cost (LM damping adapts), iterates stay inside a box (the
+workspace, or the candidates' box), and the start with the lowest truncated cost wins. Fixed
+iteration counts, fixed shapes; ``ok`` says whether the estimate is determined (≥ 3 inlying
+ranges from ≥ 3 distinct vantage points and a well-conditioned normal matrix). Outputs are
+always finite.
+
+``locate_fused`` is the RF-visual version: starts at the cluster centers (and the previous
+estimate), box = the candidates' bounding box, then the height is limited to the candidate
+columns around the estimate (the tag lies between the table and the observed surface).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from rfusion_jax.fusion._util import det3, f32, fori, norm, solve3
+from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec, voxel_index
+from rfusion_jax.fusion.clusters import Clusters
+from rfusion_jax.geometry import workspace_bounds
+from rfusion_jax.xp import xp_of
+
+_BIG = 1e9
+
+
+class Estimate(NamedTuple):
+    pos_m: Any  # (3,) estimate (m), always finite
+    ok: Any  # () bool: determined (see module doc)
+    residuals_m: Any  # (T,) signed range residuals at pos_m (0 for invalid)
+    inliers: Any  # (T,) bool: valid and |residual| ≤ outlier_m
+    cost: Any  # () truncated-Huber cost at pos_m
+    rms_m: Any  # () RMS of inlier residuals (m)
+
+
+def _residuals(xp: Any, p: Any, tx: Any, rx: Any, d: Any) -> tuple[Any, Any]:
+    """p (S, 3); tx, rx (T, 3); d (T,) → r (S, T), J (S, T, 3)."""
+    a = p[:, None, :] - tx[None, :, :]
+    b = p[:, None, :] - rx[None, :, :]
+    na, nb = norm(xp, a), norm(xp, b)
+    return na + nb - d[None, :], a / na[..., None] + b / nb[..., None]
+
+
+def _huber(xp: Any, r: Any, c: float) -> Any:
+    ar = xp.abs(r)
+    return xp.where(ar <= c, 0.5 * r * r, c * (ar - 0.5 * c))
+
+
+def _cost(xp: Any, r: Any, w_valid: Any, c: float, trunc: Any) -> Any:
+    """Huber cost (S,), truncated at ``trunc`` (a scalar; _BIG = untruncated)."""
+    rr = xp.clip(r, -trunc, trunc)
+    return xp.sum(_huber(xp, rr, c) * w_valid[None, :], axis=-1)
+
+
+def count_distinct(points_m: Any, mask: Any, eps_m: float) -> Any:
+    """Number of distinct points among masked rows of (T, 3) (closer than eps_m = same)."""
+    xp = xp_of(points_m, mask)
+    p = f32(xp, points_m)
+    m = xp.asarray(mask, dtype=xp.bool)
+    t = p.shape[0]
+    d = norm(xp, p[:, None, :] - p[None, :, :])
+    earlier = xp.arange(t)[None, :] < xp.arange(t)[:, None]  # [i, j]: j < i
+    dup = xp.any(earlier & m[None, :] & (d < eps_m), axis=-1)
+    return xp.sum(xp.astype(m & ~dup, xp.int32))
+
+
+def workspace_starts(cfg: Any) -> np.ndarray:
+    """(9, 3) static starts: a 3 × 3 grid over the workspace, 5 cm above the table."""
+    lo, hi = workspace_bounds(cfg.world)
+    xs = np.linspace(lo[0], hi[0], 5)[1:4]
+    ys = np.linspace(lo[1], hi[1], 5)[1:4]
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    z = np.full(gx.size, lo[2] + 0.05)
+    return np.stack([gx.ravel(), gy.ravel(), z], -1).astype(np.float32)
+
+
+def locate(
+    tx_m: Any,
+    rx_m: Any,
+    range_m: Any,
+    valid: Any,
+    starts_m: Any,
+    start_mask: Any,
+    cfg: Any,
+    box_lo_m: Any = None,
+    box_hi_m: Any = None,
+    n_iters: int | None = None,
+) -> Estimate:
+    """Robust multi-start trilateration on the tx/rx spheroids.
+
+    tx_m, rx_m (T, 3); range_m (T,) round trips (m); valid (T,) bool; starts_m (S, 3);
+    start_mask (S,) bool; box (3,) each (default: the workspace ± 5 cm).
+    """
+    xp = xp_of(tx_m, rx_m, range_m, valid, starts_m, start_mask)
+    fc = cfg.fusion
+    n_iters = int(fc.irls_iters if n_iters is None else n_iters)
+    c, rej = float(fc.huber_m), float(fc.outlier_m)
+    tx, rx = f32(xp, tx_m), f32(xp, rx_m)
+    d = f32(xp, range_m)
+    vm = (
+        xp.asarray(valid, dtype=xp.bool)
+        & xp.isfinite(d)
+        & xp.all(xp.isfinite(tx), -1)
+        & xp.all(xp.isfinite(rx), -1)
+    )
+    d = xp.where(vm, d, xp.zeros_like(d))
+    tx = xp.where(vm[:, None], tx, xp.zeros_like(tx))
+    rx = xp.where(vm[:, None], rx, xp.zeros_like(rx))
+    wv = xp.astype(vm, xp.float32)
+    wlo, whi = workspace_bounds(cfg.world)
+    lo = f32(xp, wlo - 0.05) if box_lo_m is None else f32(xp, box_lo_m)
+    hi = f32(xp, whi + 0.05) if box_hi_m is None else f32(xp, box_hi_m)
+    smask = xp.asarray(start_mask, dtype=xp.bool)
+    p0 = xp.clip(f32(xp, starts_m), lo, hi)
+    p0 = xp.where(xp.isfinite(p0), p0, xp.broadcast_to((lo + hi) / 2, p0.shape))
+    eye = f32(xp, np.eye(3))
+    half = n_iters // 2
+
+    def body(i: Any, carry: Any) -> Any:
+        p, lam = carry
+        late = i >= half
+        trunc = xp.where(late, f32(xp, rej), f32(xp, _BIG))
+        r, jac = _residuals(xp, p, tx, rx, d)
+        ar = xp.abs(r)
+        w = xp.where(ar <= c, 1.0, c / xp.maximum(ar, 1e-12)) * wv[None, :]
+        w = xp.where(ar <= trunc, w, 0.0)
+        wj = jac * w[..., None]
+        h = xp.einsum("stk,stl->skl", wj, jac)
+        g = xp.einsum("stk,st->sk", wj, r)
+        diag = xp.einsum("skk->sk", h)
+        a = h + (lam[:, None, None] * (diag[:, :, None] + 1e-6)) * eye[None, :, :]
+        step, _ = solve3(xp, a, -g)
+        pn = xp.clip(p + step, lo, hi)
+        rn, _ = _residuals(xp, pn, tx, rx, d)
+        better = (_cost(xp, rn, wv, c, trunc) <= _cost(xp, r, wv, c, trunc)) & xp.all(
+            xp.isfinite(pn), axis=-1
+        )
+        p = xp.where(better[:, None], pn, p)
+        lam = xp.clip(xp.where(better, lam * 0.3, lam * 10.0), 1e-6, 1e6)
+        return p, lam
+
+    lam0 = xp.full((p0.shape[0],), 1e-2, dtype=xp.float32)
+    p, _ = fori(xp, n_iters, body, (p0, lam0))
+    r, _ = _residuals(xp, p, tx, rx, d)
+    cost = xp.where(smask, _cost(xp, r, wv, c, f32(xp, rej)), f32(xp, _BIG))
+    best = xp.argmin(cost)
+    pos = xp.take(p, best, axis=0)
+    res, jac = _residuals(xp, pos[None, :], tx, rx, d)
+    res, jac = res[0] * wv, jac[0]
+    inl = vm & (xp.abs(res) <= rej)
+    wi = xp.astype(inl, xp.float32)
+    n_in = xp.sum(wi)
+    h = xp.einsum("tk,tl->kl", jac * wi[:, None], jac)
+    cond_ok = xp.abs(det3(xp, h)) > 1e-6 * xp.maximum(xp.sum(xp.abs(h)), 1e-12) ** 3 / 27.0
+    mid = (tx + rx) / 2
+    n_pts = count_distinct(mid, inl, float(fc.stop_same_point_m))
+    finite = xp.all(xp.isfinite(pos))
+    fallback = xp.where(xp.any(smask), xp.take(p0, best, axis=0), (lo + hi) / 2)
+    pos = xp.where(finite, pos, fallback)
+    rms = xp.sqrt(xp.sum(res * res * wi) / xp.maximum(n_in, 1.0))
+    ok = (n_in >= 3) & (n_pts >= 3) & cond_ok & finite & xp.any(smask)
+    best_cost = xp.take(cost, best)
+    return Estimate(
+        pos_m=pos,
+        ok=ok,
+        residuals_m=xp.where(xp.isfinite(res), res, 0.0),
+        inliers=inl,
+        cost=xp.where(xp.isfinite(best_cost), best_cost, _BIG),
+        rms_m=xp.where(xp.isfinite(rms), rms, 0.0),
+    )
+
+
+def candidate_box(state: FusionState, cfg: Any) -> tuple[Any, Any, Any]:
+    """Bounding box of the candidates, each side grown by half a voxel: (lo (3,), hi (3,),
+    any ()). No candidates: the workspace box."""
+    xp = xp_of(state.vis)
+    s = fusion_spec(cfg)
+    pts, mask = candidates(state, cfg)
+    wlo, whi = workspace_bounds(cfg.world)
+    anyc = xp.any(mask)
+    lo = xp.min(xp.where(mask[:, None], pts, _BIG), axis=0) - 0.5 * s.voxel_m
+    hi = xp.max(xp.where(mask[:, None], pts, -_BIG), axis=0) + 0.5 * s.voxel_m
+    return xp.where(anyc, lo, f32(xp, wlo)), xp.where(anyc, hi, f32(xp, whi)), anyc
+
+
+def column_height_range(pos_m: Any, mask: Any, cfg: Any, radius: int = 2) -> tuple[Any, Any]:
+    """Lowest and highest candidate voxel (bottom, top in m) in the columns within ``radius``
+    voxels of pos_m's column; (-inf-like, +inf-like) when there is none."""
+    xp = xp_of(pos_m, mask)
+    s = fusion_spec(cfg)
+    nx, ny, nz = s.dims
+    flat, _ = voxel_index(pos_m, cfg)
+    ix, iy = flat // (ny * nz), (flat // nz) % ny
+    offs = np.arange(-radius, radius + 1)
+    ox, oy = np.meshgrid(offs, offs, indexing="ij")
+    cx = ix + xp.asarray(ox.ravel(), dtype=xp.int32)
+    cy = iy + xp.asarray(oy.ravel(), dtype=xp.int32)
+    inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+    base = (xp.clip(cx, 0, nx - 1) * ny + xp.clip(cy, 0, ny - 1)) * nz
+    idx = base[:, None] + xp.arange(nz, dtype=xp.int32)[None, :]
+    m = xp.take(mask, idx.reshape(-1)).reshape(idx.shape) & inside[:, None]
+    zc = f32(xp, s.lo[2] + (np.arange(nz) + 0.5) * s.voxel_m)
+    zlo = xp.min(xp.where(m, zc[None, :], _BIG)) - 0.5 * s.voxel_m
+    zhi = xp.max(xp.where(m, zc[None, :], -_BIG)) + 0.5 * s.voxel_m
+    return zlo, zhi
+
+
+def locate_fused(
+    tx_m: Any,
+    rx_m: Any,
+    range_m: Any,
+    valid: Any,
+    state: FusionState,
+    clusters: Clusters,
+    cfg: Any,
+    prev_m: Any = None,
+    prev_ok: Any = None,
+) -> Estimate:
+    """RF-visual localization: starts at the cluster centers (+ the previous estimate), kept
+    inside the candidates' box, then the height limited to the nearby candidate columns."""
+    xp = xp_of(tx_m, range_m, state.vis, clusters.centers_m)
+    lo, hi, anyc = candidate_box(state, cfg)
+    starts, smask = f32(xp, clusters.centers_m), clusters.mask
+    if prev_m is not None:
+        pm = xp.asarray(True if prev_ok is None else prev_ok, dtype=xp.bool)
+        starts = xp.concat([starts, f32(xp, prev_m)[None, :]], axis=0)
+        smask = xp.concat([smask, pm[None]], axis=0)
+    e1 = locate(tx_m, rx_m, range_m, valid, starts, smask, cfg, lo, hi)
+    _, mask = candidates(state, cfg)
+    zlo, zhi = column_height_range(e1.pos_m, mask, cfg)
+    has = zlo < zhi
+    lo2 = xp.where(has, xp.stack([lo[0], lo[1], xp.maximum(lo[2], zlo)]), lo)
+    hi2 = xp.where(has, xp.stack([hi[0], hi[1], xp.minimum(hi[2], zhi)]), hi)
+    hi2 = xp.maximum(hi2, lo2)
+    n2 = max(2, int(cfg.fusion.irls_iters) // 2)
+    e2 = locate(
+        tx_m,
+        rx_m,
+        range_m,
+        valid,
+        e1.pos_m[None, :],
+        xp.ones((1,), dtype=xp.bool),
+        cfg,
+        lo2,
+        hi2,
+        n_iters=n2,
+    )
+    return e2._replace(ok=e2.ok & e1.ok)
+
+
+def stop_rule(est_hist_m: Any, est_ok: Any, n_steps: Any, n_distinct: Any, cfg: Any) -> Any:
+    """§8.2 stop rule (X, k×): the last k estimates are valid and pairwise within X, and there
+    are ≥ ``fusion.stop_min_points`` distinct vantage points.
+
+    est_hist_m (T, 3) estimates per vantage point; est_ok (T,) bool; n_steps () entries filled
+    (the latest is n_steps − 1); n_distinct () distinct vantage points so far. → () bool.
+    X = ``fusion.stop_move_m``, k = ``fusion.stop_consecutive``: (1/4/6 cm) × (2/3) all fit.
+    """
+    xp = xp_of(est_hist_m, est_ok, n_steps, n_distinct)
+    fc = cfg.fusion
+    k = int(fc.stop_consecutive)
+    e = f32(xp, est_hist_m)
+    t = e.shape[0]
+    idx = xp.asarray(n_steps, dtype=xp.int32) - 1 - xp.arange(k, dtype=xp.int32)
+    ok_idx = (idx >= 0) & (idx < t)
+    ci = xp.clip(idx, 0, t - 1)
+    last = xp.take(e, ci, axis=0)
+    ok = (
+        ok_idx & xp.take(xp.asarray(est_ok, dtype=xp.bool), ci) & xp.all(xp.isfinite(last), axis=-1)
+    )
+    dd = norm(xp, last[:, None, :] - last[None, :, :])
+    close = xp.all(dd <= float(fc.stop_move_m))
+    return xp.all(ok) & close & (xp.asarray(n_distinct) >= int(fc.stop_min_points))
