@@ -217,3 +217,11 @@ def tag_distance(point_m: Any, tag_center_m: Any, tag_axis: Any, tag_width_axis:
     cb = xp.clip(b, -width_m / 2, width_m / 2)
     closest = tag_center_m + ca[..., None] * tag_axis + cb[..., None] * tag_width_axis
     return xp.sqrt(xp.sum((point_m - closest) ** 2, -1))
+
+
+def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any = None,
+               eval: bool = False, progress: bool = True, **kw: Any) -> PileBank:
+    """Build a bank of settled scenes; see :func:`rfusion_jax.world.build.build_bank`."""
+    from rfusion_jax.world.build import build_bank as _build
+
+    return _build(cfg, n, seed=seed, key=key, eval=eval, progress=progress, **kw)

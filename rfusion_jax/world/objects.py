@@ -237,6 +237,24 @@ def rbound(g: GeomSpec) -> float:
     return float(np.max(np.linalg.norm(MESHES[g.mesh], axis=-1)))
 
 
+def object_half_extent(obj: ObjectType) -> np.ndarray:
+    """Half-extents (3,) m of an object's axis-aligned box in its body frame at scale 1
+    (about the body origin: max |coordinate| of any geom point)."""
+    ext = np.zeros(3)
+    for g in obj.geoms:
+        R = quat_to_mat(np.asarray(g.quat))
+        if g.kind == "mesh":
+            e = np.abs(MESHES[g.mesh] @ R.T).max(0)
+        elif g.kind == "box":
+            e = np.abs(R) @ np.asarray(g.size)
+        elif g.kind == "sphere":
+            e = np.full(3, g.size[0])
+        else:  # capsule along local z
+            e = g.size[0] + g.size[1] * np.abs(R[:, 2])
+        ext = np.maximum(ext, np.abs(np.asarray(g.pos)) + e)
+    return ext
+
+
 def object_radius(obj: ObjectType) -> float:
     """Bounding radius (m) of an object about its body origin at scale 1."""
     return max(float(np.linalg.norm(g.pos)) + rbound(g) for g in obj.geoms)

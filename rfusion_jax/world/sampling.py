@@ -12,18 +12,23 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.world.objects import OBJECT_TYPES, object_radius, sample_tags
+from rfusion_jax.world.objects import (
+    OBJECT_TYPES,
+    object_half_extent,
+    object_radius,
+    sample_tags,
+)
 from rfusion_jax.world.scene import Cell, slot_scale_ok
 
 SCENARIOS = ("los_scattered", "los_1_pile", "nlos_1_pile", "nlos_2_piles", "nlos_big_small_pile")
 NLOS_SCENARIOS = (2, 3, 4)
 _RADIUS = np.array([object_radius(t) for t in OBJECT_TYPES])
-# Types that hide others well (large and flat) and types small enough to be hidden.
-OCCLUDER_TYPES = tuple(i for i, t in enumerate(OBJECT_TYPES)
-                       if t.name in ("notebook", "glove", "chalk_box", "sponge", "plastic_bottle"))
-HIDEABLE_TYPES = tuple(i for i, t in enumerate(OBJECT_TYPES)
-                       if t.name in ("stress_ball", "marker_pen", "sponge", "chalk_box",
-                                     "thread_skein", "sock", "tape_roll"))
+_EXTENT = np.array([object_half_extent(t) for t in OBJECT_TYPES])
+# Types that hide others well (large and flat; best first) and types small enough to be hidden.
+_NAMES = tuple(t.name for t in OBJECT_TYPES)
+OCCLUDER_TYPES = tuple(_NAMES.index(n) for n in ("notebook", "glove", "chalk_box", "sponge",
+                                                  "plastic_bottle"))
+HIDEABLE_TYPES = tuple(_NAMES.index(n) for n in ("thread_skein", "marker_pen", "sponge"))
 
 
 class InitialScenes(NamedTuple):
@@ -119,6 +124,33 @@ def _drop(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots
     a["active"][s, slots] = True
 
 
+def _yaw_quat(yaw_rad: float) -> np.ndarray:
+    return np.array([np.cos(yaw_rad / 2), 0.0, 0.0, np.sin(yaw_rad / 2)])
+
+
+def _stack_flat(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int,
+                slots: list) -> None:
+    """Lay ``slots`` flat (random yaw) in a stack at the first one's xy: the NLOS target on the
+    table, its occluders just above it, so they come to rest covering it."""
+    z = cfg.world.table_height_m
+    xy = a["obj_pos"][s, slots[0], :2].copy()
+    for i in slots:
+        h = _EXTENT[cell.slot_type[i], 2] * a["obj_scale"][s, i]
+        a["obj_pos"][s, i] = (xy[0], xy[1], z + h + 1e-3)
+        a["obj_quat"][s, i] = _yaw_quat(rng.uniform(0, 2 * np.pi))
+        z += 2 * h + 3e-3
+    # objects dropped earlier above this stack must clear it: lift them if needed
+    top = z
+    for i in np.flatnonzero(a["active"][s]):
+        if i in slots:
+            continue
+        p = a["obj_pos"][s, i]
+        r = _RADIUS[cell.slot_type[i]] * a["obj_scale"][s, i]
+        if np.hypot(*(p[:2] - xy)) < r + 0.2 and p[2] - r < top:
+            a["obj_pos"][s, i, 2] = top + r + 3e-3
+            top = a["obj_pos"][s, i, 2] + r
+
+
 def training_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> InitialScenes:
     """§6.2: ``world.n_objects`` objects in 0-3 piles (``world.min_piles..max_piles``)."""
     w = cfg.world
@@ -161,7 +193,8 @@ def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.nda
         tgt = int(rng.choice(by_type[int(rng.choice(pool))]))
         rest = rng.permutation(np.setdiff1d(np.arange(cell.n_slots), [tgt]))
         k = int(rng.integers(d_lo, d_hi + 1))
-        occ = [i for i in rest if cell.slot_type[i] in OCCLUDER_TYPES][:2 if nlos else 0]
+        occ = sorted([i for i in rest if cell.slot_type[i] in OCCLUDER_TYPES],
+                     key=lambda i: OCCLUDER_TYPES.index(cell.slot_type[i]))[:2 if nlos else 0]
         others = [i for i in rest if i not in occ][:max(k - len(occ), 0)]
         t_xy = (rng.uniform(lo, hi) if target_xy_m is None
                 else np.broadcast_to(np.asarray(target_xy_m, np.float64), (n, 2))[s])
@@ -190,9 +223,8 @@ def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.nda
                 slots = np.array(others + [tgt], int)
                 xy = np.concatenate([o_xy, t_xy[None] + rng.normal(0, sigma / 2, (1, 2))])
         _drop(cell, cfg, rng, a, s, slots, xy)
-        if nlos:  # the target starts low, under its occluders
-            a["obj_pos"][s, tgt, 2] = (cfg.world.table_height_m +
-                                       _RADIUS[cell.slot_type[tgt]] * a["obj_scale"][s, tgt])
+        if nlos:
+            _stack_flat(cell, cfg, rng, a, s, [tgt] + occ)
         target[s] = tgt
     return InitialScenes(**a, target=target, scenario=scenario)
 
