@@ -1,0 +1,349 @@
+"""One vantage point of the retrieval env, written once for JAX and NumPy (Array API).
+
+The jitted env (``retrieval.py``) and the MuJoCo-C/NumPy CPU reference (``cpu_reference.py``)
+both call :func:`visit`; they differ only in the depth renderer they pass in and in how random
+draws are made (JAX keys or a NumPy ``Generator``). Same scene, same poses and the same draws
+therefore give the same features in both (a parity test holds them together).
+
+A visit (paper §4.2–§4.3): move to a target tool position (the caller clips it), the
+orientation module (measure at yaws ``yaw + k·rotation_step`` for k = 0..max_rotations, all at
+once, and keep the first valid one; none valid: move on with the last, invalid, measurement),
+the depth image at the final yaw, fusion, k-means, localization, features, the stop rule,
+then reward and per-episode metrics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import flax.struct
+import numpy as np
+
+from rfusion_jax import fusion
+from rfusion_jax.geometry import camera_pose
+from rfusion_jax.sensors.rf import RangeDraws, measure
+from rfusion_jax.world.objects import TAG_LENGTH_M, TAG_WIDTH_M
+from rfusion_jax.xp import at_set
+
+
+@flax.struct.dataclass
+class Scene:
+    """One env's scene (gathered from the bank at reset; constant during an episode).
+
+    obj_pos (N, 3) m, obj_quat (N, 4) wxyz, active (N,) bool, obj_radius_m (N,) bounding
+    spheres about the body origins, geom_size (G, 3); target () int32 slot; tag_pos_m,
+    tag_axis, tag_width_axis (3,) the target tag's world center, dipole (long side) and width
+    axes; scenario () int32 (-1 training); pile_top_m () highest point of any object (m).
+    """
+
+    obj_pos: Any
+    obj_quat: Any
+    active: Any
+    obj_radius_m: Any
+    geom_size: Any
+    target: Any
+    tag_pos_m: Any
+    tag_axis: Any
+    tag_width_axis: Any
+    scenario: Any
+    pile_top_m: Any
+
+
+@flax.struct.dataclass
+class EnvData:
+    """Everything an episode carries besides the observation. T = env.max_vantage_points.
+
+    key: PRNG key (JAX env; split every step) or a placeholder (CPU reference).
+    init_pos_m (3,) episode start; tool_pos_m (3,), tool_yaw_rad (); z_min_m () floor of
+    the tool above this scene's pile; n_vantage () int32 vantage points taken; travel_m ()
+    between vantage points; rotations () int32 orientation-module rotations; fusion: the
+    voxel grid; hist_* (T, ...) measurement and estimate history; estimate_m (3,),
+    estimate_ok (); n_distinct () distinct vantage points.
+    """
+
+    key: Any
+    scene: Scene
+    init_pos_m: Any
+    tool_pos_m: Any
+    tool_yaw_rad: Any
+    z_min_m: Any
+    n_vantage: Any
+    travel_m: Any
+    rotations: Any
+    fusion: Any
+    hist_tool_m: Any
+    hist_tx_m: Any
+    hist_rx_m: Any
+    hist_range_m: Any
+    hist_valid: Any
+    hist_est_m: Any
+    hist_est_ok: Any
+    estimate_m: Any
+    estimate_ok: Any
+    n_distinct: Any
+
+
+METRIC_NAMES = (
+    "success",
+    "travel_m",
+    "error_m",
+    "error_x_m",
+    "error_y_m",
+    "error_z_m",
+    "error_center_m",
+    "vantage_points",
+    "rotations",
+    "valid_measurements",
+    "scenario",
+    "return",
+)
+
+
+def empty_data(cfg: Any, xp: Any, key: Any, scene: Scene, init_pos_m: Any, z_min_m: Any) -> EnvData:
+    """Episode data before the first vantage point (nothing measured, nothing fused)."""
+    t = int(cfg.env.max_vantage_points)
+    f32, i32 = xp.float32, xp.int32
+    z3 = xp.zeros((t, 3), dtype=f32)
+    return EnvData(
+        key=key,
+        scene=scene,
+        init_pos_m=xp.asarray(init_pos_m, dtype=f32),
+        tool_pos_m=xp.asarray(init_pos_m, dtype=f32),
+        tool_yaw_rad=xp.zeros((), dtype=f32),
+        z_min_m=xp.asarray(z_min_m, dtype=f32),
+        n_vantage=xp.zeros((), dtype=i32),
+        travel_m=xp.zeros((), dtype=f32),
+        rotations=xp.zeros((), dtype=i32),
+        fusion=fusion.init_fusion(cfg, xp),
+        hist_tool_m=z3,
+        hist_tx_m=z3,
+        hist_rx_m=z3,
+        hist_range_m=xp.zeros((t,), dtype=f32),
+        hist_valid=xp.zeros((t,), dtype=bool),
+        hist_est_m=z3,
+        hist_est_ok=xp.zeros((t,), dtype=bool),
+        estimate_m=xp.asarray(init_pos_m, dtype=f32),
+        estimate_ok=xp.zeros((), dtype=bool),
+        n_distinct=xp.zeros((), dtype=i32),
+    )
+
+
+def tag_offset(point_m: Any, center_m: Any, axis: Any, width_axis: Any, xp: Any) -> Any:
+    """Vector (3,) from the closest point of the tag rectangle (9 × 2.5 cm) to ``point_m``."""
+    d = point_m - center_m
+    a = xp.clip(xp.sum(d * axis), -TAG_LENGTH_M / 2, TAG_LENGTH_M / 2)
+    b = xp.clip(xp.sum(d * width_axis), -TAG_WIDTH_M / 2, TAG_WIDTH_M / 2)
+    return point_m - (center_m + a * axis + b * width_axis)
+
+
+def orientation_yaws(cfg: Any, yaw_rad: Any, xp: Any) -> Any:
+    """Candidate yaws (K + 1,) of the orientation module: yaw + k · step, k = 0..K."""
+    k = xp.arange(int(cfg.env.max_rotations) + 1, dtype=xp.float32)
+    return yaw_rad + k * xp.float32(math.radians(cfg.env.rotation_step_deg))
+
+
+def wrap_angle(a: Any, xp: Any) -> Any:
+    return xp.atan2(xp.sin(a), xp.cos(a))
+
+
+def sense_rf(cfg: Any, scene: Scene, pos_m: Any, yaw_rad: Any, draws: RangeDraws, xp: Any) -> tuple:
+    """Orientation module + RF measurement at ``pos_m``.
+
+    draws: ``RangeDraws`` with batch shape (K + 1,), one per attempted yaw. Returns (tx (3,),
+    rx (3,), range () m, valid () bool, snr () dB, final yaw (), rotations () int32).
+    """
+    yaws = orientation_yaws(cfg, yaw_rad, xp)
+    n = yaws.shape[0]
+    pos = xp.broadcast_to(pos_m, (n, 3))
+    m = measure(
+        xp.broadcast_to(scene.tag_pos_m, (n, 3)),
+        xp.broadcast_to(scene.tag_axis, (n, 3)),
+        pos,
+        yaws,
+        scene.obj_pos,
+        scene.obj_radius_m,
+        scene.active,
+        scene.target,
+        draws,
+        cfg,
+    )
+    anyv = xp.any(m.valid)
+    k = xp.where(anyv, xp.argmax(xp.astype(m.valid, xp.int32)), n - 1)
+    k = xp.astype(k, xp.int32)
+    pick = lambda a: xp.take(a, k, axis=0)  # noqa: E731
+    return (
+        pick(m.tx_m),
+        pick(m.rx_m),
+        pick(m.range_m),
+        pick(m.valid),
+        pick(m.snr_db),
+        wrap_angle(pick(yaws), xp),
+        k,
+    )
+
+
+def visit(
+    cfg: Any,
+    data: EnvData,
+    target_pos_m: Any,
+    rf_draws: RangeDraws,
+    km_draws: Any,
+    cam_noise: Any,
+    render: Callable,
+    xp: Any,
+    allow_stop: Any = True,
+    force_stop: Any = False,
+) -> tuple:
+    """Take one vantage point at ``target_pos_m`` (3,) (already clipped to reach).
+
+    rf_draws: (K + 1,) ``RangeDraws``; km_draws (k,) uniforms for k-means; cam_noise: what
+    ``render`` needs for depth noise (a JAX key or a NumPy Generator; unused with noise off).
+    ``render(cam_noise, scene, tool_pos_m, yaw_rad) -> depth (H, W)``.
+    ``allow_stop`` gates the stop rule; ``force_stop`` ends the episode after this point.
+    Returns (data, obs (F,), reward (), done (), metrics dict of () float32).
+    """
+    ec, f32 = cfg.env, xp.float32
+    t_cap = int(ec.max_vantage_points)
+    scene = data.scene
+    pos = xp.asarray(target_pos_m, dtype=f32)
+    travel = data.travel_m + xp.where(
+        data.n_vantage > 0, xp.sqrt(xp.sum((pos - data.tool_pos_m) ** 2)), f32(0.0)
+    )
+    tx, rx, rng, valid, _, yaw, k_rot = sense_rf(cfg, scene, pos, data.tool_yaw_rad, rf_draws, xp)
+    depth = render(cam_noise, scene, pos, yaw)
+    cam_pos, cam_rot = camera_pose(pos, yaw, cfg.tool, xp)
+    fstate = fusion.fuse(data.fusion, depth, cam_pos, cam_rot, tx, rx, rng, valid, cfg)
+    i = xp.minimum(data.n_vantage, t_cap - 1)
+    n = xp.minimum(data.n_vantage + 1, t_cap)
+    taken = xp.arange(t_cap) < n
+    h_tool = at_set(xp, data.hist_tool_m, i, pos)
+    h_tx = at_set(xp, data.hist_tx_m, i, tx)
+    h_rx = at_set(xp, data.hist_rx_m, i, rx)
+    h_rng = at_set(xp, data.hist_range_m, i, rng)
+    h_val = at_set(xp, data.hist_valid, i, valid) & taken
+    n_distinct = fusion.count_distinct(h_tool, taken, float(cfg.fusion.stop_same_point_m))
+    clusters = fusion.cluster_candidates(fstate, cfg, km_draws)
+    est = fusion.locate_fused(
+        h_tx,
+        h_rx,
+        h_rng,
+        h_val,
+        fstate,
+        clusters,
+        cfg,
+        prev_m=data.estimate_m,
+        prev_ok=data.estimate_ok,
+    )
+    h_est = at_set(xp, data.hist_est_m, i, est.pos_m)
+    h_eok = at_set(xp, data.hist_est_ok, i, est.ok)
+    ant_mid = (h_tx + h_rx) / 2.0
+    obs = fusion.encode_features(
+        fstate, clusters, est, pos, yaw, ant_mid, h_rng, h_val, rng, valid, n_distinct, cfg
+    )
+    stop = fusion.stop_rule(h_est, h_eok, n, n_distinct, cfg)
+    done = (
+        (xp.asarray(allow_stop, dtype=bool) & stop)
+        | (n >= t_cap)
+        | xp.asarray(force_stop, dtype=bool)
+    )
+    data = data.replace(
+        tool_pos_m=pos,
+        tool_yaw_rad=yaw,
+        n_vantage=xp.astype(n, xp.int32),
+        travel_m=travel,
+        rotations=data.rotations + k_rot,
+        fusion=fstate,
+        hist_tool_m=h_tool,
+        hist_tx_m=h_tx,
+        hist_rx_m=h_rx,
+        hist_range_m=h_rng,
+        hist_valid=h_val,
+        hist_est_m=h_est,
+        hist_est_ok=h_eok,
+        estimate_m=est.pos_m,
+        estimate_ok=est.ok,
+        n_distinct=xp.astype(n_distinct, xp.int32),
+    )
+    reward, metrics = outcome(cfg, data, done, xp)
+    return data, obs, reward, done, metrics
+
+
+def grasp_point(cfg: Any, estimate_m: Any, xp: Any) -> Any:
+    """The grasp point: the estimate raised by ``env.pregrasp_height_m`` (the same for every
+    policy, DESIGN)."""
+    up = xp.asarray([0.0, 0.0, float(cfg.env.pregrasp_height_m)], dtype=xp.float32)
+    return estimate_m + up
+
+
+def outcome(cfg: Any, data: EnvData, done: Any, xp: Any) -> tuple:
+    """Reward () (§4.2, given when ``done``) and the episode's metrics if it ended now.
+
+    d_total = travel between vantage points + the last leg to the grasp point; grasped = the
+    final estimate within ``env.grasp_tol_m`` of the tag rectangle.
+    """
+    ec, f32 = cfg.env, xp.float32
+    s = data.scene
+    off = tag_offset(data.estimate_m, s.tag_pos_m, s.tag_axis, s.tag_width_axis, xp)
+    err = xp.sqrt(xp.sum(off * off))
+    err_c = xp.sqrt(xp.sum((data.estimate_m - s.tag_pos_m) ** 2))
+    leg = xp.sqrt(xp.sum((grasp_point(cfg, data.estimate_m, xp) - data.tool_pos_m) ** 2))
+    d_total = data.travel_m + leg
+    success = err <= float(ec.grasp_tol_m)
+    n = xp.astype(data.n_vantage, f32)
+    r = float(ec.zeta) - float(ec.beta) * d_total - float(ec.eta) * n
+    reward = xp.where(xp.asarray(done, dtype=bool) & success, r, f32(0.0))
+    reward = xp.astype(reward, f32)
+    b = lambda v: xp.astype(xp.asarray(v), f32)  # noqa: E731
+    metrics = {
+        "success": b(success),
+        "travel_m": b(d_total),
+        "error_m": b(err),
+        "error_x_m": b(xp.abs(off[0])),
+        "error_y_m": b(xp.abs(off[1])),
+        "error_z_m": b(xp.abs(off[2])),
+        "error_center_m": b(err_c),
+        "vantage_points": n,
+        "rotations": b(data.rotations),
+        "valid_measurements": b(xp.sum(xp.astype(data.hist_valid, xp.int32))),
+        "scenario": b(s.scenario),
+        "return": reward,
+    }
+    return reward, metrics
+
+
+def scene_tops(
+    cell: Any, obj_pos: np.ndarray, obj_quat: np.ndarray, geom_size: np.ndarray, active: np.ndarray
+) -> np.ndarray:
+    """Highest point (S,) m of any active object: max over its geoms of center z + bounding
+    radius (NumPy; computed once per bank)."""
+    from rfusion_jax.world.scene import geom_poses
+
+    xpos, _ = geom_poses(
+        cell, obj_pos.astype(np.float32), obj_quat.astype(np.float32), geom_size.astype(np.float32)
+    )
+    s0 = np.where(cell.geom_size0[:, 0] > 0, cell.geom_size0[:, 0], 1.0)
+    scale = np.where(cell.geom_mesh >= 0, 1.0, geom_size[..., 0] / s0)
+    rb = cell.geom_rbound0 * scale
+    slot = np.where(cell.geom_slot >= 0, cell.geom_slot, 0)
+    g_act = np.take_along_axis(
+        active, np.broadcast_to(slot, active.shape[:1] + slot.shape), axis=1
+    ) & (cell.geom_slot >= 0)
+    top = np.where(g_act, xpos[..., 2] + rb, -np.inf).max(-1)
+    return np.where(np.isfinite(top), top, float(cell.table_height_m)).astype(np.float32)
+
+
+__all__ = [
+    "Scene",
+    "EnvData",
+    "METRIC_NAMES",
+    "empty_data",
+    "tag_offset",
+    "orientation_yaws",
+    "sense_rf",
+    "visit",
+    "grasp_point",
+    "outcome",
+    "scene_tops",
+]

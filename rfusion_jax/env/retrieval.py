@@ -1,0 +1,237 @@
+"""The retrieval env (§4.2): pure ``reset(key)`` / ``step(state, action)``; the caller jits and
+vmaps. One vantage point per step: move, orientation module, RF + depth, fusion, features,
+localization, stop rule (see :mod:`rfusion_jax.env.core`, shared with the CPU reference).
+
+::
+
+    env = make_env(cfg, bank)            # obs_size, num_actions, feature_layout
+    state = env.reset(key)               # draws a scene, a target, an initial pose; measures
+    state = env.step(state, action)      # action: int32 index into the 5x5x3 grid
+    state = env.step_to(state, pos_m)    # absolute target pose (baselines, e.g. the array)
+
+``State`` follows MuJoCo Playground: ``data`` (the episode, with the PRNG key, split every
+step), ``obs`` (F,) float32 in ``fusion.FEATURE_LAYOUT`` order, ``reward`` () float32 (§4.2:
+ζ − β·d_total − η·N when grasped, given on the last step, else 0), ``done`` () bool,
+``metrics`` (per-episode values, valid when done, see ``core.METRIC_NAMES``) and ``info``
+(``terminal_obs``). Wrap with ``wrappers.AutoReset`` to start a fresh scene on done.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfusion_jax import fusion
+from rfusion_jax.config import ConfigError
+from rfusion_jax.env.actions import (
+    action_offsets,
+    apply_action,
+    clip_to_reach,
+    min_tool_height,
+    num_actions,
+    tool_box,
+)
+from rfusion_jax.env.core import EnvData, Scene, empty_data, scene_tops, visit
+from rfusion_jax.sensors.camera import geoms_from_cell, make_camera
+from rfusion_jax.sensors.rf import draw_noise
+from rfusion_jax.world.bank import world_tag_pose
+from rfusion_jax.world.scene import geom_poses
+
+
+@flax.struct.dataclass
+class State:
+    data: EnvData
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+
+def bank_tables(cfg: Any, bank: Any, cell: Any) -> dict:
+    """Per-scene arrays the env gathers from at reset (NumPy, computed once per bank)."""
+    from rfusion_jax.world.settle_c import slot_radius
+
+    if bank.n_slots != cfg.world.n_slots:
+        raise ConfigError(
+            f"the pile bank has {bank.n_slots} slots but world.n_slots="
+            f"{cfg.world.n_slots}; use the bank's config or rebuild the bank"
+        )
+    if bank.geom_size.shape[1] != cell.n_geoms:
+        raise ConfigError(
+            f"the pile bank has {bank.geom_size.shape[1]} geoms per scene, the "
+            f"cell {cell.n_geoms}: it was built for another world config"
+        )
+    if bank.n_scenes < 1 or not np.any(bank.active, axis=1).all():
+        raise ConfigError("every scene of the pile bank needs at least one active object")
+    return {
+        "obj_pos": bank.obj_pos.astype(np.float32),
+        "obj_quat": bank.obj_quat.astype(np.float32),
+        "active": bank.active.astype(bool),
+        "obj_radius_m": slot_radius(cell, bank.obj_scale).astype(np.float32),
+        "geom_size": bank.geom_size.astype(np.float32),
+        "tag_pos_local": bank.tag_pos_local.astype(np.float32),
+        "tag_axis_local": bank.tag_axis_local.astype(np.float32),
+        "tag_width_local": bank.tag_width_local.astype(np.float32),
+        "target": bank.target.astype(np.int32),
+        "scenario": bank.scenario.astype(np.int32),
+        "pile_top_m": scene_tops(cell, bank.obj_pos, bank.obj_quat, bank.geom_size, bank.active),
+    }
+
+
+def pick_scene(tables: dict, idx: Any, target: Any, xp: Any) -> Scene:
+    """The Scene of bank scene ``idx`` with tagged slot ``target`` (Array API)."""
+    g = {k: v[idx] for k, v in tables.items()}
+    tp, ta, tw = world_tag_pose(
+        g["obj_pos"][target],
+        g["obj_quat"][target],
+        g["tag_pos_local"][target],
+        g["tag_axis_local"][target],
+        g["tag_width_local"][target],
+    )
+    return Scene(
+        obj_pos=g["obj_pos"],
+        obj_quat=g["obj_quat"],
+        active=g["active"],
+        obj_radius_m=g["obj_radius_m"],
+        geom_size=g["geom_size"],
+        target=xp.astype(xp.asarray(target), xp.int32),
+        tag_pos_m=tp,
+        tag_axis=ta,
+        tag_width_axis=tw,
+        scenario=g["scenario"],
+        pile_top_m=g["pile_top_m"],
+    )
+
+
+class RetrievalEnv:
+    """The jitted retrieval env over a pile bank (see the module docstring)."""
+
+    def __init__(self, cfg: Any, bank: Any, cell: Any = None):
+        from rfusion_jax.world.scene import build_cell
+
+        if cfg.env.max_vantage_points < 2:
+            raise ConfigError("env.max_vantage_points must be ≥ 2 (the reset takes the first)")
+        self.cfg = cfg
+        self.cell = build_cell(cfg) if cell is None else cell
+        self.tables_np = bank_tables(cfg, bank, self.cell)
+        self.tables = {k: jnp.asarray(v) for k, v in self.tables_np.items()}
+        self.n_scenes = int(bank.n_scenes)
+        self.geoms = geoms_from_cell(self.cell)
+        self.camera = make_camera(cfg.camera, cfg.tool, self.geoms)
+        self.offsets = jnp.asarray(action_offsets(cfg.env))
+        self.num_actions = num_actions(cfg.env)
+        self.obs_size = fusion.feature_size()
+        self.feature_layout = fusion.layout_meta()
+        self.max_vantage_points = int(cfg.env.max_vantage_points)
+        self._geom_slot = np.asarray(self.cell.geom_slot)
+
+    # ---------------------------------------------------------------- sensing
+    def geom_active(self, active: jax.Array) -> jax.Array:
+        """(ngeom,) bool: geoms of active slots, plus every static geom."""
+        slot = self._geom_slot
+        return jnp.where(jnp.asarray(slot >= 0), active[np.maximum(slot, 0)], True)
+
+    def render(
+        self, key: jax.Array, scene: Scene, tool_pos_m: jax.Array, yaw_rad: jax.Array
+    ) -> jax.Array:
+        """Depth image (H, W) m of ``scene`` from the wrist camera (noise per camera config)."""
+        xpos, xmat = geom_poses(self.cell, scene.obj_pos, scene.obj_quat, scene.geom_size)
+        depth, _ = self.camera(
+            key, xpos, xmat, scene.geom_size, self.geom_active(scene.active), tool_pos_m, yaw_rad
+        )
+        return depth
+
+    def _visit(
+        self, data: EnvData, pos_m: jax.Array, allow_stop: Any = True, force_stop: Any = False
+    ) -> State:
+        cfg = self.cfg
+        key, k_rf, k_km, k_cam = jax.random.split(data.key, 4)
+        rf_draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
+        km = jax.random.uniform(k_km, (int(cfg.fusion.n_clusters),))
+        data, obs, reward, done, metrics = visit(
+            cfg,
+            data.replace(key=key),
+            pos_m,
+            rf_draws,
+            km,
+            k_cam,
+            self.render,
+            jnp,
+            allow_stop,
+            force_stop,
+        )
+        return State(
+            data=data,
+            obs=obs,
+            reward=reward,
+            done=done,
+            metrics=metrics,
+            info={"terminal_obs": obs},
+        )
+
+    # ---------------------------------------------------------------- API
+    def draw_scene(self, key: jax.Array) -> Scene:
+        """A random bank scene and target: the bank's target if set, else a random active
+        object."""
+        k_idx, k_tgt = jax.random.split(key)
+        idx = jax.random.randint(k_idx, (), 0, self.n_scenes)
+        act = self.tables["active"][idx]
+        rand_t = jax.random.categorical(k_tgt, jnp.where(act, 0.0, -jnp.inf))
+        fixed = self.tables["target"][idx]
+        target = jnp.where(fixed >= 0, fixed, rand_t).astype(jnp.int32)
+        return pick_scene(self.tables, idx, target, jnp)
+
+    def initial_pose(self, key: jax.Array, pile_top_m: jax.Array) -> tuple:
+        """Uniform tool position in the reachable box above the pile; (pos (3,), z_min ())."""
+        lo, hi = tool_box(self.cfg)
+        z_min = min_tool_height(self.cfg, pile_top_m, jnp)
+        u = jax.random.uniform(key, (3,))
+        xy = jnp.asarray(lo[:2]) + u[:2] * jnp.asarray(hi[:2] - lo[:2])
+        z = z_min + u[2] * (hi[2] - z_min)
+        return jnp.concatenate([xy, z[None]]), z_min
+
+    def reset_to(self, key: jax.Array, scene: Scene, init_pos_m: jax.Array) -> State:
+        """Start an episode in a given scene at a given tool position (clipped), yaw 0."""
+        z_min = min_tool_height(self.cfg, scene.pile_top_m, jnp)
+        pos = clip_to_reach(self.cfg, init_pos_m, z_min, jnp)
+        return self._visit(empty_data(self.cfg, jnp, key, scene, pos, z_min), pos)
+
+    def reset(self, key: jax.Array) -> State:
+        """A fresh episode: scene, target, initial pose, and the first measurement."""
+        key, k_scene, k_pos = jax.random.split(key, 3)
+        scene = self.draw_scene(k_scene)
+        pos, _ = self.initial_pose(k_pos, scene.pile_top_m)
+        return self.reset_to(key, scene, pos)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Move by grid action ``action`` (int32 ()) and take the next vantage point."""
+        d = state.data
+        target = apply_action(
+            self.cfg, d.tool_pos_m, jnp.asarray(action, jnp.int32), d.z_min_m, self.offsets, jnp
+        )
+        return self._visit(d, target)
+
+    def step_to(
+        self, state: State, target_pos_m: jax.Array, allow_stop: Any = True, force_stop: Any = False
+    ) -> State:
+        """Move to an absolute tool position (clipped to reach) and take a vantage point.
+
+        ``allow_stop=False`` turns the stop rule off (fixed-length baselines);
+        ``force_stop=True`` ends the episode after this point.
+        """
+        d = state.data
+        target = clip_to_reach(self.cfg, target_pos_m, d.z_min_m, jnp)
+        return self._visit(d, target, allow_stop, force_stop)
+
+
+def make_env(cfg: Any, bank: Any, cell: Any = None) -> RetrievalEnv:
+    """The retrieval env for a config and a pile bank (``world.bank.PileBank``)."""
+    return RetrievalEnv(cfg, bank, cell)
+
+
+__all__ = ["State", "RetrievalEnv", "make_env", "bank_tables", "pick_scene"]
