@@ -158,3 +158,25 @@ def test_tiny_run_learns(env):
         ret[name] = summarize(make_rollout(env, pol, n, steps)(params, key))["return_mean"]
     gap_closed = (ret["learned"] - ret["random"]) / (ret["scripted"] - ret["random"])
     assert gap_closed >= 0.5, ret
+
+
+def test_rfusion_train_cli_end_to_end(env, tmp_path, monkeypatch, capsys):
+    from rfusion_jax import cli
+    from rfusion_jax.agents import train_cli
+
+    monkeypatch.setattr(train_cli, "build_envs", lambda cfg: (env, env))
+    args = ["train", *TINY, "train.eval_episodes=32", f"train.out_dir={tmp_path}"]
+    assert cli.main(args) == 0
+    for name in (
+        "config.yaml",
+        "metrics.jsonl",
+        "curves.png",
+        "policy.npz",
+        "policy.json",
+        "eval.json",
+    ):
+        assert (tmp_path / name).exists(), name
+    assert "eval success_mean" in capsys.readouterr().out
+    assert cli.main(args) == 1  # the folder holds a run: refuses to overwrite it
+    assert "--resume" in capsys.readouterr().err
+    assert cli.main([*args, "--resume"]) == 0  # finished run: resumes to the end, re-exports

@@ -148,6 +148,12 @@ def default_hparams(cfg: Any, n_agents: int, total_vec_steps: int) -> HParams:
     )
 
 
+def stack_hparams(cfgs: list, total_vec_steps: int) -> HParams:
+    """One agent per config (sweep variants that differ only in vmappable keys): ``HParams``."""
+    per = [default_hparams(c, 1, total_vec_steps) for c in cfgs]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *per)
+
+
 def agent_keys(seed: int, n_agents: int, first: int = 0) -> jax.Array:
     """Key of agent ``i`` = ``fold_in(PRNGKey(seed), first + i)``: ``(n_agents, 2) uint32``."""
     base = jax.random.PRNGKey(seed)

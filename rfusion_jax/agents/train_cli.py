@@ -218,6 +218,9 @@ def main(cfg: Any, args: Any) -> int:
     except TrainingDiverged as e:
         print(f"rfusion train: {e}", file=sys.stderr)
         return 3
+    except (FileExistsError, ckpt.CheckpointError) as e:
+        print(f"rfusion train: {e}", file=sys.stderr)
+        return 1
     rows = [
         ("env steps", res.records[-1]["env_steps"] if res.records else 0),
         ("wall s", res.records[-1]["wall_s"] if res.records else 0.0),
