@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -138,6 +139,16 @@ class CameraConfig:
     def validate(self) -> None:
         if self.min_range_m >= self.max_range_m:
             raise ConfigError("camera.min_range_m must be < camera.max_range_m")
+        # square pixels: the grid's aspect must follow the field of view (DESIGN: 80 x 48)
+        th = math.tan(math.radians(self.fov_h_deg) / 2)
+        tv = math.tan(math.radians(self.fov_v_deg) / 2)
+        px_aspect = (self.width / th) / (self.height / tv)  # fx / fy
+        if not 0.85 <= px_aspect <= 1.0 / 0.85:
+            w_fit = round(self.height * th / tv)
+            raise ConfigError(
+                f"camera.width={self.width} x camera.height={self.height} does not follow the "
+                f"{self.fov_h_deg:g} x {self.fov_v_deg:g} deg field of view (pixel aspect fx/fy = "
+                f"{px_aspect:.2f}, allowed 0.85..1.18); use camera.width={w_fit} for this height")
 
 
 @dataclass(frozen=True)
