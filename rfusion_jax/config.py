@@ -157,11 +157,13 @@ class RFConfig:
 
     delta_m: float = _f(0.035, "δ: the p90 of |round-trip error| at default settings (m)",
                         0.001, 1.0)
-    noise_sigma_m: float = _f(0.0142, "Gaussian core std of the round-trip error (m); "
+    noise_sigma_m: float = _f(0.01384, "Gaussian core std of the round-trip error (m); "
                               "calibrated so that p90 = δ, see data/rf_calibration.json",
                               0.0, 1.0)
-    outlier_rate: float = _f(0.10, "probability a range is a multipath outlier", 0.0, 1.0)
-    outlier_halfwidth_m: float = _f(0.20, "outliers are uniform over ±this (m)", 0.0, 5.0)
+    outlier_rate: float = _f(0.1869, "probability a range is a multipath outlier (calibrated)",
+                             0.0, 1.0)
+    outlier_halfwidth_m: float = _f(0.06799, "outliers are uniform over ±this (m) (calibrated)",
+                                    0.0, 5.0)
     calibration_file: str = _f("", "JSON with fitted noise parameters ('packaged': "
                                "rfusion_jax/data/rf_calibration.json); empty: the values above, "
                                "whose defaults are the packaged fit")
@@ -190,7 +192,9 @@ class RFConfig:
     max_repeats: int = _f(4, "sweep repeats before moving on (§6.1)", 0, 100)
     multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
     multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
-    multipath_rel_amp: tuple = _f((0.05, 0.5), "tap amplitude relative to LOS (log-uniform)")
+    multipath_rel_amp: tuple = _f((0.001034, 0.1034), "tap amplitude relative to LOS, "
+                                  "log-uniform; hi tuned by scripts/calibrate_rf.py so the "
+                                  "level-2 p90 = δ")
     integration_gain_db: float = _f(20.0, "level 2: processing gain of a per-hop channel "
                                     "estimate over the tag's reply samples (dB)", 0.0, 60.0)
     hop_snr_jitter_db: float = _f(2.0, "level 2: per-sweep, per-hop SNR jitter (dB std): "

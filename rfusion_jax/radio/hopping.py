@@ -84,8 +84,14 @@ def _phasor(xp: Any, phase: Any) -> Any:
     return xp.cos(phase) + 1j * xp.sin(phase)
 
 
-def multipath_taps(draws: ChannelDraws, rf_cfg: Any) -> tuple:
-    """Taps from the draws: excess path (..., T) m, amplitude (..., T), phase (..., T) rad."""
+def multipath_taps(draws: ChannelDraws, rf_cfg: Any, los_loss_db: Any = 0.0) -> tuple:
+    """Taps from the draws: excess path (..., T) m, amplitude (..., T), phase (..., T) rad.
+
+    ``los_loss_db`` (...): attenuation of the LOS by objects in the way; reflections that go
+    around them are not attenuated, so relative to the LOS they grow by that much (NLOS
+    measurements see stronger multipath).
+    """
+    xp = xp_of(draws.tap_excess, los_loss_db)
     e_lo, e_hi = (float(v) for v in rf_cfg.multipath_excess_m)
     a_lo, a_hi = (float(v) for v in rf_cfg.multipath_rel_amp)
     excess = e_lo + (e_hi - e_lo) * draws.tap_excess
@@ -93,6 +99,7 @@ def multipath_taps(draws: ChannelDraws, rf_cfg: Any) -> tuple:
         amp = a_lo * (a_hi / a_lo) ** draws.tap_amp
     else:
         amp = a_hi * draws.tap_amp
+    amp = amp * 10.0 ** (xp.asarray(los_loss_db, dtype=amp.dtype)[..., None] / 20.0)
     return excess, amp, 2.0 * math.pi * draws.tap_phase
 
 
@@ -109,11 +116,14 @@ def channel_response(range_m: Any, freqs_hz: Any, excess_m: Any, amp: Any, phase
     return los * (1.0 + xp.sum(taps, axis=-2))
 
 
-def simulate_sweeps(range_m: Any, snr_db: Any, draws: ChannelDraws, rf_cfg: Any) -> tuple:
+def simulate_sweeps(
+    range_m: Any, snr_db: Any, draws: ChannelDraws, rf_cfg: Any, los_loss_db: Any = 0.0
+) -> tuple:
     """All sweeps of one measurement: channel estimates (..., R, K) complex and the per-hop
-    SNR (..., R, K) dB. ``range_m`` (...) true round trip; ``snr_db`` (...) link SNR."""
+    SNR (..., R, K) dB. ``range_m`` (...) true round trip; ``snr_db`` (...) link SNR (LOS,
+    blocker loss included); ``los_loss_db`` (...) that blocker loss (see multipath_taps)."""
     xp = xp_of(range_m, snr_db, draws.noise)
-    excess, amp, phase = multipath_taps(draws, rf_cfg)
+    excess, amp, phase = multipath_taps(draws, rf_cfg, los_loss_db)
     h0 = channel_response(range_m, hop_freqs_hz(rf_cfg), excess, amp, phase)  # (..., K)
     fade_db = 10.0 * xp.log10(xp.maximum(xp.abs(h0) ** 2, 1e-12))
     hop_snr = (
@@ -145,11 +155,13 @@ def select_sweep(hop_snr_db: Any, rf_cfg: Any) -> tuple:
     return onehot, xp.any(ok, axis=-1), mask
 
 
-def measure_channels(range_m: Any, snr_db: Any, draws: ChannelDraws, rf_cfg: Any) -> tuple:
+def measure_channels(
+    range_m: Any, snr_db: Any, draws: ChannelDraws, rf_cfg: Any, los_loss_db: Any = 0.0
+) -> tuple:
     """Level-2 measurement: (range (...) m, measured SNR (...) dB, valid (...) bool,
     channels (..., K) complex of the used sweep). Inputs as :func:`simulate_sweeps`."""
     xp = xp_of(range_m, snr_db, draws.noise)
-    h, hop_snr = simulate_sweeps(range_m, snr_db, draws, rf_cfg)
+    h, hop_snr = simulate_sweeps(range_m, snr_db, draws, rf_cfg, los_loss_db)
     onehot, accepted, mask = select_sweep(hop_snr, rf_cfg)
     oh = onehot.astype(xp.real(h).dtype)
     h_used = xp.sum(h * oh[..., None], axis=-2)

@@ -244,12 +244,20 @@ def link(
 ) -> tuple:
     """Deterministic geometry of a measurement: (tx (...,3), rx (...,3), true range (...),
     SNR dB (...)). Same arguments as :func:`measure` without the draws."""
+    return _link(
+        tag_m, tag_axis, tool_pos_m, yaw_rad, obj_center_m, obj_radius_m, active, target, cfg
+    )[:4]
+
+
+def _link(
+    tag_m, tag_axis, tool_pos_m, yaw_rad, obj_center_m, obj_radius_m, active, target, cfg
+) -> tuple:
     xp = xp_of(tag_m, tag_axis, tool_pos_m, yaw_rad, obj_center_m, obj_radius_m)
     tx, rx = antenna_positions(tool_pos_m, yaw_rad, cfg.tool, xp)
     ant_axis = tool_axis(yaw_rad, cfg.tool.antenna_axis, xp)
     n_blk = count_blockers(tag_m, tx, rx, obj_center_m, obj_radius_m, active, target)
     snr = snr_db(tag_m, tag_axis, tx, rx, ant_axis, n_blk, cfg.rf)
-    return tx, rx, round_trip_m(tag_m, tx, rx), snr
+    return tx, rx, round_trip_m(tag_m, tx, rx), snr, n_blk
 
 
 def measure(
@@ -272,13 +280,14 @@ def measure(
     tagged object; draws from :func:`draw_noise` (``RangeDraws`` at level 1,
     ``radio.hopping.ChannelDraws`` at level 2); cfg the full config (``cfg.tool``, ``cfg.rf``).
     """
-    tx, rx, true_m, snr = link(
+    tx, rx, true_m, snr, n_blk = _link(
         tag_m, tag_axis, tool_pos_m, yaw_rad, obj_center_m, obj_radius_m, active, target, cfg
     )
     if int(cfg.rf.fidelity) == 2:
         from rfusion_jax.radio.hopping import measure_channels
 
-        return Measurement(tx, rx, *measure_channels(true_m, snr, draws, cfg.rf))
+        loss_db = float(cfg.rf.occlusion_db_per_obj) * n_blk.astype(true_m.dtype)
+        return Measurement(tx, rx, *measure_channels(true_m, snr, draws, cfg.rf, loss_db))
     xp = xp_of(true_m, draws.normal)
     params = noise_params(cfg.rf)
     valid = snr >= float(cfg.rf.snr_threshold_db)
