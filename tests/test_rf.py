@@ -120,9 +120,8 @@ def test_same_key_same_draw_different_keys_differ():
     )
     np.testing.assert_array_equal(g1.normal, g2.normal)
     args = [jnp.asarray(x) for x in _scene(batch=(64,))]
-    m1 = rf.measure_key(jax.random.key(7), *args, CFG)
-    m2 = rf.measure_key(jax.random.key(7), *args, CFG)
-    m3 = rf.measure_key(jax.random.key(8), *args, CFG)
+    f = jax.jit(lambda key: rf.measure_key(key, *args, CFG))
+    m1, m2, m3 = f(jax.random.key(7)), f(jax.random.key(7)), f(jax.random.key(8))
     np.testing.assert_array_equal(np.asarray(m1.range_m), np.asarray(m2.range_m))
     assert not np.allclose(np.asarray(m1.range_m), np.asarray(m3.range_m))
 
