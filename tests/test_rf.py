@@ -88,6 +88,22 @@ def test_orthogonal_tag_invalid_and_yaw_restores():
     assert 6.0 <= snr[0] <= 10.0
     assert snr[30] >= 3.0 and max(snr[60], snr[90], snr[120]) < 3.0
     assert snr[0] - snr[60] == pytest.approx(10 * math.log10(4.0), abs=1e-6)
+    # a dipole along the tool axis cannot be fixed by rotating: the robot moves on
+    tag, _, tool, _, c, r, act, tgt = _scene(batch=(12,))
+    yaws = np.arange(12) * math.radians(30.0)
+    vert = rf.measure(
+        tag,
+        np.tile([0.0, 0.0, 1.0], (12, 1)),
+        tool,
+        yaws,
+        c,
+        r,
+        act,
+        tgt,
+        rf.draw_noise(np.random.default_rng(0), (12,)),
+        CFG,
+    )
+    assert not vert.valid.any() and np.isfinite(vert.range_m).all()
 
 
 def test_snr_two_way_path_loss_and_blockers():
