@@ -150,6 +150,21 @@ def qdict(v: np.ndarray, qs=QS) -> dict:
     return {f"p{round(100 * q, 1):g}": round(float(x), 5) for q, x in zip(qs, v, strict=True)}
 
 
+def snr_bins(abs_err: np.ndarray, snr: np.ndarray) -> dict:
+    """Level-2 |error| p50/p90 by measured SNR: level 1 ignores this dependence (diagnostic)."""
+    out = {}
+    for lo, hi in ((3, 4), (4, 5), (5, 6), (6, 8), (8, 10), (10, 15), (15, 60)):
+        m = (snr >= lo) & (snr < hi)
+        if m.sum() >= 50:
+            q50, q90 = np.quantile(abs_err[m], (0.5, 0.9))
+            out[f"{lo}-{hi}"] = {
+                "n": int(m.sum()),
+                "p50_m": round(float(q50), 5),
+                "p90_m": round(float(q90), 5),
+            }
+    return out
+
+
 def aligned_snr_by_standoff(cfg) -> dict:
     out = {}
     for s in (0.3, 0.35, 0.4, 0.45, 0.5, 0.6):
@@ -218,6 +233,7 @@ def main(argv=None) -> int:
             "median_signed_error_m": round(float(np.median(err)), 5),
             "snr_db_quantiles": qdict(np.quantile(snr, (0.1, 0.5, 0.9)), (0.1, 0.5, 0.9)),
         },
+        "level2_by_snr_db": snr_bins(abs_err, snr),
         "fit_log_quantile_sse": round(fit_loss, 6),
         "aligned_snr_db_by_standoff_m": aligned_snr_by_standoff(cfg),
         "meta": artifact_meta(cfg),
