@@ -17,41 +17,54 @@ from rfusion_jax.common import print_table, write_bench
 
 
 def _scene_batch(cfg: Any, n_envs: int, n_distinct: int, seed: int = 0) -> tuple:
-    """Model, geom_slot and stacked (B, ...) geom poses + camera poses over pile scenes."""
-    from rfusion_jax.sensors import testmodel as tm
+    """The cell's model, geom mask/slots and stacked (B, ...) geom poses + camera poses.
 
-    m, slot = tm.pile_model(cfg.world.n_slots, seed=seed)
+    Training-scene poses (``world.sampling``: 0-3 piles of ``world.n_objects``) at unit size
+    scale, so that ``mjx.ray`` (which reads sizes from the model) sees the same geometry.
+    """
+    from rfusion_jax.world import sampling, scene
+
+    cell = scene.build_cell(cfg)
     rng = np.random.default_rng(seed)
-    xs, ms = [], []
-    for _ in range(n_distinct):
-        _, xpos, xmat, _ = tm.scene_arrays(m, tm.random_qpos(m, rng))
-        xs.append(xpos)
-        ms.append(xmat)
+    sc = sampling.training_scenes(cell, cfg, rng, n_distinct)
+    pos = sc.obj_pos.copy()
+    pos[..., 2] = np.where(sc.active, pos[..., 2] * 0.4, pos[..., 2])  # pile them lower
+    size = np.broadcast_to(cell.geom_size0, (n_distinct, *cell.geom_size0.shape))
+    xpos, xmat = scene.geom_poses(
+        cell, pos.astype(np.float32), sc.obj_quat.astype(np.float32), size.astype(np.float32)
+    )
     pick = rng.integers(0, n_distinct, n_envs)
-    xpos = np.stack(xs)[pick].astype(np.float32)
-    xmat = np.stack(ms)[pick].astype(np.float32)
     lo, hi = cfg.tool.height_range_m
+    (x0, y0), (sx, sy) = cfg.world.workspace_center_xy_m, cfg.world.workspace_m[:2]
     tool = np.stack(
         [
-            0.55 + rng.normal(scale=0.08, size=n_envs),
-            rng.normal(scale=0.08, size=n_envs),
-            rng.uniform(lo, hi, n_envs),
+            rng.uniform(x0 - sx / 2, x0 + sx / 2, n_envs),
+            rng.uniform(y0 - sy / 2, y0 + sy / 2, n_envs),
+            cfg.world.table_height_m + rng.uniform(lo, hi, n_envs),
         ],
         -1,
     )
     yaw = rng.uniform(-np.pi, np.pi, n_envs)
     cam_pos, cam_rot = geo.camera_pose(tool, yaw, cfg.tool)
-    return m, slot, xpos, xmat, cam_pos.astype(np.float32), cam_rot.astype(np.float32)
+    return (
+        cell,
+        xpos[pick].astype(np.float32),
+        xmat[pick].astype(np.float32),
+        cam_pos.astype(np.float32),
+        cam_rot.astype(np.float32),
+    )
 
 
-def proxy_renderer(cfg: Any, mj_model: Any, geom_slot: Any) -> Any:
+def proxy_renderer(cfg: Any, cell: Any) -> Any:
     """jit(vmap) proxy: (xpos, xmat, cam_pos, cam_rot) batched → (depth, seg) (B, H, W)."""
     import jax
     import jax.numpy as jnp
 
-    from rfusion_jax.sensors.raycast import geoms_from_model, render_depth
+    from rfusion_jax.sensors.camera import geoms_from_cell
+    from rfusion_jax.sensors.raycast import render_depth
 
-    geoms = geoms_from_model(mj_model, geom_slot)
+    geoms = geoms_from_cell(cell)
+    mj_model = cell.model
     rays = jnp.asarray(geo.pixel_rays_of(cfg.camera, normalize=True))
     size = jnp.asarray(mj_model.geom_size, jnp.float32)
     active = jnp.ones(mj_model.ngeom, bool)
@@ -65,25 +78,32 @@ def proxy_renderer(cfg: Any, mj_model: Any, geom_slot: Any) -> Any:
     return jax.jit(jax.vmap(one))
 
 
-def mjx_ray_renderer(cfg: Any, mj_model: Any) -> Any:
-    """The baseline: ``mjx.ray`` vmapped over pixels and envs, same inputs and outputs."""
+def mjx_ray_renderer(cfg: Any, cell: Any) -> Any:
+    """The baseline: ``mjx.ray`` vmapped over pixels and envs, same inputs and outputs.
+
+    Casts the same geoms as the proxy (groups of the objects and the table, not the robot).
+    """
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    mx = mjx.put_model(mj_model)
+    from rfusion_jax.world.scene import GEOM_GROUP_OBJECTS, GEOM_GROUP_TABLE
+
+    mx = mjx.put_model(cell.model)
+    groups = tuple(int(g in (GEOM_GROUP_OBJECTS, GEOM_GROUP_TABLE)) for g in range(6))
     d0 = mjx.make_data(mx)
     rays = jnp.asarray(geo.pixel_rays_of(cfg.camera, normalize=True)).reshape(-1, 3)
     H, W = cfg.camera.height, cfg.camera.width
     c = cfg.camera
+    slot = jnp.asarray(cell.geom_slot)
 
     def one(xpos, xmat, cam_pos, cam_rot):
         d = d0.replace(geom_xpos=xpos, geom_xmat=xmat)
         vec = rays @ cam_rot.T
-        dist, gid = jax.vmap(lambda v: mjx.ray(mx, d, cam_pos, v))(vec)
+        dist, gid = jax.vmap(lambda v: mjx.ray(mx, d, cam_pos, v, groups))(vec)
         z = dist * rays[:, 2]
         ok = (dist >= 0) & (z >= c.min_range_m) & (z <= c.max_range_m)
-        return jnp.where(ok, z, 0.0).reshape(H, W), jnp.where(ok, gid, -1).reshape(H, W)
+        return jnp.where(ok, z, 0.0).reshape(H, W), jnp.where(ok, slot[gid], -1).reshape(H, W)
 
     return jax.jit(jax.vmap(one))
 
@@ -108,8 +128,8 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
 
     batches = (8, 32) if quick else (1024, 4096)
     reps = 2 if quick else 10
-    m, slot, xpos, xmat, cp, cr = _scene_batch(cfg, max(batches), 16 if quick else 256)
-    renderers = {"proxy": proxy_renderer(cfg, m, slot), "mjx_ray": mjx_ray_renderer(cfg, m)}
+    cell, xpos, xmat, cp, cr = _scene_batch(cfg, max(batches), 16 if quick else 256)
+    renderers = {"proxy": proxy_renderer(cfg, cell), "mjx_ray": mjx_ray_renderer(cfg, cell)}
     fig: dict = {}
     for b in batches:
         args = tuple(jnp.asarray(a[:b]) for a in (xpos, xmat, cp, cr))
@@ -121,14 +141,19 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
             outs[name] = fn(*args)
         dp, dm = np.asarray(outs["proxy"][0]), np.asarray(outs["mjx_ray"][0])
         fig[f"agree_1mm_frac_b{b}"] = float(np.mean(np.abs(dp - dm) <= 1e-3))
+        fig[f"agree_seg_frac_b{b}"] = float(
+            np.mean(np.asarray(outs["proxy"][1]) == np.asarray(outs["mjx_ray"][1]))
+        )
     big = max(batches)
     ratios = {
         "proxy_vs_mjx_ray": fig[f"proxy_images_per_s_b{big}"] / fig[f"mjx_ray_images_per_s_b{big}"]
     }
+    from rfusion_jax.sensors.camera import geoms_from_cell
+
     counts = dict(
         zip(
             ("plane", "sphere", "capsule", "ellipsoid", "box", "mesh"),
-            _counts(m, slot),
+            geoms_from_cell(cell).counts,
             strict=True,
         )
     )
@@ -140,15 +165,9 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
         "batches": list(batches),
         "reps": reps,
         "dtype": "float32",
-        "scenes": "sensors.testmodel.pile_model",
+        "scenes": "world.sampling.training_scenes, unit scale",
     }
     return fig, ratios, conf
-
-
-def _counts(m: Any, slot: Any) -> tuple:
-    from rfusion_jax.sensors.raycast import geoms_from_model
-
-    return geoms_from_model(m, slot).counts
 
 
 def main(cfg: Any, args: Any) -> int:
