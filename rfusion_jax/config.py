@@ -345,6 +345,14 @@ class TrainConfig:
     checkpoint_every: int = _f(1, "chunks between checkpoints", 1, 1 << 30)
     eval_episodes: int = _f(256, "greedy episodes on held-out scenes at the end of a run",
                             0, 1 << 24)
+    bank: str = _f("", "pile bank of training scenes (.npz from `rfusion scenes`); empty: build "
+                   "world.n_scenes scenes (seed world.seed) into the run folder")
+    eval_bank: str = _f("", "pile bank of held-out evaluation scenes (§7); empty: build "
+                        "train.eval_scenes scenes (seed eval.seed) into the run folder")
+    eval_scenes: int = _f(32, "evaluation scenes built when train.eval_bank is empty", 1, 1 << 20)
+    reset_frac: float = _f(1.0, "auto-reset budget: fraction of envs that can start a new "
+                           "episode per step without resetting all (BatchedAutoReset); 1: every "
+                           "env resets under a mask (AutoReset)", 0.0, 1.0)
 
     def validate(self) -> None:
         if self.eps_end > self.eps_start:
@@ -358,6 +366,8 @@ class TrainConfig:
                               f"{self.n_envs} (one replay row holds one step of every env)")
         if not self.hidden or any(int(h) < 1 for h in self.hidden):
             raise ConfigError(f"train.hidden={self.hidden} must list positive layer widths")
+        if self.reset_frac <= 0.0:
+            raise ConfigError(f"train.reset_frac={self.reset_frac} must be > 0 (1: AutoReset)")
 
 
 @dataclass(frozen=True)

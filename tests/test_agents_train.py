@@ -153,7 +153,7 @@ def test_tiny_run_learns(env):
     for name, pol in (
         ("learned", greedy_policy(tr.q_values)),
         ("random", random_policy(9)),
-        ("scripted", lambda p, obs, k: greedy_action(inner, obs)),
+        ("scripted", lambda p, st, k: greedy_action(inner, st.obs)),
     ):
         ret[name] = summarize(make_rollout(env, pol, n, steps)(params, key))["return_mean"]
     gap_closed = (ret["learned"] - ret["random"]) / (ret["scripted"] - ret["random"])

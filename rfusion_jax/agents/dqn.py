@@ -384,8 +384,8 @@ class Trainer:
                 "n_updates": ts.n_updates,
                 "finite": jnp.isfinite(loss).all(),
             }
-            for name, v in nxt.metrics.items():
-                m[f"{name}_sum"] = jnp.sum(d * v.astype(jnp.float32))
+            for name, v in nxt.metrics.items():  # the env's per-episode metrics; ours win
+                m.setdefault(f"{name}_sum", jnp.sum(d * v.astype(jnp.float32)))
             return ts, m
 
         def chunk(ts: TrainState) -> tuple[TrainState, dict]:
@@ -423,6 +423,15 @@ def make_train(
     or ``t.train(keys, hparams)`` for the whole run in one call.
     """
     n_agents = cfg.train.n_seeds if n_agents is None else n_agents
+    if obs_mask is None and cfg.train.feature_mask == "rf_only":
+        from rfusion_jax.fusion.features import rf_only_mask
+
+        obs_mask = rf_only_mask()
+        if obs_mask.shape != (int(env.obs_size),):
+            raise ValueError(
+                f"train.feature_mask=rf_only: the fusion feature mask has "
+                f"{obs_mask.size} entries but the env's obs_size is {env.obs_size}"
+            )
     n_devices = cfg.train.n_devices if n_devices is None else n_devices
     return Trainer(cfg, env, n_agents, make_mesh(n_devices), obs_mask=obs_mask)
 

@@ -23,28 +23,32 @@ def max_episode_steps(env: Any, cfg: Any) -> int:
 
 def make_rollout(
     env: Any,
-    policy: Callable[[Any, jax.Array, jax.Array], jax.Array],
+    policy: Callable[[Any, Any, jax.Array], Any],
     n_episodes: int,
     max_steps: int,
+    step: Callable[[Any, Any], Any] | None = None,
 ) -> Callable:
     """Jitted ``rollout(policy_params, key) -> metrics`` with ``(n_episodes,)`` arrays.
 
-    ``policy(params, obs (n, obs_size), key) -> actions (n,) int32``. Returned metrics are the
-    env's per-episode metrics plus ``return`` (the env's reward summed to the episode end) and
-    ``finished`` (1.0 where the episode ended within ``max_steps``).
+    ``policy(params, states, key) -> actions`` over the batch of env states (``states.obs`` is
+    (n, obs_size)); ``step(state, action) -> state`` is one env's step (default ``env.step``;
+    baselines pass e.g. an absolute-pose step). The same ``key`` gives the same scenes and
+    initial poses for every policy. Returned metrics are the env's per-episode metrics plus
+    ``return`` (the env's reward summed to the episode end) and ``finished`` (1.0 where the
+    episode ended within ``max_steps``).
     """
+    step_b = jax.vmap(env.step if step is None else step)
 
     def rollout(params: Any, key: jax.Array) -> dict:
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, n_episodes))
         zeros = jnp.zeros((n_episodes,), jnp.float32)
-        metrics0 = {k: zeros for k in jax.eval_shape(lambda s: s.metrics, state)}
+        metrics0 = {k: zeros for k in state.metrics}
         carry0 = (state, jnp.zeros((n_episodes,), bool), zeros, metrics0)
 
         def body(carry, k):
             state, finished, ret, metrics = carry
-            action = policy(params, state.obs, k)
-            nxt = jax.vmap(env.step)(state, action)
+            nxt = step_b(state, policy(params, state, k))
             first = nxt.done & ~finished
             ret = jnp.where(finished, ret, ret + nxt.reward)
             metrics = {
@@ -53,23 +57,22 @@ def make_rollout(
             }
             return (nxt, finished | nxt.done, ret, metrics), None
 
-        (_, finished, ret, metrics), _ = jax.lax.scan(
-            body, carry0, jax.random.split(k_act, max_steps)
-        )
+        keys = jax.random.split(k_act, max_steps)
+        (_, finished, ret, metrics), _ = jax.lax.scan(body, carry0, keys)
         return {**metrics, "return": ret, "finished": finished.astype(jnp.float32)}
 
     return jax.jit(rollout)
 
 
 def greedy_policy(q_fn: Callable[[Any, jax.Array], jax.Array]) -> Callable:
-    """``policy(params, obs, key)`` that takes ``argmax_a Q``."""
-    return lambda params, obs, key: jnp.argmax(q_fn(params, obs), -1).astype(jnp.int32)
+    """``policy(params, states, key)`` that takes ``argmax_a Q(states.obs, a)``."""
+    return lambda params, states, key: jnp.argmax(q_fn(params, states.obs), -1).astype(jnp.int32)
 
 
 def random_policy(num_actions: int) -> Callable:
     """Uniformly random actions (the lower yardstick of "it learns")."""
-    return lambda params, obs, key: jax.random.randint(
-        key, obs.shape[:1], 0, num_actions, jnp.int32
+    return lambda params, states, key: jax.random.randint(
+        key, states.done.shape, 0, num_actions, jnp.int32
     )
 
 
@@ -79,7 +82,7 @@ def summarize(metrics: dict) -> dict:
     fin = m["finished"] > 0.5
     out = {"episodes": int(fin.size), "finished_frac": float(np.mean(fin))}
     for k, v in m.items():
-        if k == "finished" or not fin.any():
+        if k in ("finished", "scenario") or not fin.any():
             continue
         out[f"{k}_mean"] = float(np.mean(v[fin]))
         out[f"{k}_median"] = float(np.median(v[fin]))

@@ -185,17 +185,56 @@ def _finish(
     return policy, ev
 
 
-def build_envs(cfg: Any) -> tuple[Any, Any]:
-    """The training env (training scenes) and an env over held-out scenes for evaluation."""
-    try:
-        from rfusion_jax.env import make_env
-    except ImportError as e:
-        raise FileNotFoundError(f"the retrieval env is not available ({e})") from None
-    from rfusion_jax.env import load_banks  # type: ignore[attr-defined]
-    from rfusion_jax.env.wrappers import AutoReset
+def load_or_build_bank(
+    cfg: Any, path: str, cache: Path, eval_scenes: bool, n: int, seed: int
+) -> Any:
+    """A pile bank from ``path``, else from the run folder's cache, else built and cached."""
+    from rfusion_jax.world.bank import build_bank, load_bank, save_bank
 
-    train_bank, eval_bank = load_banks(cfg)
-    return AutoReset(make_env(cfg, train_bank)), AutoReset(make_env(cfg, eval_bank))
+    if path:
+        return load_bank(path, cfg)[0]
+    if cache.exists():
+        return load_bank(cache, cfg)[0]
+    kind = "evaluation" if eval_scenes else "training"
+    print(
+        f"rfusion train: building {n} {kind} scenes (seed {seed}) into {cache}; pass "
+        f"train.{'eval_bank' if eval_scenes else 'bank'}=PATH to reuse a bank",
+        file=sys.stderr,
+    )
+    bank = build_bank(
+        cfg,
+        n,
+        seed=seed,
+        eval=eval_scenes,
+        progress=os.environ.get("RFUSION_NO_PROGRESS", "") != "1",
+    )
+    save_bank(cache, bank, cfg)
+    return bank
+
+
+def build_envs(cfg: Any, out_dir: str | Path | None = None) -> tuple[Any, Any]:
+    """The auto-resetting training env and a plain env over held-out scenes (evaluation).
+
+    Training scenes: ``train.bank`` or ``world.n_scenes`` built with ``world.seed``; held-out
+    scenes: ``train.eval_bank`` or ``train.eval_scenes`` §7 scenes built with ``eval.seed``.
+    ``train.reset_frac`` < 1 picks ``BatchedAutoReset`` (resets only finished envs).
+    """
+    from rfusion_jax.env import make_env
+    from rfusion_jax.env.wrappers import AutoReset, BatchedAutoReset
+    from rfusion_jax.world.scene import build_cell
+
+    tc = cfg.train
+    out = Path(out_dir or tc.out_dir)
+    cell = build_cell(cfg)
+    train_bank = load_or_build_bank(
+        cfg, tc.bank, out / "bank-train.npz", False, cfg.world.n_scenes, cfg.world.seed
+    )
+    eval_bank = load_or_build_bank(
+        cfg, tc.eval_bank, out / "bank-eval.npz", True, tc.eval_scenes, cfg.eval.seed
+    )
+    env = make_env(cfg, train_bank, cell)
+    env = AutoReset(env) if tc.reset_frac >= 1.0 else BatchedAutoReset(env, tc.reset_frac)
+    return env, make_env(cfg, eval_bank, cell)
 
 
 def main(cfg: Any, args: Any) -> int:

@@ -40,11 +40,24 @@ QUICK = [
 ]
 
 
+def array_rollout(cfg: Any, env: Any, n_episodes: int) -> Any:
+    """Jitted ``rollout(None, key) -> metrics`` of the 9-point array baseline (§9.2a).
+
+    Uses ``eval.baselines.array_policy`` with the env's absolute-pose step (stop rule off, the
+    episode forced to end on the last array point). Same key → same scenes as the policy's
+    evaluation.
+    """
+    from rfusion_jax.eval.baselines import N_ARRAY_POINTS, array_policy
+
+    pol = array_policy(cfg)
+    step = lambda state, act: env.step_to(state, act[0], allow_stop=False, force_stop=act[1])  # noqa: E731
+    policy = lambda params, states, key: jax.vmap(pol)(states)  # noqa: E731
+    return make_rollout(env, policy, n_episodes, N_ARRAY_POINTS, step=step)
+
+
 def array_reference(cfg: Any, eval_env: Any, n_episodes: int, key: jax.Array) -> dict:
     """The 9-point array baseline on ``n_episodes`` held-out episodes: summary dict."""
-    from rfusion_jax.eval.baselines import evaluate_array
-
-    return summarize(evaluate_array(cfg, eval_env, n_episodes, key))
+    return summarize(array_rollout(cfg, eval_env, n_episodes)(None, key))
 
 
 def _meets(ev: dict, array: dict) -> tuple[bool, float, float]:
