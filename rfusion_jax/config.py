@@ -80,6 +80,8 @@ class WorldConfig:
     damping_tau_ang_s: float = _f(0.3, "free-body angular damping time constant (s): stands in "
                                   "for rolling resistance (balls and capsules stop rolling)",
                                   0.01, 1e4)
+    object_types: tuple = _f(("all",), "object types in the slots, cycled (slot i gets type "
+                             "i mod len); 'all': the whole library (world/objects.py names)")
     eval_distractors: tuple = _f((5, 15), "distractors per evaluation scene (§7: 5-15)")
     nlos_views: tuple = _f((4, 5), "grid of downward views (x, y) over the workspace, at the "
                            "lowest and highest tool height, that must not see an NLOS target")
@@ -97,7 +99,7 @@ class WorldConfig:
         _check_range_pair("world.drop_height_m", self.drop_height_m, 0.0, 2.0)
         _check_range_pair("world.size_scale", self.size_scale, 0.1, 5.0)
         _check_range_pair("world.density_kg_m3", self.density_kg_m3, 1.0, 20000.0)
-        _check_range_pair("world.eval_distractors", self.eval_distractors, 0, self.n_slots - 1)
+        _check_range_pair("world.eval_distractors", self.eval_distractors, 0, 63)
         _check_len("world.nlos_views", self.nlos_views, 2, positive=True)
 
 

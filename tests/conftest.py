@@ -22,7 +22,7 @@ enable_compilation_cache()
 
 import pytest  # noqa: E402
 
-SMALL_WORLD = ("world.n_slots=10", "world.n_objects=10", "world.settle_steps=400",
+SMALL_WORLD = ("world.n_slots=10", "world.n_objects=10", "world.settle_steps=1000",
                "world.settle_check_every=50", "world.batch_size=16", "world.backend=mujoco_c",
                "world.eval_distractors=[4, 8]", "world.nlos_views=[3, 4]", "world.seed=0")
 
@@ -30,7 +30,7 @@ SMALL_WORLD = ("world.n_slots=10", "world.n_objects=10", "world.settle_steps=400
 @pytest.fixture(scope="session")
 def small_cfg():
     """A Config with a tiny world: 10 slots, all active in training scenes (one of each of the
-    first 10 object types), settling bounded at 400 steps on MuJoCo C, 4-8 distractors per
+    first 10 object types), settling bounded at 1000 steps on MuJoCo C, 4-8 distractors per
     evaluation scene. Everything else is the default config."""
     from rfusion_jax.config import load_config
 

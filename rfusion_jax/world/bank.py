@@ -225,3 +225,11 @@ def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any
     from rfusion_jax.world.build import build_bank as _build
 
     return _build(cfg, n, seed=seed, key=key, eval=eval, progress=progress, **kw)
+
+
+def declutter(cfg: Any, bank: PileBank, scene: Any, slot: Any, **kw: Any) -> PileBank:
+    """Remove ``slot`` from scenes ``scene`` and re-settle; see
+    :func:`rfusion_jax.world.build.declutter`."""
+    from rfusion_jax.world.build import declutter as _declutter
+
+    return _declutter(cfg, bank, scene, slot, **kw)

@@ -186,3 +186,32 @@ def _eval_batch(cell: Cell, cfg: Any, rng: np.random.Generator, sc: np.ndarray, 
                        f"{sorted({SCENARIOS[i] for i in sc[todo]})} failed their LOS/NLOS check "
                        f"after {cfg.world.nlos_retries} resampling rounds; raise "
                        "world.nlos_retries or use more distractors (world.eval_distractors)")
+
+
+def declutter(cfg: Any, bank: PileBank, scene: Any, slot: Any, cell: Cell | None = None,
+              backend: str | None = None) -> PileBank:
+    """Pick ``slot`` (B,) out of scenes ``scene`` (B,) of ``bank`` and re-settle the rest.
+
+    The picked object is parked (inactive); the others start from their settled poses at rest
+    and may move (the target too). Returns a bank of the B re-settled scenes (same order),
+    settle diagnostics refreshed; a picked slot that was already inactive is an error.
+    """
+    cell = cell or build_cell(cfg)
+    scene = np.atleast_1d(np.asarray(scene, np.int64))
+    slot = np.broadcast_to(np.atleast_1d(np.asarray(slot, np.int64)), scene.shape)
+    sub = bank.take(scene)
+    rows = np.arange(len(scene))
+    if not sub.active[rows, slot].all():
+        bad = scene[~sub.active[rows, slot]]
+        raise ValueError(f"declutter: slot(s) already inactive in scene(s) {bad.tolist()}")
+    active = sub.active.copy()
+    active[rows, slot] = False
+    pos, quat = sub.obj_pos.copy(), sub.obj_quat.copy()
+    pos[rows, slot], quat[rows, slot] = cell.parked_pos[slot], cell.parked_quat[slot]
+    init = InitialScenes(pos.astype(np.float64), quat.astype(np.float64), sub.obj_scale,
+                         sub.obj_density, active, sub.tag_pos_local, sub.tag_axis_local,
+                         sub.tag_width_local, sub.target, sub.scenario)
+    res = settle(cell, init, cfg, backend)
+    a = _bank_arrays(cell, init, res)
+    a["tag_angle_deg"] = sub.tag_angle_deg
+    return make_bank(**a)

@@ -23,6 +23,7 @@ from rfusion_jax.world.scene import Cell, slot_scale_ok
 SCENARIOS = ("los_scattered", "los_1_pile", "nlos_1_pile", "nlos_2_piles", "nlos_big_small_pile")
 NLOS_SCENARIOS = (2, 3, 4)
 _RADIUS = np.array([object_radius(t) for t in OBJECT_TYPES])
+DROP_RADIUS_FRAC = 0.7  # drops keep bounding spheres shrunk to this apart (tighter, lower piles)
 _EXTENT = np.array([object_half_extent(t) for t in OBJECT_TYPES])
 # Types that hide others well (large and flat; best first) and types small enough to be hidden.
 _NAMES = tuple(t.name for t in OBJECT_TYPES)
@@ -114,7 +115,7 @@ def _drop(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots
     """Drop ``slots`` (in this order) at ``xy`` into scene ``s`` of arrays ``a``."""
     lo, hi = _inset_bounds(cfg)
     xy = np.clip(xy, lo, hi)
-    r = _RADIUS[cell.slot_type[slots]] * a["obj_scale"][s, slots]
+    r = DROP_RADIUS_FRAC * _RADIUS[cell.slot_type[slots]] * a["obj_scale"][s, slots]
     z0 = cfg.world.table_height_m
     xy, z = place_drops(rng, xy, r, z0 + cfg.world.drop_height_m[0],
                         z0 + cfg.world.drop_height_m[1], jitter_m=jitter_m)
@@ -189,10 +190,10 @@ def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.nda
         sc = int(scenario[s])
         nlos = sc in NLOS_SCENARIOS
         pool = [t for t in (HIDEABLE_TYPES if nlos else range(len(OBJECT_TYPES)))
-                if len(by_type[t])]
+                if len(by_type[t])] or [t for t in range(len(OBJECT_TYPES)) if len(by_type[t])]
         tgt = int(rng.choice(by_type[int(rng.choice(pool))]))
         rest = rng.permutation(np.setdiff1d(np.arange(cell.n_slots), [tgt]))
-        k = int(rng.integers(d_lo, d_hi + 1))
+        k = min(int(rng.integers(d_lo, d_hi + 1)), cell.n_slots - 1)  # as many as the cell has
         occ = sorted([i for i in rest if cell.slot_type[i] in OCCLUDER_TYPES],
                      key=lambda i: OCCLUDER_TYPES.index(cell.slot_type[i]))[:2 if nlos else 0]
         others = [i for i in rest if i not in occ][:max(k - len(occ), 0)]

@@ -114,6 +114,22 @@ def parked_poses(n_slots: int, world_cfg: Any) -> tuple[np.ndarray, np.ndarray]:
     return pos.astype(np.float64), quat
 
 
+def slot_types(world_cfg: Any) -> np.ndarray:
+    """Type id (N,) of every slot: ``world.object_types`` cycled over the slots."""
+    names = tuple(world_cfg.object_types)
+    if names == ("all",):
+        ids = list(range(N_TYPES))
+    else:
+        known = [t.name for t in OBJECT_TYPES]
+        bad = [n for n in names if n not in known]
+        if bad:
+            from rfusion_jax.config import ConfigError
+
+            raise ConfigError(f"world.object_types: unknown type(s) {bad}; known: {known}")
+        ids = [known.index(n) for n in names]
+    return np.array([ids[i % len(ids)] for i in range(world_cfg.n_slots)], np.int32)
+
+
 def cell_xml(cfg: Any) -> str:
     """The cell's MJCF text for ``cfg`` (world, tool sections)."""
     w, tool = cfg.world, cfg.tool
@@ -129,11 +145,13 @@ def cell_xml(cfg: Any) -> str:
             '<material name="robot" rgba="0.7 0.7 0.75 1"/>',
             '<material name="tool" rgba="0.2 0.2 0.2 1"/>']
     mats += [f'<material name="m_{t.name}" rgba="{_fmt(t.rgba)}"/>' for t in OBJECT_TYPES]
-    meshes = [f'<mesh name="{k}" vertex="{_fmt(v)}"/>' for k, v in MESHES.items()]
+    used = {g.mesh for i in slot_types(w) for g in OBJECT_TYPES[i].geoms if g.kind == "mesh"}
+    meshes = [f'<mesh name="{k}" vertex="{_fmt(v)}"/>' for k, v in MESHES.items() if k in used]
     park_pos, _ = parked_poses(w.n_slots, w)
     bodies = []
+    types = slot_types(w)
     for i in range(w.n_slots):
-        t = OBJECT_TYPES[i % N_TYPES]
+        t = OBJECT_TYPES[types[i]]
         geoms = []
         for j, g in enumerate(t.geoms):
             shape = (f'type="mesh" mesh="{g.mesh}"' if g.kind == "mesh"
@@ -183,10 +201,13 @@ def _hull_planes(vert: np.ndarray) -> np.ndarray:
 
 
 def _compile(xml: str, n_slots: int) -> Any:
-    """Compile the MJCF; slot bodies' inertial frames vary per scene, so none is 'sameframe'."""
+    """Compile the MJCF. Slot bodies' inertial frames and geom offsets vary per scene, so no
+    slot body or geom may keep MuJoCo's 'sameframe' shortcut (it would copy a stale frame)."""
     model = mujoco.MjModel.from_xml_string(xml)
     for i in range(n_slots):
-        model.body_sameframe[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"slot{i}")] = 0
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"slot{i}")
+        model.body_sameframe[b] = 0
+        model.geom_sameframe[model.geom_bodyid == b] = 0
     return model
 
 
@@ -220,7 +241,7 @@ def build_cell(cfg: Any) -> Cell:
     tool_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tool")
     return Cell(
         model=model, xml=xml, n_slots=n,
-        slot_type=(np.arange(n) % N_TYPES).astype(np.int32), slot_body=slot_body,
+        slot_type=slot_types(w), slot_body=slot_body,
         slot_qpos_adr=model.jnt_qposadr[jnt].astype(np.int32),
         slot_dof_adr=model.jnt_dofadr[jnt].astype(np.int32),
         geom_slot=geom_slot, geom_type=model.geom_type.astype(np.int32),

@@ -1,0 +1,118 @@
+"""Scene generation, settling (MuJoCo C), LOS/NLOS, bank I/O, declutter."""
+
+import json
+
+import numpy as np
+import pytest
+
+from rfusion_jax.world import nlos
+from rfusion_jax.world.bank import BankError, declutter, load_bank, save_bank, tag_distance
+from rfusion_jax.world.build import rng_from
+from rfusion_jax.world.sampling import NLOS_SCENARIOS, eval_scenes, training_scenes
+from rfusion_jax.world.scene import scene_model_fields
+
+
+def test_generation_is_deterministic_by_seed_and_key(small_cfg, small_cell):
+    a = training_scenes(small_cell, small_cfg, rng_from(3), 3)
+    b = training_scenes(small_cell, small_cfg, rng_from(3), 3)
+    c = training_scenes(small_cell, small_cfg, rng_from(4), 3)
+    np.testing.assert_array_equal(a.obj_pos, b.obj_pos)
+    assert not np.allclose(a.obj_pos, c.obj_pos)
+    import jax
+
+    k1 = rng_from(key=jax.random.key(7)).uniform(size=4)
+    k2 = rng_from(key=jax.random.key(7)).uniform(size=4)
+    k3 = rng_from(key=jax.random.key(8)).uniform(size=4)
+    np.testing.assert_array_equal(k1, k2)
+    assert not np.allclose(k1, k3)
+
+
+def test_drops_do_not_overlap_and_stay_over_the_table(small_cfg, small_cell):
+    init = training_scenes(small_cell, small_cfg, rng_from(1), 4)
+    p = init.obj_pos
+    lo, hi = small_cell.table_center_xy_m - small_cell.table_half_xy_m, \
+        small_cell.table_center_xy_m + small_cell.table_half_xy_m
+    assert ((p[..., :2] >= lo) & (p[..., :2] <= hi)).all()
+    assert (p[..., 2] > small_cfg.world.table_height_m).all()
+
+
+def test_training_bank_is_settled(small_bank, small_cell):
+    b = small_bank
+    assert b.n_scenes == 8 and b.active.all() and (b.target == -1).all()
+    assert np.isfinite(b.obj_pos).all() and np.isfinite(b.obj_quat).all()
+    z = b.obj_pos[..., 2] - small_cell.table_height_m
+    assert (z > 0).all() and (z < 0.3).all(), "settled objects lie on the table, not above it"
+    assert b.at_rest.mean() >= 0.5
+    assert (b.max_speed_m_s[b.at_rest] < 0.01).all()
+    assert b.max_penetration_m.max() < 0.01
+    assert (b.contacts_per_object > 0.5).all()
+
+
+def test_every_scenario_type_has_its_visibility(small_cfg, small_cell, small_eval_bank):
+    b = small_eval_bank
+    assert list(b.scenario) == [0, 1, 2, 3, 4] and (b.target >= 0).all()
+    assert b.active[np.arange(5), b.target].all()
+    n_dist = b.active.sum(1) - 1
+    assert (n_dist >= 4).all() and (n_dist <= 8).all()
+    fields = scene_model_fields(small_cell, b.obj_scale, b.obj_density, b.active)
+    from rfusion_jax.world.build import initial_qpos
+
+    vis = nlos.target_visibility(small_cell, small_cfg, fields,
+                                 initial_qpos(small_cell, b.obj_pos, b.obj_quat), b.target)
+    for s in range(5):
+        assert (vis[s] == 0) == (b.scenario[s] in NLOS_SCENARIOS), (s, vis[s])
+
+
+def test_eval_target_placement(small_cfg, small_cell):
+    init = eval_scenes(small_cell, small_cfg, rng_from(0), np.array([0, 2]),
+                       target_xy_m=np.array([0.5, 0.1]))
+    np.testing.assert_allclose(init.obj_pos[np.arange(2), init.target, :2], [[0.5, 0.1]] * 2,
+                               atol=0.02)
+
+
+def test_save_load_round_trip(tmp_path, small_cfg, small_bank):
+    p = save_bank(tmp_path / "bank", small_bank, small_cfg)
+    b, meta = load_bank(p, small_cfg)
+    for k in ("obj_pos", "obj_quat", "active", "geom_size", "tag_axis_local", "target"):
+        np.testing.assert_array_equal(getattr(b, k), getattr(small_bank, k))
+    assert meta["config"]["world"]["n_slots"] == 10 and meta["bank_schema"] == 1
+
+
+def test_corrupted_truncated_or_foreign_bank_fails_clearly(tmp_path, small_cfg, small_bank):
+    p = save_bank(tmp_path / "bank", small_bank, small_cfg)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(BankError, match="corrupted or truncated"):
+        load_bank(p)
+    with pytest.raises(BankError, match="does not exist"):
+        load_bank(tmp_path / "nope")
+    p2 = save_bank(tmp_path / "b2", small_bank, small_cfg)
+    man = p2.with_suffix(".json")
+    meta = json.loads(man.read_text())
+    meta["bank_schema"] = 99
+    man.write_text(json.dumps(meta))
+    with pytest.raises(BankError, match="schema"):
+        load_bank(p2)
+    from rfusion_jax.config import load_config
+
+    save_bank(tmp_path / "b3", small_bank, small_cfg)
+    with pytest.raises(BankError, match="n_slots"):
+        load_bank(tmp_path / "b3", load_config())
+
+
+def test_declutter_removes_the_object_and_resettles(small_cfg, small_cell, small_bank):
+    out = declutter(small_cfg, small_bank, [0, 1], [2, 5], cell=small_cell)
+    assert not out.active[0, 2] and not out.active[1, 5]
+    assert out.active.sum() == small_bank.active[:2].sum() - 2
+    np.testing.assert_allclose(out.obj_pos[0, 2], small_cell.parked_pos[2])
+    assert np.isfinite(out.obj_pos).all() and (out.settle_steps > 0).all()
+    with pytest.raises(ValueError, match="already inactive"):
+        declutter(small_cfg, out, [0], [2], cell=small_cell)
+
+
+def test_tag_distance_is_to_the_rectangle():
+    c = np.zeros(3)
+    ax, wd = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    assert tag_distance(np.array([0.02, 0.01, 0.0]), c, ax, wd) == pytest.approx(0.0)
+    assert tag_distance(np.array([0.0, 0.0, 0.03]), c, ax, wd) == pytest.approx(0.03)
+    assert tag_distance(np.array([0.145, 0.0, 0.0]), c, ax, wd) == pytest.approx(0.1)

@@ -1,0 +1,82 @@
+"""Object library, cell, geom poses, UR5e kinematics (NumPy + MuJoCo C; no JAX)."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from rfusion_jax.config import ConfigError, load_config
+from rfusion_jax.world import ur5e
+from rfusion_jax.world.objects import OBJECT_TYPES, mass_properties
+from rfusion_jax.world.scene import build_cell, geom_poses, scene_mjmodel, scene_model_fields
+
+
+def test_library_uses_only_mjx_collidable_geoms():
+    assert len(OBJECT_TYPES) >= 10
+    kinds = {g.kind for t in OBJECT_TYPES for g in t.geoms}
+    assert kinds <= {"sphere", "capsule", "box", "mesh"}
+    cell = build_cell(load_config())
+    m = cell.model
+    assert not np.isin(m.geom_type, [mujoco.mjtGeom.mjGEOM_CYLINDER,
+                                      mujoco.mjtGeom.mjGEOM_ELLIPSOID]).any()
+    assert (m.geom_matid >= 0).all(), "every geom needs a material (mjx.ray)"
+    assert (m.mesh_vertnum <= 64).all()
+    assert cell.n_slots == 35 and (cell.geom_slot >= -1).all()
+
+
+def test_mass_properties_match_mujoco(small_cell):
+    m = small_cell.model
+    for i in range(small_cell.n_slots):
+        b = small_cell.slot_body[i]
+        mass, com, inertia, _ = mass_properties(OBJECT_TYPES[small_cell.slot_type[i]],
+                                                np.ones(1), np.full(1, 1000.0))
+        assert mass[0] == pytest.approx(m.body_mass[b], rel=1e-5)
+        np.testing.assert_allclose(com[0], m.body_ipos[b], atol=1e-6)
+        np.testing.assert_allclose(np.sort(inertia[0]), np.sort(m.body_inertia[b]), rtol=1e-4)
+
+
+def test_geom_poses_match_mujoco(small_cell, small_bank):
+    """geom_poses (Array API) reproduces MuJoCo's geom_xpos/xmat for a scene's sizes."""
+    s = 3
+    fields = scene_model_fields(small_cell, small_bank.obj_scale[s:s + 1],
+                                small_bank.obj_density[s:s + 1], small_bank.active[s:s + 1])
+    m = scene_mjmodel(small_cell, fields, 0)
+    d = mujoco.MjData(m)
+    for i, a in enumerate(small_cell.slot_qpos_adr):
+        d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = small_bank.obj_pos[s, i], small_bank.obj_quat[s, i]
+    mujoco.mj_kinematics(m, d)
+    xpos, xmat = geom_poses(small_cell, small_bank.obj_pos[s], small_bank.obj_quat[s],
+                            small_bank.geom_size[s])
+    np.testing.assert_allclose(xpos, d.geom_xpos, atol=2e-5)
+    np.testing.assert_allclose(xmat.reshape(-1, 9), d.geom_xmat, atol=2e-5)
+    np.testing.assert_allclose(small_bank.geom_size[s], m.geom_size, atol=1e-6)
+
+
+def test_parked_slots_do_not_touch_anything(small_cell):
+    m = small_cell.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 0
+    for _ in range(20):
+        mujoco.mj_step(m, d)
+    assert np.abs(d.qvel).max() < 1e-6, "parked slots float (gravcomp) and stay put"
+
+
+def test_ur5e_fk_ik_and_reachability(small_cfg):
+    q = np.array([0.3, -1.4, 1.5, -1.7, -1.57, 0.2])
+    T = ur5e.forward_kinematics(q)
+    q2, ok = ur5e.inverse_kinematics(T[:3, 3], 0.0)
+    assert np.linalg.norm(ur5e.forward_kinematics(q2)[:3, 3] - T[:3, 3]) < 1e-3 or not ok
+    # the centre of the workspace at both vantage heights, and the array baseline's span
+    cx, cy = small_cfg.world.workspace_center_xy_m
+    z0 = small_cfg.world.table_height_m
+    for h in small_cfg.tool.height_range_m:
+        for dx, dy in [(0, 0), (-0.2, -0.275), (-0.2, 0.275), (0.2, 0.0)]:
+            assert ur5e.reachable(np.array([cx + dx, cy + dy, z0 + h])), (dx, dy, h)
+    assert not ur5e.reachable(np.array([cx + 1.0, cy + 1.0, z0 + 0.5]))
+
+
+def test_bad_world_config_is_clear():
+    with pytest.raises(ConfigError, match="world.object_types"):
+        build_cell(load_config(overrides=["world.object_types=[teapot]"]))
+    with pytest.raises(ConfigError, match="world.drop_height_m"):
+        load_config(overrides=["world.drop_height_m=[0.5, 0.1]"])
