@@ -99,3 +99,33 @@ def test_export_numpy_policy_matches_jax_and_rejects_bad_files(tmp_path):
         load_policy(tmp_path / "missing.npz")
     with pytest.raises(PolicyFileError, match="does not exist"):
         load_policy(tmp_path / "nope.npz")
+
+
+def test_rebuilt_reward_equals_env_reward_at_config_weights():
+    """Reward weights are per-agent data: the §4.2 reward rebuilt from episode metrics must
+    equal the env's own reward at the config's ζ, β, η (and differ at other weights)."""
+    from toy_env import make_toy_env
+
+    from rfusion_jax.agents import dqn
+
+    env = make_toy_env()
+    cfg = load_config()
+    hp = jax.tree.map(lambda x: x[0], dqn.default_hparams(cfg, 1, 100))
+
+    @jax.jit
+    def rollout(key):
+        s = jax.vmap(env.reset)(jax.random.split(key, 64))
+
+        def body(s, k):
+            a = jax.random.randint(k, (64,), 0, env.num_actions)
+            n = jax.vmap(env.step)(s, a)
+            r = dqn.episode_reward(n.reward, n.done, n.metrics, hp)
+            r2 = dqn.episode_reward(n.reward, n.done, n.metrics, hp.replace(zeta=hp.zeta + 1))
+            return n, (n.reward, r, r2, n.done & (n.metrics["success"] > 0))
+
+        return jax.lax.scan(body, s, jax.random.split(key, 30))[1]
+
+    env_r, rebuilt, other, won = (np.asarray(x) for x in rollout(jax.random.PRNGKey(0)))
+    assert won.sum() > 5
+    np.testing.assert_allclose(rebuilt, env_r, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(other[won], env_r[won] + 1.0, rtol=1e-6, atol=1e-5)

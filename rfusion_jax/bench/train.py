@@ -28,15 +28,18 @@ from rfusion_jax.common import print_table, write_bench
 TRAVEL_RATIO = 0.5
 ERROR_CM = 1.5
 QUICK = [
-    "train.n_envs=16",
-    "train.total_steps=1024",
-    "train.chunk_steps=256",
-    "train.buffer_size=1024",
-    "train.min_buffer=128",
-    "train.batch_size=64",
+    "train.n_envs=8",
+    "train.total_steps=64",
+    "train.chunk_steps=32",
+    "train.buffer_size=256",
+    "train.min_buffer=32",
+    "train.batch_size=32",
     "train.hidden=[64,64]",
-    "train.eval_episodes=64",
+    "train.eval_episodes=16",
     "train.n_devices=1",
+    "world.n_scenes=8",
+    "train.eval_scenes=5",
+    "train.out_dir=runs/bench-train-quick",
 ]
 
 
@@ -96,7 +99,7 @@ def main(cfg: Any, args: Any) -> int:
         cfg = load_config(data=cfg.to_dict(), overrides=QUICK)
     tc = cfg.train
     t0 = time.perf_counter()
-    env, eval_env = build_envs(cfg)
+    env, eval_env = build_envs(cfg, tc.out_dir)
     bank_s = time.perf_counter() - t0
     n_eval = tc.eval_episodes if quick else max(1000, tc.eval_episodes)
     key_eval = jax.random.PRNGKey(cfg.eval.seed)
