@@ -83,6 +83,16 @@ def bank_tables(cfg: Any, bank: Any, cell: Any) -> dict:
     }
 
 
+def visit_draws(cfg: Any, key: jax.Array) -> tuple:
+    """The random inputs of one vantage point from the episode key: (next key, RF draws
+    (K + 1,) for the orientation module's yaws, k-means uniforms (k,), camera-noise key).
+    The CPU reference's parity test replays these."""
+    key, k_rf, k_km, k_cam = jax.random.split(key, 4)
+    rf_draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
+    km = jax.random.uniform(k_km, (int(cfg.fusion.n_clusters),))
+    return key, rf_draws, km, k_cam
+
+
 def pick_scene(tables: dict, idx: Any, target: Any, xp: Any) -> Scene:
     """The Scene of bank scene ``idx`` with tagged slot ``target`` (Array API)."""
     g = {k: v[idx] for k, v in tables.items()}
@@ -128,6 +138,8 @@ class RetrievalEnv:
         self.obs_size = fusion.feature_size()
         self.feature_layout = fusion.layout_meta()
         self.max_vantage_points = int(cfg.env.max_vantage_points)
+        # the reset takes vantage point 1, so an episode lasts at most T - 1 steps
+        self.max_episode_steps = self.max_vantage_points - 1
         self._geom_slot = np.asarray(self.cell.geom_slot)
 
     # ---------------------------------------------------------------- sensing
@@ -150,9 +162,7 @@ class RetrievalEnv:
         self, data: EnvData, pos_m: jax.Array, allow_stop: Any = True, force_stop: Any = False
     ) -> State:
         cfg = self.cfg
-        key, k_rf, k_km, k_cam = jax.random.split(data.key, 4)
-        rf_draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
-        km = jax.random.uniform(k_km, (int(cfg.fusion.n_clusters),))
+        key, rf_draws, km, k_cam = visit_draws(cfg, data.key)
         data, obs, reward, done, metrics = visit(
             cfg,
             data.replace(key=key),
@@ -234,4 +244,4 @@ def make_env(cfg: Any, bank: Any, cell: Any = None) -> RetrievalEnv:
     return RetrievalEnv(cfg, bank, cell)
 
 
-__all__ = ["State", "RetrievalEnv", "make_env", "bank_tables", "pick_scene"]
+__all__ = ["State", "RetrievalEnv", "make_env", "bank_tables", "pick_scene", "visit_draws"]
