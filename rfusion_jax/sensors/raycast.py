@@ -183,8 +183,12 @@ def _dot3(rays: Any, v: Any) -> Any:
     return rays[e + (0,)] * v[..., 0] + rays[e + (1,)] * v[..., 1] + rays[e + (2,)] * v[..., 2]
 
 
-def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
+def cast_distances(
+    geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any, per_type: bool = False
+) -> Any:
     """Ray distances (P, G) from the camera origin to each cast geom (inf = miss).
+
+    With ``per_type``, a list of (P, n_type) blocks (types present only, in ``Geoms`` order).
 
     c (G,3): geom centers, ax (G,3,3): geom axes as columns, both in the camera frame;
     size (G,3): MuJoCo sizes; rays (P,3): unit directions in the camera frame.
@@ -262,12 +266,16 @@ def cast_distances(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any) -> Any:
         pl = jnp.asarray(geoms.mesh_planes)  # (n, F, 4)
         nc = jnp.einsum("gij,gfj->gfi", a, pl[..., :3])  # plane normals in camera frame
         num = pl[..., 3] + jnp.einsum("gfi,gi->gf", nc, cs)  # (n, F)
-        den = _dot3(rays, nc)  # (P, n, F)
-        t = num / _safe(den)
-        tn = jnp.max(jnp.where(den < 0, t, -jnp.inf), -1)
-        tf = jnp.min(jnp.where(den < 0, jnp.inf, t), -1)
+        # unrolled over the planes: (P, n) elementwise chains that XLA fuses, no (P, n, F)
+        tn, tf = -jnp.inf, jnp.inf
+        for f in range(pl.shape[1]):
+            den = _dot3(rays, nc[:, f])  # (P, n)
+            t = num[:, f] / _safe(den)
+            enter = den < 0
+            tn = jnp.maximum(tn, jnp.where(enter, t, -jnp.inf))
+            tf = jnp.minimum(tf, jnp.where(enter, jnp.inf, t))
         out.append(_slab_hit(tn, tf))
-    return jnp.concatenate(out, axis=1)
+    return out if per_type else jnp.concatenate(out, axis=1)
 
 
 def _camera_frame(
@@ -323,10 +331,18 @@ def render_depth(
         jnp.asarray(cam_rot, jnp.float32),
     )
     act = jnp.asarray(active)[jnp.asarray(geoms.ids)]
-    t = cast_distances(geoms, c, ax, s, r)  # (P, G)
-    t = jnp.where(act[None, :], t, jnp.inf)
-    win = jnp.argmin(t, axis=1)
-    tmin = jnp.take_along_axis(t, win[:, None], 1)[:, 0]
+    # nearest hit per type, then across types: never materializes the (P, G) block
+    tmin = jnp.full(r.shape[0], jnp.inf, jnp.float32)
+    win = jnp.zeros(r.shape[0], jnp.int32)
+    off = 0
+    blocks = cast_distances(geoms, c, ax, s, r, per_type=True)
+    for n, tb in zip([n for n in geoms.counts if n], blocks, strict=True):
+        tb = jnp.where(act[None, off : off + n], tb, jnp.inf)
+        k = jnp.argmin(tb, axis=1)
+        tk = jnp.min(tb, axis=1)
+        better = tk < tmin
+        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + off, win)
+        off += n
     depth = tmin * r[:, 2]
     ok = jnp.isfinite(tmin) & (depth >= min_range_m) & (depth <= max_range_m)
     slot = jnp.asarray(geoms.slot)[win]
