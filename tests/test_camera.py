@@ -13,7 +13,7 @@ import pytest
 from rfusion_jax import geometry as geo
 from rfusion_jax.config import ConfigError, load_config
 from rfusion_jax.sensors import testmodel
-from rfusion_jax.sensors.camera import geoms_from_cell, make_camera
+from rfusion_jax.sensors.camera import geom_active, geoms_from_cell, make_camera
 from rfusion_jax.sensors.raycast import geoms_from_model, render_depth
 
 N_RANDOM = 100  # random pile scenes (random size scales)
@@ -202,8 +202,10 @@ def test_inactive_geoms_vanish(cell_case):
     xpos, xmat, size, active, tool, yaw = cell_case["inputs"]
     seg = cell_case["seg"]
     b = int(np.argmax((seg >= 0).mean(axis=(1, 2))))
-    act = np.ones(active.shape[1], bool)
-    act[np.isin(cell_case["cell"].geom_slot, np.unique(seg[b][seg[b] >= 0]))] = False
+    seen = np.unique(seg[b][seg[b] >= 0])
+    slot_active = ~np.isin(np.arange(cell_case["cell"].n_slots), seen)
+    act = np.asarray(geom_active(cell_case["cell"].geom_slot, jnp.asarray(slot_active)))
+    assert act[cell_case["cell"].geom_slot < 0].all()
     _, s2 = cell_case["single"](jax.random.key(0), xpos[b], xmat[b], size[b], act, tool[b], yaw[b])
     s2 = np.asarray(s2)
     assert not np.isin(s2, np.unique(seg[b][seg[b] >= 0])).any()

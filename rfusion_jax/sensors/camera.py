@@ -32,6 +32,7 @@ from rfusion_jax.sensors.raycast import Geoms, geoms_from_model, render_depth
 __all__ = [
     "Geoms",
     "add_d415_noise",
+    "geom_active",
     "geoms_from_cell",
     "geoms_from_model",
     "make_camera",
@@ -50,6 +51,19 @@ def geoms_from_cell(cell: Any) -> Geoms:
     slot = np.asarray(cell.geom_slot)
     table = np.asarray(m.geom_type) == 0  # plane
     return geoms_from_model(m, slot, geom_mask=(slot >= 0) | table)
+
+
+def geom_active(geom_slot: Any, slot_active: Any) -> Any:
+    """Per-geom active mask (..., ngeom) from per-slot ``slot_active`` (..., N) (Array API).
+
+    Static geoms (slot -1: the table) are always active.
+    """
+    from rfusion_jax.xp import xp_of
+
+    xp = xp_of(slot_active)
+    slot = np.asarray(geom_slot)
+    a = xp.asarray(slot_active)[..., np.maximum(slot, 0)]
+    return xp.where(xp.asarray(slot < 0), True, a)
 
 
 def seg_edges(seg: Any) -> Any:
