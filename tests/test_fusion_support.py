@@ -72,3 +72,29 @@ def round_trip(tag, tx, rx) -> np.ndarray:
     return (np.linalg.norm(tag - tx, axis=-1) + np.linalg.norm(tag - rx, axis=-1)).astype(
         np.float32
     )
+
+
+def random_scene(rng: np.random.Generator, cfg, kind: str):
+    """Boxes (B, 2, 3) standing on the table and a tag position (3,) for a scenario kind:
+    'hidden' (inside a box, below its top), 'top' (on a box top), 'table' (on the open table)."""
+    lo, hi = workspace_bounds(cfg.world)
+    z0 = cfg.world.table_height_m
+    n = int(rng.integers(3, 9))
+    c = rng.uniform(lo[:2] + 0.1, hi[:2] - 0.1, (n, 2))
+    half = rng.uniform(0.025, 0.08, (n, 2))
+    h = rng.uniform(0.03, 0.16, n)
+    boxes = np.zeros((n, 2, 3), np.float32)
+    boxes[:, 0, :2], boxes[:, 1, :2] = c - half, c + half
+    boxes[:, 0, 2], boxes[:, 1, 2] = z0, z0 + h
+    if kind == "table":
+        for _ in range(100):
+            xy = rng.uniform(lo[:2] + 0.03, hi[:2] - 0.03)
+            if not np.any(np.all((xy >= boxes[:, 0, :2]) & (xy <= boxes[:, 1, :2]), -1)):
+                break
+        tag = np.array([xy[0], xy[1], z0 + 0.003])
+    else:
+        b = boxes[0]
+        xy = rng.uniform(b[0, :2] + 0.005, b[1, :2] - 0.005)
+        z = b[1, 2] + 0.002 if kind == "top" else rng.uniform(z0 + 0.003, b[1, 2] - 0.01)
+        tag = np.array([xy[0], xy[1], z])
+    return boxes, tag.astype(np.float32)

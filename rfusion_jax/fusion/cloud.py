@@ -88,9 +88,24 @@ class Plane(NamedTuple):
     ok: Any  # () bool: fitted (False: the fallback plane was returned)
 
 
+def _noise_params(rf_cfg: Any) -> tuple[float, float, float]:
+    """(outlier_rate, sigma_m, outlier_halfwidth_m) of the level-1 noise model; a calibration
+    file, when set, is read through ``sensors.rf`` (NumPy-only) so both stages agree."""
+    if getattr(rf_cfg, "calibration_file", ""):
+        from rfusion_jax.sensors.rf import noise_params
+
+        s, q, h = noise_params(rf_cfg)
+        return float(q), float(s), float(h)
+    return (
+        float(rf_cfg.outlier_rate),
+        float(rf_cfg.noise_sigma_m),
+        float(rf_cfg.outlier_halfwidth_m),
+    )
+
+
 def outlier_tail_prob(t_m: float, rf_cfg: Any) -> float:
     """P(|round-trip error| > t) under the rf noise model (Gaussian core + uniform outliers)."""
-    q, s, h = rf_cfg.outlier_rate, rf_cfg.noise_sigma_m, rf_cfg.outlier_halfwidth_m
+    q, s, h = _noise_params(rf_cfg)
     core = math.erfc(t_m / (s * math.sqrt(2.0))) if s > 0 else float(t_m <= 0)
     out = max(0.0, 1.0 - t_m / h) if h > 0 else float(t_m <= 0)
     return (1.0 - q) * core + q * out

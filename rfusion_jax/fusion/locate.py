@@ -91,11 +91,14 @@ def locate(
     box_lo_m: Any = None,
     box_hi_m: Any = None,
     n_iters: int | None = None,
+    cand_mask: Any = None,
 ) -> Estimate:
     """Robust multi-start trilateration on the tx/rx spheroids.
 
     tx_m, rx_m (T, 3); range_m (T,) round trips (m); valid (T,) bool; starts_m (S, 3);
-    start_mask (S,) bool; box (3,) each (default: the workspace ± 5 cm).
+    start_mask (S,) bool; box (3,) each (default: the workspace ± 5 cm). ``cand_mask`` (V,)
+    (optional, the fusion candidates): a start that ends outside every candidate voxel pays
+    the cost of one rejected range when the starts are compared.
     """
     xp = xp_of(tx_m, rx_m, range_m, valid, starts_m, start_mask)
     fc = cfg.fusion
@@ -148,7 +151,12 @@ def locate(
     lam0 = xp.full((p0.shape[0],), 1e-2, dtype=xp.float32)
     p, _ = fori(xp, n_iters, body, (p0, lam0))
     r, _ = _residuals(xp, p, tx, rx, d)
-    cost = xp.where(smask, _cost(xp, r, wv, c, f32(xp, rej)), f32(xp, _BIG))
+    cost = _cost(xp, r, wv, c, f32(xp, rej))
+    if cand_mask is not None:
+        vi, inside = voxel_index(p, cfg)
+        in_cand = inside & xp.take(xp.asarray(cand_mask, dtype=xp.bool), vi)
+        cost = cost + xp.where(in_cand, 0.0, c * (rej - 0.5 * c))
+    cost = xp.where(smask, cost, f32(xp, _BIG))
     best = xp.argmin(cost)
     pos = xp.take(p, best, axis=0)
     res, jac = _residuals(xp, pos[None, :], tx, rx, d)
@@ -222,8 +230,9 @@ def locate_fused(
     prev_m: Any = None,
     prev_ok: Any = None,
 ) -> Estimate:
-    """RF-visual localization: starts at the cluster centers (+ the previous estimate), kept
-    inside the candidates' box, then the height limited to the nearby candidate columns."""
+    """RF-visual localization: starts at the cluster centers (+ the previous estimate, + the
+    workspace starts), kept inside the candidates' box, ending outside the candidates costs
+    one rejected range, then the height is limited to the nearby candidate columns."""
     xp = xp_of(tx_m, range_m, state.vis, clusters.centers_m)
     lo, hi, anyc = candidate_box(state, cfg)
     starts, smask = f32(xp, clusters.centers_m), clusters.mask
@@ -231,8 +240,11 @@ def locate_fused(
         pm = xp.asarray(True if prev_ok is None else prev_ok, dtype=xp.bool)
         starts = xp.concat([starts, f32(xp, prev_m)[None, :]], axis=0)
         smask = xp.concat([smask, pm[None]], axis=0)
-    e1 = locate(tx_m, rx_m, range_m, valid, starts, smask, cfg, lo, hi)
+    ws = f32(xp, workspace_starts(cfg))
+    starts = xp.concat([starts, ws], axis=0)
+    smask = xp.concat([smask, xp.ones((ws.shape[0],), dtype=xp.bool)], axis=0)
     _, mask = candidates(state, cfg)
+    e1 = locate(tx_m, rx_m, range_m, valid, starts, smask, cfg, lo, hi, cand_mask=mask)
     zlo, zhi = column_height_range(e1.pos_m, mask, cfg)
     has = zlo < zhi
     lo2 = xp.where(has, xp.stack([lo[0], lo[1], xp.maximum(lo[2], zlo)]), lo)
