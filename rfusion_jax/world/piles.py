@@ -69,15 +69,17 @@ def _contact_stats(d: Any, geom_slot: np.ndarray, active: jax.Array) -> tuple:
 
 
 @functools.lru_cache(maxsize=16)
-def _settle_fn(cell_id: int, cell: Cell, chunk: int, limit: int, rest_speed: float) -> Any:
-    """A jitted settle for one cell and schedule (compiled once per shape)."""
+def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
+    """A jitted settle for one cell and check interval; the step limit and the rest speed are
+    traced, so settling and timing fixed step counts share one compilation per batch shape."""
     mx = mjx_model(cell)
     dof_adr = cell.slot_dof_adr
     geom_slot = cell.geom_slot
 
     in_axes = scene_in_axes(mx)
 
-    def run(mb: Any, qpos0: jax.Array, active: jax.Array, radius: jax.Array):
+    def run(mb: Any, qpos0: jax.Array, active: jax.Array, radius: jax.Array, limit: jax.Array,
+            rest_speed: jax.Array):
         d0 = mjx.make_data(mx)
 
         def n_steps(m, d):
@@ -115,14 +117,17 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int, limit: int, rest_speed: flo
 
 
 def settle_mjx(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray,
-               obj_scale: np.ndarray, world_cfg: Any, max_steps: int | None = None
-               ) -> SettleResult:
-    """MJX drop-and-settle of S scenes (arguments as ``settle_c.settle_c``)."""
+               obj_scale: np.ndarray, world_cfg: Any, max_steps: int | None = None,
+               rest_speed_m_s: float | None = None) -> SettleResult:
+    """MJX drop-and-settle of S scenes (arguments as ``settle_c.settle_c``). With
+    ``rest_speed_m_s`` < 0 no scene ever rests: it steps exactly ``max_steps`` (timing)."""
     limit = world_cfg.settle_steps if max_steps is None else max_steps
-    chunk = max(1, min(world_cfg.settle_check_every, limit))
-    fn = _settle_fn(id(cell), cell, chunk, limit, float(world_cfg.rest_speed_m_s))
+    chunk = world_cfg.settle_check_every  # whole chunks: the limit rounds up to a multiple
+    rest_speed = world_cfg.rest_speed_m_s if rest_speed_m_s is None else rest_speed_m_s
+    fn = _settle_fn(id(cell), cell, chunk)
     mb, _ = batched_model(mjx_model(cell), fields)
     out = fn(mb, jnp.asarray(qpos0, jnp.float32), jnp.asarray(active),
-             jnp.asarray(slot_radius(cell, obj_scale), jnp.float32))
+             jnp.asarray(slot_radius(cell, obj_scale), jnp.float32), jnp.int32(limit),
+             jnp.float32(rest_speed))
     q, steps, rest, speed, pen, cpo = (np.asarray(x) for x in jax.device_get(out))
     return SettleResult(q.astype(np.float64), steps.astype(np.int64), rest, speed, pen, cpo)

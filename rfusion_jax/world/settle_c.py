@@ -95,14 +95,14 @@ def settle_c(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray, ob
     rest = np.zeros(S, bool)
     speed = np.full(S, np.inf)
     limit = world_cfg.settle_steps if max_steps is None else max_steps
-    chunk = max(1, min(world_cfg.settle_check_every, limit))
+    chunk = world_cfg.settle_check_every  # whole chunks: the limit rounds up to a multiple
     warm = np.zeros((S, base.nv))
     with rollout.Rollout(nthread=len(datas)) as runner:
         while True:
             todo = np.flatnonzero(~rest & (steps < limit))
             if todo.size == 0:
                 break
-            n = int(min(chunk, limit - steps[todo].min()))
+            n = chunk
             out, _ = runner.rollout([models[s] for s in todo], datas, state[todo], nstep=n,
                                     initial_warmstart=warm[todo])
             state[todo] = out[:, -1]

@@ -1,0 +1,197 @@
+"""``rfusion bench world``: MJX vs MuJoCo C pile physics, throughput and validity, one run.
+
+Figures (all on the same scenes, same run):
+
+* MJX world-steps/s at 1024, 4096, 16384 worlds (``--quick``: tiny), 35-object settled piles
+  (contact-rich: the hard case), compile time apart; an out-of-memory batch is skipped.
+* MuJoCo C world-steps/s with all host threads (``mujoco.rollout``) on the same piles.
+* Full drop-and-settle scenes/s, MJX (best batch) and MuJoCo C.
+* Lever study: contact caps, solver / line-search iterations, timestep; each with its MJX rate
+  and its validity against MuJoCo C settling the same initial states.
+* Validity (``validity_scenes``, ≥ 200 on a GPU): MJX vs MuJoCo C settled heights (mean,
+  p10/p50/p90), contacts per object, interpenetration, objects off the table; DESIGN
+  tolerances: 2 mm, 5 mm, 20 %, 5 mm, none off unless in C too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from rfusion_jax.common import print_table, write_bench
+
+
+def _cfg_with(cfg: Any, **world: Any) -> Any:
+    return cfg.replace(world=dataclasses.replace(cfg.world, **world))
+
+
+def _scenes(cfg: Any, n: int, seed: int) -> tuple:
+    from rfusion_jax.world.build import initial_qpos, rng_from
+    from rfusion_jax.world.sampling import training_scenes
+    from rfusion_jax.world.scene import build_cell, scene_model_fields
+
+    cell = build_cell(cfg)
+    init = training_scenes(cell, cfg, rng_from(seed), n)
+    fields = scene_model_fields(cell, init.obj_scale, init.obj_density, init.active)
+    return cell, init, fields, initial_qpos(cell, init.obj_pos, init.obj_quat)
+
+
+def _tile(x: np.ndarray, b: int) -> np.ndarray:
+    reps = -(-b // x.shape[0])
+    return np.concatenate([x] * reps)[:b]
+
+
+def _tile_fields(fields: dict, b: int) -> dict:
+    return {k: _tile(v, b) for k, v in fields.items()}
+
+
+def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
+    """MJX vs MuJoCo C on the same initial states: height stats (m), contacts, penetration."""
+    from rfusion_jax.world.build import poses_from_qpos
+
+    out = {}
+    zs = []
+    for r in (res_mjx, res_c):
+        pos, _ = poses_from_qpos(cell, r.qpos)
+        zs.append((pos[..., 2] - cell.table_height_m)[init.active])
+    off = []
+    for r in (res_mjx, res_c):
+        pos, _ = poses_from_qpos(cell, r.qpos)
+        o = (np.abs(pos[..., :2] - cell.table_center_xy_m) > cell.table_half_xy_m).any(-1)
+        off.append(o & init.active)
+    zm, zc = zs
+    out["height_mean_diff_mm"] = abs(zm.mean() - zc.mean()) * 1e3
+    for p in (10, 50, 90):
+        out[f"height_p{p}_diff_mm"] = abs(np.percentile(zm, p) - np.percentile(zc, p)) * 1e3
+    cm, cc = res_mjx.contacts_per_object.mean(), res_c.contacts_per_object.mean()
+    out["contacts_rel_diff"] = abs(cm - cc) / max(cc, 1e-9)
+    out["penetration_max_mm_mjx"] = float(res_mjx.max_penetration_m.max() * 1e3)
+    out["penetration_max_mm_c"] = float(res_c.max_penetration_m.max() * 1e3)
+    out["off_table_mjx_not_c"] = float((off[0] & ~off[1]).sum())
+    out["height_mean_mm_c"] = zc.mean() * 1e3
+    out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
+    out["at_rest_frac_c"] = float(res_c.at_rest.mean())
+    out["valid"] = float(out["height_mean_diff_mm"] <= 2 and all(
+        out[f"height_p{p}_diff_mm"] <= 5 for p in (10, 50, 90)) and out["contacts_rel_diff"] <= 0.2
+        and out["penetration_max_mm_mjx"] <= 5 and out["off_table_mjx_not_c"] == 0)
+    return out
+
+
+def _is_oom(e: Exception) -> bool:
+    t = str(e)
+    return "RESOURCE_EXHAUSTED" in t or "out of memory" in t.lower() or "OOM" in t
+
+
+def mjx_rate(cell: Any, fields: dict, qpos: np.ndarray, active: np.ndarray, scale: np.ndarray,
+             wcfg: Any, b: int, nstep: int) -> tuple[float, float]:
+    """(world-steps/s, first-call seconds incl. compile) of MJX for ``b`` worlds, ``nstep``."""
+    from rfusion_jax.world.piles import settle_mjx
+
+    f, q, a, s = _tile_fields(fields, b), _tile(qpos, b), _tile(active, b), _tile(scale, b)
+    t0 = time.perf_counter()
+    settle_mjx(cell, f, q, a, s, wcfg, max_steps=nstep, rest_speed_m_s=-1.0)
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    settle_mjx(cell, f, q, a, s, wcfg, max_steps=nstep, rest_speed_m_s=-1.0)
+    return b * nstep / (time.perf_counter() - t0), t_first
+
+
+def main(cfg: Any, args: Any) -> int:
+    from rfusion_jax.common import device_name, enable_compilation_cache
+    from rfusion_jax.world.piles import settle_mjx
+    from rfusion_jax.world.settle_c import settle_c, step_rate_c
+
+    enable_compilation_cache()
+    quick = bool(args.quick)
+    if quick:
+        cfg = _cfg_with(cfg, n_slots=4, n_objects=4, settle_steps=200, settle_check_every=50,
+                        object_types=("stress_ball", "chalk_box", "marker_pen"))
+        batches, nstep, n_valid, n_base = (8,), 50, 8, 8
+        levers: list[dict] = []
+    else:
+        batches, nstep, n_valid, n_base = (1024, 4096, 16384), 200, 256, 256
+        levers = [dict(max_geom_pairs=-1, max_contact_points=-1),
+                  dict(max_geom_pairs=32, max_contact_points=64),
+                  dict(max_geom_pairs=64, max_contact_points=128),
+                  dict(solver_iterations=2, ls_iterations=2),
+                  dict(solver_iterations=8, ls_iterations=8),
+                  dict(timestep_s=0.006)]
+    w = cfg.world
+    nthread = os.cpu_count() or 1
+    figures: dict = {}
+    extra: dict = {"levers": []}
+    # settled piles (contact-rich) as the timing state, from MuJoCo C
+    cell, init, fields, qpos0 = _scenes(cfg, n_base, seed=w.seed)
+    t0 = time.perf_counter()
+    res_c = settle_c(cell, fields, qpos0, init.active, init.obj_scale, w, nthread)
+    figures["c_settle_scenes_per_s"] = n_base / (time.perf_counter() - t0)
+    piles = res_c.qpos
+    figures["c_world_steps_per_s"] = step_rate_c(cell, fields, piles, nstep, nthread)
+    best = 0.0
+    for b in batches:
+        try:
+            rate, t_first = mjx_rate(cell, fields, piles, init.active, init.obj_scale, w, b,
+                                     nstep)
+        except Exception as e:  # noqa: BLE001 - OOM is reported, anything else re-raised
+            if not _is_oom(e):
+                raise
+            figures[f"mjx_world_steps_per_s_b{b}"] = 0.0
+            extra.setdefault("oom_batches", []).append(b)
+            continue
+        figures[f"mjx_world_steps_per_s_b{b}"] = rate
+        figures[f"mjx_first_call_s_b{b}"] = t_first
+        if rate > best:
+            best, best_b = rate, b
+    figures["mjx_world_steps_per_s_best"] = best
+    # full drop-and-settle throughput at the best batch (scenes tiled from the base set)
+    if best > 0:
+        bb = best_b
+        f, q = _tile_fields(fields, bb), _tile(qpos0, bb)
+        a, s = _tile(init.active, bb), _tile(init.obj_scale, bb)
+        t0 = time.perf_counter()
+        settle_mjx(cell, f, q, a, s, w)
+        figures["settle_scenes_per_s"] = bb / (time.perf_counter() - t0)
+    else:
+        figures["settle_scenes_per_s"] = figures["c_settle_scenes_per_s"]
+    # validity: MJX vs C from the same initial states
+    cell_v, init_v, fields_v, q_v = _scenes(cfg, n_valid, seed=w.seed + 1)
+    rc = settle_c(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w, nthread)
+    rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w)
+    val = validity(cell_v, init_v, rm, rc)
+    figures.update({f"validity_{k}": v for k, v in val.items()})
+    # levers: each setting's MJX rate (at the middle batch) and its validity
+    b_lever = batches[min(1, len(batches) - 1)]
+    for lev in levers:
+        cl = _cfg_with(cfg, **lev)
+        row: dict = {"setting": lev}
+        try:
+            c2, i2, f2, q2 = _scenes(cl, n_valid, seed=w.seed + 1)
+            r2c = settle_c(c2, f2, q2, i2.active, i2.obj_scale, cl.world, nthread)
+            row["mjx_world_steps_per_s"] = mjx_rate(c2, f2, r2c.qpos, i2.active, i2.obj_scale,
+                                                    cl.world, b_lever, nstep)[0]
+            r2m = settle_mjx(c2, f2, q2, i2.active, i2.obj_scale, cl.world)
+            row.update(validity(c2, i2, r2m, r2c))
+        except Exception as e:  # noqa: BLE001
+            if not _is_oom(e):
+                raise
+            row["oom"] = True
+        extra["levers"].append(row)
+    ratios = {"mjx_vs_mujoco_c": best / max(figures["c_world_steps_per_s"], 1e-9)}
+    config = {"quick": quick, "n_objects": w.n_objects, "n_slots": w.n_slots,
+              "batches": list(batches), "nstep": nstep, "validity_scenes": n_valid,
+              "host_threads": nthread, "max_geom_pairs": w.max_geom_pairs,
+              "max_contact_points": w.max_contact_points, "solver_iterations":
+              w.solver_iterations, "ls_iterations": w.ls_iterations, "timestep_s": w.timestep_s,
+              "settle_steps": w.settle_steps}
+    path = write_bench("world", figures, ratios, config, out_dir=args.out, extra=extra)
+    rows = [(k, float(v)) for k, v in figures.items()] + [("ratio mjx_vs_mujoco_c",
+                                                            ratios["mjx_vs_mujoco_c"])]
+    for r in extra["levers"]:
+        rows.append((f"lever {r['setting']}", f"{r.get('mjx_world_steps_per_s', 0):.4g} st/s, "
+                     f"valid={r.get('valid')} dmean={r.get('height_mean_diff_mm', 0):.2f}mm"))
+    print_table(f"bench world on {device_name()} -> {path}", rows)
+    return 0

@@ -1,0 +1,67 @@
+"""MJX settle and declutter on a tiny cell (one compilation for the whole module), checked
+against MuJoCo C on the same initial states."""
+
+import numpy as np
+import pytest
+
+from rfusion_jax.config import load_config
+
+TINY = ("world.n_slots=3", "world.n_objects=3", "world.object_types=[stress_ball, chalk_box]",
+        "world.settle_steps=1500", "world.settle_check_every=50", "world.batch_size=4",
+        "world.eval_distractors=[1, 2]")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    from rfusion_jax.world.build import initial_qpos, rng_from
+    from rfusion_jax.world.sampling import training_scenes
+    from rfusion_jax.world.scene import build_cell, scene_model_fields
+
+    cfg = load_config(overrides=list(TINY))
+    cell = build_cell(cfg)
+    init = training_scenes(cell, cfg, rng_from(5), 4)
+    fields = scene_model_fields(cell, init.obj_scale, init.obj_density, init.active)
+    return cfg, cell, init, fields, initial_qpos(cell, init.obj_pos, init.obj_quat)
+
+
+@pytest.fixture(scope="module")
+def settled(tiny):
+    from rfusion_jax.world.piles import settle_mjx
+    from rfusion_jax.world.settle_c import settle_c
+
+    cfg, cell, init, fields, q0 = tiny
+    rm = settle_mjx(cell, fields, q0, init.active, init.obj_scale, cfg.world)
+    rc = settle_c(cell, fields, q0, init.active, init.obj_scale, cfg.world)
+    return rm, rc
+
+
+def test_mjx_settle_is_finite_and_at_rest(tiny, settled):
+    cfg, cell, init, _, _ = tiny
+    rm, _ = settled
+    assert np.isfinite(rm.qpos).all()
+    assert rm.at_rest.all() and (rm.max_speed_m_s < cfg.world.rest_speed_m_s).all()
+    assert (rm.steps <= cfg.world.settle_steps).all() and (rm.steps > 0).all()
+    assert rm.max_penetration_m.max() < 0.005
+
+
+def test_mjx_agrees_with_mujoco_c(tiny, settled):
+    from rfusion_jax.bench.world import validity
+
+    _, cell, init, _, _ = tiny
+    rm, rc = settled
+    v = validity(cell, init, rm, rc)
+    assert v["height_mean_diff_mm"] <= 2.0 and v["height_p50_diff_mm"] <= 5.0, v
+    assert v["contacts_rel_diff"] <= 0.5 and v["off_table_mjx_not_c"] == 0, v
+
+
+def test_mjx_declutter_resettles(tiny, settled):
+    from rfusion_jax.world.bank import declutter, make_bank
+    from rfusion_jax.world.build import _bank_arrays
+
+    cfg, cell, init, _, _ = tiny
+    bank = make_bank(**_bank_arrays(cell, init, settled[1]))
+    out = declutter(cfg, bank, np.arange(4), np.zeros(4, int), cell=cell, backend="mjx")
+    assert not out.active[:, 0].any() and out.active[:, 1:].all()
+    assert np.isfinite(out.obj_pos).all() and out.at_rest.all()
+    z = out.obj_pos[:, 1:, 2]
+    assert (z > 0).all() and (z < 0.2).all()
