@@ -387,6 +387,52 @@ class EvalConfig:
                                0.0, 2.0)
     experiments: tuple = _f(("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14",
                              "table1", "table2"), "experiments to run")
+    policy_rf_only: str = _f("", "RL-no-vision policy (trained with train.feature_mask=rf_only): "
+                             ".npz or run folder; empty: that ablation is reported as missing")
+    bank: str = _f("", "evaluation pile bank (.npz, §7 scenes); empty: build eval.n_scenes "
+                   "scenes (seed eval.seed) into the report folder")
+    n_scenes: int = _f(200, "evaluation scenes built when eval.bank is empty (cycled over the "
+                       "five scenario types; trials reuse them with new poses and noise)",
+                       5, 1 << 24)
+    batch_size: int = _f(256, "trials per jitted batch", 1, 1 << 22)
+    square_m: float = _f(0.6, "no-RL-vision: the paper's '0.6 m square' (§9.2b)", 0.01, 2.0)
+    square_reading: str = _f("diagonal", "square_m is the square's diagonal (DESIGN: reproduces "
+                             "the paper's travel) or its side; the report shows both",
+                             choices=("diagonal", "side"))
+    stop_moves_cm: tuple = _f((1.0, 4.0, 6.0), "Fig. 9: stop-rule X values (cm)")
+    stop_counts: tuple = _f((2, 3), "Fig. 9: stop-rule k values (consecutive estimates)")
+    fig10_errors_cm: tuple = _f((1.0, 2.0, 4.0, 8.0), "Fig. 10: injected localization errors "
+                                "(cm), in a random horizontal direction")
+    table1_angles_deg: tuple = _f((0.0, 30.0, 60.0, 90.0, 120.0, 150.0), "Table 1: tag dipole "
+                                  "angles from world x (deg)")
+    mask_radius_m: float = _f(0.05, "grasp attention mask radius around the estimate (m) "
+                              "(§6.3 '5 cm circular mask', read as a radius)", 0.001, 1.0)
+    finger_half_open_m: float = _f(0.04, "grasp quality: finger offset from the grasp center "
+                                   "(m); Robotiq 2F-85 opens 8.5 cm", 0.005, 0.2)
+    grasp_clearance_m: float = _f(0.02, "grasp quality: height the center stands above both "
+                                  "fingers' surface for full clearance (m)", 0.001, 0.5)
+    grasp_flat_m: float = _f(0.02, "grasp quality: 3x3 height range that scores 1/e (m)",
+                             0.001, 0.5)
+    grasp_fail_min: float = _f(0.1, "chance a grasp of quality 1 holds nothing", 0.0, 1.0)
+    grasp_fail_max: float = _f(0.5, "chance a grasp of quality 0 holds nothing", 0.0, 1.0)
+    grasp_fail_power: float = _f(1.0, "fail chance = min + (max - min) (1 - quality)^power",
+                                 0.01, 100.0)
+    abort_after: int = _f(3, "abort after this many consecutive grasps that hold nothing (§9.5)",
+                          1, 100)
+    max_picks: int = _f(15, "grasp attempts per trial before it counts as failed", 1, 1000)
+    moved_tol_m: float = _f(0.02, "a target whose tag moved more than this after a pick is "
+                            "re-localized (§5 'Recovering from errors') (m)", 0.0, 1.0)
+
+    def validate(self) -> None:
+        known = ("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14", "table1", "table2")
+        bad = [e for e in self.experiments if e not in known]
+        if bad:
+            raise ConfigError(f"eval.experiments has unknown {bad}; choose from {list(known)}")
+        if self.grasp_fail_min > self.grasp_fail_max:
+            raise ConfigError("eval.grasp_fail_min must be ≤ eval.grasp_fail_max")
+        if not self.stop_moves_cm or not self.stop_counts or not self.fig10_errors_cm:
+            raise ConfigError("eval.stop_moves_cm, eval.stop_counts and eval.fig10_errors_cm "
+                              "must not be empty")
 
 
 @dataclass(frozen=True)
