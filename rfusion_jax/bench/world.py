@@ -24,6 +24,8 @@ import numpy as np
 
 from rfusion_jax.common import print_table, write_bench
 
+TIME_BUDGET_S = 420.0  # levers start only while the run is younger than this (10-min runs)
+
 
 def _cfg_with(cfg: Any, **world: Any) -> Any:
     return cfg.replace(world=dataclasses.replace(cfg.world, **world))
@@ -101,6 +103,7 @@ def mjx_rate(cell: Any, fields: dict, qpos: np.ndarray, active: np.ndarray, scal
 
 
 def main(cfg: Any, args: Any) -> int:
+    """Run the world benchmark (``--quick``: a tiny cell on CPU) and write its JSON."""
     from rfusion_jax.common import device_name, enable_compilation_cache
     from rfusion_jax.world.piles import settle_mjx
     from rfusion_jax.world.settle_c import settle_c, step_rate_c
@@ -110,16 +113,19 @@ def main(cfg: Any, args: Any) -> int:
     if quick:
         cfg = _cfg_with(cfg, n_slots=4, n_objects=4, settle_steps=200, settle_check_every=50,
                         object_types=("stress_ball", "chalk_box", "marker_pen"))
-        batches, nstep, n_valid, n_base = (8,), 50, 8, 8
+        batches, nstep, n_base = (8,), 50, 8
         levers: list[dict] = []
     else:
-        batches, nstep, n_valid, n_base = (1024, 4096, 16384), 200, 256, 256
+        batches, nstep, n_base = (1024, 4096, 16384), 200, 256
         levers = [dict(max_geom_pairs=-1, max_contact_points=-1),
                   dict(max_geom_pairs=32, max_contact_points=64),
                   dict(max_geom_pairs=64, max_contact_points=128),
                   dict(solver_iterations=2, ls_iterations=2),
                   dict(solver_iterations=8, ls_iterations=8),
                   dict(timestep_s=0.006)]
+    # validity and the levers settle one batch of the smallest size: no extra compilations
+    n_valid = batches[0]
+    t_start = time.perf_counter()
     w = cfg.world
     nthread = os.cpu_count() or 1
     figures: dict = {}
@@ -163,11 +169,15 @@ def main(cfg: Any, args: Any) -> int:
     rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w)
     val = validity(cell_v, init_v, rm, rc)
     figures.update({f"validity_{k}": v for k, v in val.items()})
-    # levers: each setting's MJX rate (at the middle batch) and its validity
-    b_lever = batches[min(1, len(batches) - 1)]
+    # levers: each setting's MJX rate and validity at the smallest batch (one compile each)
+    b_lever = batches[0]
     for lev in levers:
         cl = _cfg_with(cfg, **lev)
         row: dict = {"setting": lev}
+        if time.perf_counter() - t_start > TIME_BUDGET_S:
+            row["skipped"] = f"time budget {TIME_BUDGET_S} s spent"
+            extra["levers"].append(row)
+            continue
         try:
             c2, i2, f2, q2 = _scenes(cl, n_valid, seed=w.seed + 1)
             r2c = settle_c(c2, f2, q2, i2.active, i2.obj_scale, cl.world, nthread)
