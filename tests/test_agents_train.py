@@ -83,6 +83,11 @@ def test_same_seed_same_params_seeds_differ_vmapped_equal_alone(cfg, tr1, tr2):
     ):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     assert int(a.n_updates[0]) > 0 and int(a.step[0]) == tr2.total_vec_steps
+    # the whole run as one jitted program equals the chunk-by-chunk run
+    whole, m = tr1.train(dqn.agent_keys(3, 1, first=1), hp1)
+    assert m["loss"].shape == (tr1.sizes.n_chunks, 1, tr1.sizes.chunk_len)
+    for x, y in zip(_leaves(whole.params), _leaves(alone.params), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
 def test_resume_is_bit_exact(cfg, env, tr1, tmp_path):
