@@ -51,6 +51,7 @@ BENCHES: dict[str, str] = {
     "sensors": "rfusion_jax.bench.sensors",
     "env": "rfusion_jax.bench.env",
     "train": "rfusion_jax.bench.train",
+    "fusion": "rfusion_jax.bench.fusion",
 }
 
 

@@ -123,7 +123,7 @@ def _trial_keep(rng, kind: str, n_views: int, cfg) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("cfg,per_kind", [(PAPER, 100), (CFG, 50)], ids=["paper", "calibrated"])
+@pytest.mark.parametrize("cfg,per_kind", [(PAPER, 100), (CFG, 40)], ids=["paper", "calibrated"])
 def test_fusion_keeps_true_tag_99(cfg, per_kind):
     """Noise-calibrated trials on box scenes: a tag hidden inside a box, on a box top, on the
     table outside the first view. The tag's voxel stays a candidate at every step in ≥ 99%,

@@ -227,7 +227,12 @@ def observe(
     d = xp.where(xp.isfinite(d) & (d > 0), d, xp.full(d.shape, _BIG, dtype=xp.float32))
     dmin = _min_filter(xp, d, s.filt_r).reshape(-1)
     c = f32(xp, s.centers)
-    q = (c - f32(xp, cam_pos_m)[None, :]) @ f32(xp, cam_rot)
+    rot = f32(xp, cam_rot)
+    rel = c - f32(xp, cam_pos_m)[None, :]
+    # Camera coordinates Rᵀ(c − o), written out: a K=3 matmul batched over envs would be
+    # lowered to a GEMM with a (B, V, 3) output instead of one fused elementwise kernel.
+    q = [rel[:, 0] * rot[0, i] + rel[:, 1] * rot[1, i] + rel[:, 2] * rot[2, i] for i in range(3)]
+    q = xp.stack(q, axis=-1)
     qz = q[:, 2]
     front = qz > 1e-3
     qz_safe = xp.where(front, qz, xp.ones_like(qz))

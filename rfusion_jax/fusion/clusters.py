@@ -27,9 +27,10 @@ class Clusters(NamedTuple):
 
 
 def _sqdist(xp: Any, p: Any, c: Any) -> Any:
-    """(P, 3), (k, 3) → (P, k) squared distances."""
-    d = p[:, None, :] - c[None, :, :]
-    return xp.sum(d * d, axis=-1)
+    """(P, 3), (k, 3) → (P, k) squared distances, one fused column per center (no (P, k, 3)
+    intermediate: under vmap over many envs that would not fit)."""
+    cols = [xp.sum((p - c[j][None, :]) ** 2, axis=-1) for j in range(c.shape[0])]
+    return xp.stack(cols, axis=-1)
 
 
 def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any = None) -> Clusters:
@@ -66,10 +67,13 @@ def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any =
 
     def step(_: Any, c: Any) -> Any:
         a = assign(c)
-        onehot = xp.astype(a[:, None] == xp.arange(k)[None, :], xp.float32) * mf[:, None]
-        cnt = xp.sum(onehot, axis=0)
-        s = xp.matrix_transpose(onehot) @ p
-        return xp.where(cnt[:, None] > 0, s / xp.maximum(cnt, 1.0)[:, None], c)
+        rows = []
+        for j in range(k):  # masked sums per cluster: fused reductions, no (P, k) one-hot
+            w = xp.where(a == j, mf, 0.0)
+            cnt = xp.sum(w)
+            sj = xp.sum(p * w[:, None], axis=0)
+            rows.append(xp.where(cnt > 0, sj / xp.maximum(cnt, 1.0), c[j]))
+        return xp.stack(rows, axis=0)
 
     c = fori(xp, n_iters, step, c0)
     a = assign(c)
