@@ -44,6 +44,7 @@ COMMANDS: dict[str, _Cmd] = {
     "scenes": ("rfusion_jax.world.bank_cli", "build a pile bank (drop-and-settle) with plots",
                _scenes_args),
     "train": ("rfusion_jax.agents.train_cli", "train the DQN policy", _train_args),
+    "eval": ("rfusion_jax.eval.cli", "run the paper's experiments, write a report", _no_args),
     "sweep": ("rfusion_jax.agents.sweep_cli", "run a config sweep (vmapped variants, jobs, Ray)",
               lambda p: importlib.import_module("rfusion_jax.agents.sweep_cli").add_args(p)),
 }
