@@ -46,15 +46,24 @@ QUICK = [
 def array_rollout(cfg: Any, env: Any, n_episodes: int) -> Any:
     """Jitted ``rollout(None, key) -> metrics`` of the 9-point array baseline (§9.2a).
 
-    Uses ``eval.baselines.array_policy`` with the env's absolute-pose step (stop rule off, the
-    episode forced to end on the last array point). Same key → same scenes as the policy's
+    The k-th point is ``eval.baselines.array_target`` (serpentine order nearest the initial
+    pose, clipped above the pile); the env's absolute-pose step visits it with the stop rule
+    off and ends the episode on the last point. Same key → same scenes as the policy's
     evaluation.
     """
-    from rfusion_jax.eval.baselines import N_ARRAY_POINTS, array_policy
+    import jax.numpy as jnp
 
-    pol = array_policy(cfg)
-    step = lambda state, act: env.step_to(state, act[0], allow_stop=False, force_stop=act[1])  # noqa: E731
-    policy = lambda params, states, key: jax.vmap(pol)(states)  # noqa: E731
+    from rfusion_jax.eval.baselines import N_ARRAY_POINTS, array_target
+
+    def policy(params: Any, states: Any, key: jax.Array) -> tuple:
+        d = states.data
+        k = d.n_vantage - 1  # the reset measured vantage point 1 at the initial pose
+        target = array_target(cfg, d.init_pos_m, k, d.scene.pile_top_m, jnp)
+        return target, k >= N_ARRAY_POINTS - 1
+
+    def step(state: Any, act: tuple) -> Any:
+        return env.step_to(state, act[0], allow_stop=False, force_stop=act[1])
+
     return make_rollout(env, policy, n_episodes, N_ARRAY_POINTS, step=step)
 
 
@@ -69,11 +78,14 @@ def _meets(ev: dict, array: dict) -> tuple[bool, float, float]:
     return (ratio <= TRAVEL_RATIO and err_cm <= ERROR_CM), ratio, err_cm
 
 
-def _seeds_wall(cfg: Any, env: Any, n_chunks: int) -> dict:
-    """Wall time of ``n_chunks`` chunks with 1 and with 16 vmapped seeds (compiled first)."""
+def _seeds_wall(cfg: Any, env: Any, n_chunks: int, tr1: dqn.Trainer | None = None) -> dict:
+    """Wall time of ``n_chunks`` chunks with 1 and with 16 vmapped seeds (compiled first).
+
+    ``tr1``: an already compiled one-seed trainer of the same config to reuse.
+    """
     out = {}
     for n in (1, 16):
-        tr = dqn.make_train(cfg, env, n_agents=n)
+        tr = tr1 if (n == 1 and tr1 is not None) else dqn.make_train(cfg, env, n_agents=n)
         state = tr.init(dqn.agent_keys(cfg.train.seed, n), tr.default_hparams())
         t0 = time.perf_counter()
         state, m = tr.run_chunk(state)
@@ -115,12 +127,16 @@ def main(cfg: Any, args: Any) -> int:
     )
     eval_every = max(1, tr.sizes.n_chunks // 8)
     reached, wall_to_target, steps_to_target, ev, train_s = False, -1.0, -1, None, 0.0
+    first_chunk_s = 0.0
     history = []
     for c in range(tr.sizes.n_chunks):
         tc0 = time.perf_counter()
         state, m = tr.run_chunk(state)
         jax.block_until_ready(m)
-        train_s += time.perf_counter() - tc0
+        if c == 0:
+            first_chunk_s = time.perf_counter() - tc0  # compile + one chunk
+        else:
+            train_s += time.perf_counter() - tc0
         if (c + 1) % eval_every and c + 1 != tr.sizes.n_chunks:
             continue
         params = jax.tree.map(lambda x: x[0], state.params)
@@ -140,7 +156,7 @@ def main(cfg: Any, args: Any) -> int:
             reached, wall_to_target, steps_to_target = True, time.perf_counter() - t_start, steps
             break
     _, ratio, err_cm = _meets(ev, array)
-    seeds = _seeds_wall(cfg, env, n_chunks=1 if quick else 2)
+    seeds = _seeds_wall(cfg, env, n_chunks=1 if quick else 2, tr1=tr)
     figures = {
         "wall_s_to_target": wall_to_target,
         "target_reached": float(reached),
@@ -151,7 +167,10 @@ def main(cfg: Any, args: Any) -> int:
         "policy_success_mean": ev.get("success_mean", -1.0),
         "array_travel_m_median": array["travel_m_median"],
         "array_error_cm_median": 100.0 * array["error_m_median"],
-        "train_env_steps_per_s": history[-1]["env_steps"] / max(train_s, 1e-9),
+        "train_env_steps_per_s": (
+            (c * tr.sizes.env_steps_per_chunk) / train_s if c > 0 else -1.0
+        ),  # after the first chunk (compile excluded)
+        "compile_and_first_chunk_s": first_chunk_s,
         "bank_s": bank_s,
         "array_eval_s": array_s,
         "eval_episodes": float(n_eval),
