@@ -1,21 +1,25 @@
-# The small default run: the README's main job, a few minutes on a 2-core laptop CPU.
+# The small default run: the README's main job, a few minutes on a 2-core laptop CPU
+# (about 20 env-steps/s there with the full sensing and fusion per step, plus ~2-3 min of
+# compilation on a first run; later runs hit the persistent compilation cache).
 # `rfusion train --config configs/train/default.yaml` (add `--resume` to continue a killed run).
 # Every key of `train` is listed with a comment; `rfusion config --keys` prints their ranges.
 base: ../default.yaml
+world:
+  n_scenes: 48           # training scenes built into the run folder (§6.2 uses 200: ~3 min here)
 train:
-  n_envs: 32             # parallel envs (vmapped; sharded over train.n_devices)
-  total_steps: 40000     # env steps in total (all envs): 1250 vectorized steps
-  chunk_steps: 2048      # env steps per jitted chunk: one log line and checkpoint each
-  buffer_size: 20000     # replay capacity in transitions (625 rows of 32 envs)
-  min_buffer: 2000       # transitions stored before learning starts
+  n_envs: 16             # parallel envs (vmapped; sharded over train.n_devices)
+  total_steps: 6144      # env steps in total (all envs): 384 vectorized steps (paper: 11000)
+  chunk_steps: 768       # env steps per jitted chunk: one log line and checkpoint each
+  buffer_size: 6144      # replay capacity in transitions (384 rows of 16 envs): keeps all
+  min_buffer: 768        # transitions stored before learning starts
   batch_size: 128        # §6.3: minibatch 128
-  updates_per_step: 1    # gradient updates per vectorized env step (replay ratio 128/32 = 4)
+  updates_per_step: 1    # gradient updates per vectorized env step (replay ratio 128/16 = 8)
   lr: 0.001              # Adam step size
   gamma: 0.9             # §6.3: discount 0.9
   eps_start: 1.0         # ε-greedy: start fully random
   eps_end: 0.05          # ε after the decay
   eps_decay_frac: 0.5    # ε decays linearly over the first half of training
-  target_period: 250     # gradient updates between target-network syncs
+  target_period: 100     # gradient updates between target-network syncs
   hidden: [256, 256]     # Q-network MLP widths
   double_dqn: true       # double-DQN targets (online argmax, target value)
   max_grad_norm: 10.0    # gradient clipping by global norm
@@ -24,5 +28,9 @@ train:
   feature_mask: all      # features the policy sees: all, or rf_only (RL-no-vision ablation)
   n_devices: 1           # devices the envs are sharded over (0: all local devices)
   checkpoint_every: 1    # chunks between checkpoints
-  eval_episodes: 256     # greedy episodes on held-out scenes at the end of the run
+  eval_episodes: 128     # greedy episodes on held-out scenes at the end of the run
+  bank: ""               # training pile bank (.npz from `rfusion scenes`); empty: build one
+  eval_bank: ""          # held-out §7 pile bank; empty: build train.eval_scenes scenes
+  eval_scenes: 16        # held-out scenes built when eval_bank is empty
+  reset_frac: 0.25       # at most 25% of envs start a new scene per step (BatchedAutoReset)
   out_dir: runs/default  # run folder: config, metrics.jsonl, checkpoints, curves.png, policy

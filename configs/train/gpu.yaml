@@ -25,4 +25,8 @@ train:
   n_devices: 0            # 0: shard the envs over all local devices
   checkpoint_every: 4     # chunks between checkpoints
   eval_episodes: 1024     # greedy episodes on held-out scenes at the end
+  bank: ""                # training pile bank (.npz from `rfusion scenes`); empty: build world.n_scenes
+  eval_bank: ""           # held-out §7 pile bank; empty: build train.eval_scenes scenes
+  eval_scenes: 64         # held-out scenes built when eval_bank is empty
+  reset_frac: 0.25        # at most 25% of envs start a new scene per step (BatchedAutoReset)
   out_dir: runs/gpu       # run folder

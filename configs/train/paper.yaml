@@ -26,4 +26,8 @@ train:
   n_devices: 1           # one env cannot be split over devices
   checkpoint_every: 4    # chunks between checkpoints (2000 env steps)
   eval_episodes: 1000    # greedy episodes on held-out scenes at the end (§7-style scenes)
+  bank: ""                # training pile bank (.npz from `rfusion scenes`); empty: build world.n_scenes
+  eval_bank: ""           # held-out §7 pile bank; empty: build train.eval_scenes scenes
+  eval_scenes: 32         # held-out scenes built when eval_bank is empty
+  reset_frac: 1.0        # 1: AutoReset (one env: nothing to batch)
   out_dir: runs/paper    # run folder: config, metrics.jsonl, checkpoints, curves.png, policy
