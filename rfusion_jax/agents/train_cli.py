@@ -75,13 +75,15 @@ def run_training(
     max_chunks: int | None = None,
     eval_env: Any = None,
     inject: Any = None,
+    keys: Any = None,
 ) -> RunResult:
     """Train under ``cfg`` on ``env``; see the module docstring for the run folder.
 
     ``max_chunks``: stop after this many chunks of this call (simulates a killed run).
     ``eval_env``: env over held-out scenes for the final greedy evaluation (skipped if None or
     ``train.eval_episodes`` is 0). ``inject(state, chunk) -> state``: test hook applied before
-    each chunk (e.g. to inject a NaN).
+    each chunk (e.g. to inject a NaN). ``hparams``/``keys``: per-agent hyperparameters and keys
+    (default: the config's, ``agent_keys(train.seed, n_agents)``), e.g. for vmapped sweeps.
     """
     out = Path(out_dir or cfg.train.out_dir)
     ck_dir = out / "checkpoints"
@@ -105,7 +107,8 @@ def run_training(
                 "that run, or set train.out_dir to a new folder"
             )
         hp = tr.default_hparams() if hparams is None else hparams
-        state = tr.init(dqn.agent_keys(cfg.train.seed, tr.n_agents), hp)
+        keys = dqn.agent_keys(cfg.train.seed, tr.n_agents) if keys is None else keys
+        state = tr.init(keys, hp)
         start, records, last = 0, [], None
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(metrics_path, "")
