@@ -1,0 +1,35 @@
+# The full paper suite (§8-§9 in simulation): `rfusion eval --config configs/eval/paper.yaml
+# eval.policy=runs/paper [eval.policy_rf_only=runs/paper-rf-only]` on one GPU.
+# Writes reports/paper/: REPORT.md, figures, results.npz, tables.json, summary.json.
+# World, sensors, fusion and env keep the defaults (the settings the paper policy is trained
+# with, configs/train/paper.yaml); change them only together with the policy.
+base: ../default.yaml
+eval:
+  n_trials: 1000          # trials per cell: per scenario type (main runs, Table 2, Fig. 14),
+                          # per tag angle and variant (Table 1), per injected error (Fig. 10)
+  seed: 1                 # evaluation seed: scenes and trials never seen in training
+  policy: ""              # RFusion policy: run folder or policy.npz (required)
+  policy_rf_only: ""      # RL-no-vision policy (train.feature_mask=rf_only); empty: not run
+  bank: ""                # §7 evaluation bank; empty: build n_scenes into out_dir once
+  n_scenes: 500           # evaluation scenes (cycled over the 5 types: 100 each)
+  out_dir: reports/paper  # the committed report
+  batch_size: 1000        # trials per jitted batch (env state ~1 MB per trial)
+  array_span_xy_m: [0.40, 0.55]   # §9.2a: 55 x 40 cm, long side along the workspace's y
+  array_height_m: 0.50            # the array's fixed tool height above the table
+  square_m: 0.6                   # §9.2b: the no-RL-vision square
+  square_reading: diagonal        # DESIGN: 0.6 m as the diagonal; the report shows both
+  stop_moves_cm: [1.0, 4.0, 6.0]  # Fig. 9: X
+  stop_counts: [2, 3]             # Fig. 9: k
+  fig10_errors_cm: [1.0, 2.0, 4.0, 8.0]                      # Fig. 10 (§8.3)
+  table1_angles_deg: [0.0, 30.0, 60.0, 90.0, 120.0, 150.0]   # Table 1 (§9.4)
+  mask_radius_m: 0.05             # §6.3: 5 cm circular attention mask, read as a radius
+  finger_half_open_m: 0.04        # grasp quality: Robotiq 2F-85 fingers ±4 cm
+  grasp_clearance_m: 0.02         # grasp quality: 2 cm clearance under the fingers scores 1
+  grasp_flat_m: 0.02              # grasp quality: 3x3 height range scoring 1/e
+  grasp_fail_min: 0.1             # grasp holds nothing: chance at quality 1 ...
+  grasp_fail_max: 0.5             # ... and at quality 0 (GG-CNN-like misses; see REPORT.md)
+  grasp_fail_power: 1.0
+  abort_after: 3                  # §9.5: abort after 3 consecutive grasps holding nothing
+  max_picks: 15                   # attempts before a trial counts as failed
+  moved_tol_m: 0.02               # re-localize when the target moved more than this
+  experiments: [fig8, fig9, fig10, fig11, fig12, fig13, fig14, table1, table2]

@@ -1,0 +1,324 @@
+"""The paper's experiments (§8, §9) in simulation, as runs over batched trials.
+
+A *trial* is (evaluation scene, key): the key fixes the initial pose and every sensor draw, so
+all policies of a run face the same initial conditions (§9.2a: "each experimental trial
+mirroring the same initial conditions"). Runs (``run_suite``):
+
+* ``main``: RFusion, the array baseline, no-RL-vision (diagonal and side readings of the
+  0.6 m square) and RL-no-vision on ``eval.n_trials`` trials per scenario type
+  (Fig. 11, 12, 13; retrieval after RFusion's localization: Fig. 14, Table 2);
+* ``fixed13``: RFusion with the stop rule off for 13 vantage points; Fig. 8 reads every prefix
+  and Fig. 9 applies the six stop rules to the prefixes (the policy never sees the stop rule,
+  so a stopped episode is a prefix of this one);
+* ``table1``: RFusion with and without the orientation module (``env.max_rotations=0``) on
+  scenes whose target tag is turned to 0-150°;
+* ``fig10``: retrieval on LOS scenes from the true tag plus an injected error of 1-8 cm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfusion_jax import fusion
+from rfusion_jax.common import progress
+from rfusion_jax.env.core import grasp_point, tag_offset
+from rfusion_jax.eval import policies as P
+from rfusion_jax.eval.retrieval import OUTCOMES, retrieve
+from rfusion_jax.world.bank import PileBank
+from rfusion_jax.world.sampling import SCENARIOS, fix_tag_orientation
+
+MAIN_RUNS = ("rfusion", "array", "no_rl_vision", "no_rl_vision_side", "rl_no_vision")
+
+
+@dataclass
+class Context:
+    """What every experiment needs: config, cell, evaluation bank, envs, jitted functions and
+    the policies' parameters (``have``: which learned kinds have a policy file)."""
+
+    cfg: Any
+    cell: Any
+    bank: PileBank
+    env: Any
+    params: Any
+    have: dict
+    notes: list = field(default_factory=list)
+    _fns: dict = field(default_factory=dict)
+
+    def env_for(self, name: str) -> Any:
+        """``default`` or ``no_rotation`` (the orientation module off: ``env.max_rotations=0``)."""
+        if name == "default":
+            return self.env
+        if name not in self._fns:
+            from rfusion_jax.env import make_env
+
+            cfg = dataclasses.replace(self.cfg, env=dataclasses.replace(self.cfg.env,
+                                                                        max_rotations=0))
+            self._fns[name] = make_env(cfg, self.bank, self.cell)
+        return self._fns[name]
+
+    def localize_fn(self, name: str = "default") -> Any:
+        k = f"loc/{name}"
+        if k not in self._fns:
+            self._fns[k] = P.make_localize(self.env_for(name))
+        return self._fns[k]
+
+    def grasp_fn(self) -> Any:
+        if "grasp" not in self._fns:
+            from rfusion_jax.eval.grasp import make_grasp
+
+            self._fns["grasp"] = make_grasp(self.env)
+        return self._fns["grasp"]
+
+
+def trial_keys(seed: int, tag: int, n: int) -> jax.Array:
+    """``n`` trial keys of run ``tag`` (runs with the same tag share initial conditions)."""
+    return jax.random.split(jax.random.fold_in(jax.random.key(int(seed)), int(tag)), n)
+
+
+def _tables(ctx: Context, bank: PileBank) -> dict:
+    from rfusion_jax.env.retrieval import bank_tables
+
+    return bank_tables(ctx.cfg, bank, ctx.cell)
+
+
+def localize(ctx: Context, tables: dict, idx: np.ndarray, target: np.ndarray, keys: jax.Array,
+             kind: str, allow_stop: bool = True, half_side_m: float = 0.0,
+             env_name: str = "default", init_pos_m: np.ndarray | None = None,
+             use_init: np.ndarray | None = None, desc: str = "") -> dict:
+    """Localize trials (scene rows ``idx`` of ``tables``, targets, keys) with one policy kind,
+    in batches of ``eval.batch_size`` (the last one padded); returns (n, ...) arrays plus the
+    scene's tag pose (``tag_pos_m``, ``tag_axis``, ``tag_width_axis``) and ``scenario``."""
+    fn = ctx.localize_fn(env_name)
+    n = int(np.asarray(idx).size)
+    b = int(ctx.cfg.eval.batch_size)
+    parts = []
+    starts = list(range(0, n, b))
+    for s in progress(starts, total=len(starts), desc=desc or f"localize {kind}"):
+        ix = np.arange(s, min(s + b, n))
+        ix = np.concatenate([ix, np.full(b - ix.size, ix[0])]) if ix.size < b else ix
+        scenes = P.gather_scenes(tables, np.asarray(idx)[ix], np.asarray(target)[ix])
+        out = P.run_localize(
+            fn, ctx.params, scenes, keys[jnp.asarray(ix)], np.full(b, P.KIND_ID[kind]),
+            np.full(b, allow_stop), np.full(b, half_side_m, np.float32),
+            None if init_pos_m is None else init_pos_m[ix],
+            None if use_init is None else use_init[ix])
+        out.update(tag_pos_m=scenes.tag_pos_m, tag_axis=scenes.tag_axis,
+                   tag_width_axis=scenes.tag_width_axis, scenario_id=scenes.scenario)
+        parts.append({k: v[: min(b, n - s)] for k, v in out.items()})
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def main_trials(ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+    """Scene index and target of the main run: ``eval.n_trials`` per scenario type present in
+    the bank (scenes of each type cycled)."""
+    sc = ctx.bank.scenario
+    idx = []
+    for s in range(len(SCENARIOS)):
+        rows = np.flatnonzero(sc == s)
+        if rows.size:
+            idx.append(rows[np.arange(int(ctx.cfg.eval.n_trials)) % rows.size])
+    if not idx:
+        raise ValueError("the evaluation bank has no §7 scenario scenes (scenario ids 0-4); "
+                         "build it with `rfusion scenes --eval`")
+    idx = np.concatenate(idx)
+    return idx, ctx.bank.target[idx]
+
+
+def run_main(ctx: Context) -> dict:
+    """The ``main`` runs (module docstring); a kind without its policy is skipped with a note."""
+    ec = ctx.cfg.eval
+    idx, tgt = main_trials(ctx)
+    keys = trial_keys(ec.seed, 1, idx.size)
+    tables = _tables(ctx, ctx.bank)
+    hs = {"no_rl_vision": P.square_half_side(ec.square_m, ec.square_reading),
+          "no_rl_vision_side": P.square_half_side(ec.square_m, "side")}
+    if ec.square_reading == "side":
+        hs["no_rl_vision_side"] = P.square_half_side(ec.square_m, "diagonal")
+    runs = {}
+    for name in MAIN_RUNS:
+        kind = "no_rl_vision" if name.startswith("no_rl_vision") else name
+        if kind in ("rfusion", "rl_no_vision") and not ctx.have[kind]:
+            key = "eval.policy" if kind == "rfusion" else "eval.policy_rf_only"
+            ctx.notes.append(f"{name}: no policy file ({key}); not run")
+            continue
+        runs[name] = localize(ctx, tables, idx, tgt, keys, kind, half_side_m=hs.get(name, 0.0),
+                              desc=f"main: {name}")
+        runs[name]["scene_idx"] = idx
+    return runs
+
+
+def run_fixed13(ctx: Context) -> dict:
+    """RFusion with the stop rule off (Fig. 8, 9): the same trials as ``main``."""
+    idx, tgt = main_trials(ctx)
+    out = localize(ctx, _tables(ctx, ctx.bank), idx, tgt, trial_keys(ctx.cfg.eval.seed, 1,
+                   idx.size), "rfusion", allow_stop=False, desc="fig8: 13 vantage points")
+    return out
+
+
+def prefix_metrics(cfg: Any, out: dict) -> dict:
+    """Per trial and per vantage-point count n = 1..T: error (n, T) m to the tag, per-axis
+    error (n, T, 3), travel (n, T) m to the grasp point, estimate ok, distinct points."""
+    h_tool, h_est = out["hist_tool_m"], out["hist_est_m"]
+    n, t = h_est.shape[:2]
+    off_fn = jax.vmap(jax.vmap(lambda p, c, a, w: tag_offset(p, c, a, w, jnp),
+                               in_axes=(0, None, None, None)))
+    off = np.asarray(off_fn(h_est, out["tag_pos_m"], out["tag_axis"], out["tag_width_axis"]))
+    seg = np.linalg.norm(np.diff(h_tool, axis=1), axis=-1)
+    cum = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, 1)], 1)
+    leg = np.linalg.norm(np.asarray(grasp_point(cfg, h_est, np)) - h_tool, axis=-1)
+    eps = float(cfg.fusion.stop_same_point_m)
+    taken = np.arange(t)[None, :] < np.arange(1, t + 1)[:, None]  # (T, T): prefix masks
+    dist_fn = jax.vmap(jax.vmap(lambda h, m: fusion.count_distinct(h, m, eps),
+                                in_axes=(None, 0)), in_axes=(0, None))
+    n_dist = np.asarray(dist_fn(jnp.asarray(h_tool), jnp.asarray(taken)))
+    return {"error_m": np.linalg.norm(off, axis=-1), "error_axis_m": np.abs(off),
+            "travel_m": cum + leg, "est_ok": out["hist_est_ok"], "n_distinct": n_dist}
+
+
+def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
+    """First vantage-point count (n,) at which stop rule (X = move_m, k×) fires on the prefix
+    (T if never), with the env's ``fusion.stop_min_points``."""
+    c = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=move_m,
+                                                            stop_consecutive=int(k)))
+    t = out["hist_est_m"].shape[1]
+    f = jax.vmap(jax.vmap(lambda e, ok, m, nd: fusion.stop_rule(e, ok, m, nd, c),
+                          in_axes=(None, None, 0, 0)), in_axes=(0, 0, None, 0))
+    fired = np.asarray(f(jnp.asarray(out["hist_est_m"]), jnp.asarray(out["hist_est_ok"]),
+                         jnp.arange(1, t + 1), jnp.asarray(pm["n_distinct"])))
+    return np.where(fired.any(1), fired.argmax(1) + 1, t)
+
+
+def tag_turned_bank(bank: PileBank, angle_deg: float) -> PileBank:
+    """A copy of ``bank`` whose target tags lie horizontal at ``angle_deg`` from world x."""
+    ax, wd = bank.tag_axis_local.copy(), bank.tag_width_local.copy()
+    rows = np.flatnonzero(bank.target >= 0)
+    t = bank.target[rows]
+    _, a, w = fix_tag_orientation(bank.obj_quat[rows, t], bank.tag_pos_local[rows, t],
+                                  bank.tag_axis_local[rows, t], bank.tag_width_local[rows, t],
+                                  np.radians(angle_deg))
+    ax[rows, t], wd[rows, t] = a, w
+    ang = np.full(bank.n_scenes, np.float32(angle_deg))
+    return dataclasses.replace(bank, tag_axis_local=ax, tag_width_local=wd, tag_angle_deg=ang)
+
+
+def run_table1(ctx: Context) -> dict:
+    """RFusion with/without rotation per tag angle: {"{variant}/{angle}": localize output}."""
+    ec = ctx.cfg.eval
+    n = int(ec.n_trials)
+    idx = np.arange(n) % ctx.bank.n_scenes
+    out = {}
+    for j, ang in enumerate(ec.table1_angles_deg):
+        bank = tag_turned_bank(ctx.bank, ang)
+        tables = _tables(ctx, bank)
+        keys = trial_keys(ec.seed, 100 + j, n)
+        for var, env_name in (("rfusion", "default"), ("without_rotation", "no_rotation")):
+            out[f"{var}/{ang:g}"] = localize(ctx, tables, idx, bank.target[idx], keys, "rfusion",
+                                             env_name=env_name, desc=f"table1: {var} {ang:g}°")
+    return out
+
+
+def retrieval_trials(ctx: Context, idx: np.ndarray, estimate_m: np.ndarray, tag: int,
+                     inject_m: float | None = None, desc: str = "retrieval") -> dict:
+    """Retrieval (``eval.retrieval.retrieve``) of trials on scenes ``idx`` from ``estimate_m``
+    (n, 3), in batches. ``inject_m``: Fig. 10 mode, the estimate (and every re-localization)
+    is the true tag plus an error of this size in a random horizontal direction; otherwise a
+    moved target is re-localized by RFusion from the current pose."""
+    cfg = ctx.cfg
+    b = int(cfg.eval.batch_size)
+    n = idx.size
+    grasp = ctx.grasp_fn()
+    rng = np.random.default_rng([int(cfg.eval.seed), tag, 17])
+    res = {k: [] for k in OUTCOMES}
+    starts = list(range(0, n, b))
+    for s in progress(starts, total=len(starts), desc=desc):
+        m = min(s + b, n) - s
+        ix = np.arange(s, s + b) % n  # padded to b rows (one compiled shape)
+        ix[m:] = ix[0]
+        bank = ctx.bank.take(idx[ix])
+        tgt = bank.target.astype(np.int64)
+
+        def reloc(live, view_m, need, _tgt=tgt, _s=s):
+            if inject_m is not None:
+                from rfusion_jax.eval.retrieval import target_tags
+
+                return target_tags(live, _tgt) + horizontal_error(rng, _tgt.size, inject_m)
+            loc = localize(ctx, _tables(ctx, live), np.arange(_tgt.size), _tgt,
+                           trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size), "rfusion",
+                           init_pos_m=view_m.astype(np.float32), use_init=need,
+                           desc="re-localize")
+            return loc["estimate_m"]
+
+        out = retrieve(cfg, ctx.cell, grasp, bank, tgt, estimate_m[ix], cfg.eval.seed * 7919
+                       + tag * 104729 + s, reloc)
+        for k in OUTCOMES:
+            res[k].append(out[k][:m])
+    return {k: np.concatenate(v) for k, v in res.items()}
+
+
+def horizontal_error(rng: np.random.Generator, n: int, size_m: float) -> np.ndarray:
+    """(n, 3) offsets of length ``size_m`` in uniformly random horizontal directions."""
+    phi = rng.uniform(0, 2 * np.pi, n)
+    return (size_m * np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], -1)).astype(np.float32)
+
+
+def run_fig10(ctx: Context) -> dict:
+    """Retrieval efficiency vs injected error on LOS scenes (scenario types 0 and 1)."""
+    from rfusion_jax.eval.retrieval import target_tags
+
+    ec = ctx.cfg.eval
+    los = np.flatnonzero(np.isin(ctx.bank.scenario, (0, 1)))
+    if los.size == 0:
+        raise ValueError("Fig. 10 needs LOS scenes (scenario 0 or 1) in the evaluation bank")
+    idx = los[np.arange(int(ec.n_trials)) % los.size]
+    out = {}
+    for j, e_cm in enumerate(ec.fig10_errors_cm):
+        rng = np.random.default_rng([int(ec.seed), 10, j])
+        tags = target_tags(ctx.bank.take(idx), ctx.bank.target[idx])
+        est = tags + horizontal_error(rng, idx.size, e_cm / 100.0)
+        out[f"{e_cm:g}"] = retrieval_trials(ctx, idx, est, 200 + j, inject_m=e_cm / 100.0,
+                                            desc=f"fig10: {e_cm:g} cm")
+    return out
+
+
+def run_suite(ctx: Context, experiments: tuple) -> dict:
+    """Run what ``experiments`` need; returns {run name: per-trial arrays} and wall times."""
+    exps = set(experiments)
+    raw: dict = {}
+    wall: dict = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        raw[name] = fn(ctx)
+        wall[name] = time.perf_counter() - t0
+
+    if exps & {"fig11", "fig12", "fig13", "fig14", "table2"}:
+        timed("main", run_main)
+    if exps & {"fig8", "fig9"}:
+        if ctx.have["rfusion"]:
+            timed("fixed13", run_fixed13)
+    if "table1" in exps and ctx.have["rfusion"]:
+        timed("table1", run_table1)
+    if "fig10" in exps:
+        timed("fig10", run_fig10)
+    if exps & {"fig14", "table2"} and "rfusion" in raw.get("main", {}):
+        m = raw["main"]["rfusion"]
+
+        def _ret(c):
+            return retrieval_trials(c, m["scene_idx"], m["estimate_m"], 300, desc="table2")
+
+        timed("retrieval", _ret)
+    return {"raw": raw, "wall_s": wall}
+
+
+__all__ = [
+    "MAIN_RUNS", "Context", "trial_keys", "localize", "main_trials", "run_main", "run_fixed13",
+    "prefix_metrics", "stop_points", "tag_turned_bank", "run_table1", "retrieval_trials",
+    "horizontal_error", "run_fig10", "run_suite",
+]

@@ -1,0 +1,144 @@
+"""Retrieval trials (§5, §8.3, §9.3, §9.5): grasp, pick, declutter, verify, re-localize.
+
+A batch of B trials, each with its own live scene (one row of a ``PileBank``), its target
+slot and its current estimate. Each round, every unfinished trial grasps once
+(:mod:`rfusion_jax.eval.grasp`: depth-only quality inside the attention mask):
+
+* the grasp holds nothing (it closed on the table, or the quality-dependent failure draw
+  says so): a *failed grasp*; ``eval.abort_after`` consecutive ones abort the trial (§9.5);
+* it holds the target (the RFID check, §5): success;
+* it holds another item: a *wrong-item pick* (a pick, not a failure). The item is set aside
+  and the pile re-settles (``world.bank.declutter``, batched over the trials of the round:
+  MJX on an accelerator, MuJoCo C threads on a CPU). If the target's tag moved more than
+  ``eval.moved_tol_m``, the trial re-localizes from the current pose (``relocalize``).
+
+Picks are counted as §8.3 and §9.3 do: only grasps that held *an* item (wrong or target)
+count; failed grasps are counted apart. A trial still running after ``eval.max_picks``
+attempts counts as failed (not aborted).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from rfusion_jax.eval.grasp import fail_probability, run_grasp
+from rfusion_jax.eval.policies import gather_scenes
+from rfusion_jax.world.bank import PileBank, bank_tag_pose, declutter
+from rfusion_jax.world.build import resolve_backend
+
+OUTCOMES = ("success", "aborted", "picks", "wrong_picks", "failed_grasps", "attempts",
+            "relocalizations")
+
+
+def set_rows(bank: PileBank, idx: np.ndarray, sub: PileBank) -> PileBank:
+    """A copy of ``bank`` whose scenes ``idx`` are replaced by the scenes of ``sub``."""
+    out = {}
+    for f in dataclasses.fields(bank):
+        v = getattr(bank, f.name)
+        if f.name == "obj_type":
+            out[f.name] = v
+            continue
+        v = v.copy()
+        v[idx] = getattr(sub, f.name)
+        out[f.name] = v
+    return PileBank(**out)
+
+
+def declutter_rows(cfg: Any, cell: Any, bank: PileBank, idx: np.ndarray, slot: np.ndarray,
+                   pad_to: int | None = None) -> PileBank:
+    """Pick ``slot`` out of scenes ``idx`` of ``bank`` and re-settle them; returns the whole
+    bank with those rows replaced. ``pad_to``: settle a fixed-size batch (duplicates of the
+    first row), so MJX compiles one shape."""
+    idx = np.asarray(idx, np.int64)
+    slot = np.asarray(slot, np.int64)
+    n = idx.size
+    if pad_to is not None and n < pad_to:
+        idx_p = np.concatenate([idx, np.full(pad_to - n, idx[0])])
+        slot_p = np.concatenate([slot, np.full(pad_to - n, slot[0])])
+    else:
+        idx_p, slot_p = idx, slot
+    new = declutter(cfg, bank, idx_p, slot_p, cell=cell)
+    return set_rows(bank, idx, new.take(np.arange(n)))
+
+
+def target_tags(bank: PileBank, target: np.ndarray) -> np.ndarray:
+    """World tag centers (B, 3) of each row's target slot."""
+    rows = np.arange(bank.n_scenes)
+    return np.asarray(bank_tag_pose(bank, rows, np.asarray(target, np.int64))[0], np.float32)
+
+
+def retrieve(
+    cfg: Any,
+    cell: Any,
+    grasp_fn: Any,
+    bank: PileBank,
+    target: np.ndarray,
+    estimate_m: np.ndarray,
+    seed: int,
+    relocalize: Callable[[PileBank, np.ndarray, np.ndarray], np.ndarray],
+) -> dict:
+    """Run the retrieval of B trials (module docstring) to the end.
+
+    bank: B live scenes (row i = trial i); target (B,) slots; estimate_m (B, 3) the
+    localization result; ``relocalize(bank, view_m (B, 3), need (B,) bool) -> (B, 3)``
+    estimates (only rows ``need`` are used). Returns per-trial ``OUTCOMES`` (B,) arrays.
+    """
+    import jax
+
+    from rfusion_jax.env.retrieval import bank_tables
+
+    ec = cfg.eval
+    b = bank.n_scenes
+    rng = np.random.default_rng([int(seed), 0x9A5B])
+    keys = jax.random.split(jax.random.key(int(seed)), int(ec.max_picks))
+    target = np.asarray(target, np.int64)
+    est = np.asarray(estimate_m, np.float32).copy()
+    live = bank
+    z = lambda dt=np.int32: np.zeros(b, dt)  # noqa: E731
+    done, success, aborted = z(bool), z(bool), z(bool)
+    picks, wrong, nothing, consec, reloc = z(), z(), z(), z(), z()
+    pad = b if resolve_backend(cfg.world) == "mjx" else None
+    for r in range(int(ec.max_picks)):
+        if done.all():
+            break
+        scenes = gather_scenes(bank_tables(cfg, live, cell), np.arange(b), target)
+        g = run_grasp(grasp_fn, scenes, est, jax.random.split(keys[r], b))
+        holds = (g["slot"] >= 0) & (rng.uniform(size=b) >= fail_probability(g["quality"], cfg))
+        act = ~done
+        got_t = act & holds & (g["slot"] == target)
+        got_w = act & holds & (g["slot"] != target)
+        none = act & ~holds
+        picks += got_t | got_w
+        wrong += got_w
+        nothing += none
+        consec = np.where(act & holds, 0, consec + none)
+        success |= got_t
+        ab = act & (consec >= int(ec.abort_after))
+        aborted |= ab
+        done |= got_t | ab
+        if got_w.any():
+            idx = np.flatnonzero(got_w)
+            before = target_tags(live, target)
+            live = declutter_rows(cfg, cell, live, idx, g["slot"][idx], pad)
+            moved = np.linalg.norm(target_tags(live, target) - before, axis=-1) > ec.moved_tol_m
+            need = got_w & moved
+            if need.any():
+                new = relocalize(live, g["view_m"], need)
+                est = np.where(need[:, None], new, est).astype(np.float32)
+                reloc += need
+    return {
+        "success": success,
+        "aborted": aborted,
+        "picks": picks,
+        "wrong_picks": wrong,
+        "failed_grasps": nothing,
+        "attempts": picks + nothing,
+        "relocalizations": reloc,
+    }
+
+
+__all__ = ["OUTCOMES", "set_rows", "declutter_rows", "target_tags", "retrieve"]
