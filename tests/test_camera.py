@@ -241,6 +241,35 @@ def test_noise_is_deterministic_and_off_is_exact(cell_case):
     assert np.mean(np.asarray(s_1) == cell_case["seg"][0]) > 0.999
 
 
+def test_tile_culling_is_exact(cell_case):
+    """Per-tile culling (tight caps: tiles overflow and take the fallback) = all pairs."""
+    from rfusion_jax.sensors.culling import TileCull, overflow_stats
+    from rfusion_jax.sensors.raycast import _camera_frame
+
+    cfg, g = cell_case["cfg"], cell_case["geoms"]
+    spec = TileCull((4, 8), ((2, 2), (3, 4), (6, 3), (7, 1)), fallback_tiles=40)
+    n = 16
+    xpos, xmat, size, active, tool, yaw = (a[:n] for a in cell_case["inputs"])
+    cam = jax.jit(jax.vmap(make_camera(cfg.camera, cfg.tool, g, cull=spec)))
+    keys = jax.random.split(jax.random.key(0), n)
+    depth, seg = map(np.asarray, cam(keys, xpos, xmat, size, active, tool, yaw))
+    rays = jnp.asarray(geo.pixel_rays_of(cfg.camera, normalize=True))
+
+    def stats(xp, xm, sz, ac, tp, yw):
+        cp, cr = geo.camera_pose(tp, yw, cfg.tool, xp=jnp)
+        c, ax, s = _camera_frame(g, xp, xm, sz, cp, cr)
+        return overflow_stats(g, c, ax, s, ac[jnp.asarray(g.ids)], rays, spec)
+
+    n_over, n_left = map(np.asarray, jax.jit(jax.vmap(stats))(xpos, xmat, size, active, tool, yaw))
+    ok = n_left == 0  # images whose overflowing tiles all took the fallback
+    assert ok.sum() >= n // 2 and (n_over[ok] > 0).any()
+    np.testing.assert_allclose(depth[ok], cell_case["depth"][:n][ok], atol=1e-5, rtol=0)
+    assert np.mean(seg[ok] == cell_case["seg"][:n][ok]) > 0.9999
+    # images with more overflowing tiles than the fallback holds are where the misses are
+    bad = np.abs(depth - cell_case["depth"][:n]).max(axis=(1, 2)) > 1e-5
+    assert not (bad & ok).any()
+
+
 def test_camera_config_is_checked():
     with pytest.raises(ConfigError, match="camera.width"):
         load_config(overrides=["camera.width=64"])  # 64 x 48 does not follow 65 x 40 deg

@@ -55,8 +55,11 @@ def _scene_batch(cfg: Any, n_envs: int, n_distinct: int, seed: int = 0) -> tuple
     )
 
 
-def proxy_renderer(cfg: Any, cell: Any) -> Any:
-    """jit(vmap) proxy: (xpos, xmat, cam_pos, cam_rot) batched → (depth, seg) (B, H, W)."""
+def proxy_renderer(cfg: Any, cell: Any, cull: Any = None) -> Any:
+    """jit(vmap) proxy: (xpos, xmat, cam_pos, cam_rot) batched → (depth, seg) (B, H, W).
+
+    ``cull``: None (all pairs, fused) or a ``sensors.culling.TileCull``.
+    """
     import jax
     import jax.numpy as jnp
 
@@ -72,7 +75,17 @@ def proxy_renderer(cfg: Any, cell: Any) -> Any:
 
     def one(xpos, xmat, cam_pos, cam_rot):
         return render_depth(
-            geoms, xpos, xmat, size, active, cam_pos, cam_rot, rays, c.min_range_m, c.max_range_m
+            geoms,
+            xpos,
+            xmat,
+            size,
+            active,
+            cam_pos,
+            cam_rot,
+            rays,
+            c.min_range_m,
+            c.max_range_m,
+            cull=cull,
         )
 
     return jax.jit(jax.vmap(one))
@@ -108,6 +121,17 @@ def mjx_ray_renderer(cfg: Any, cell: Any) -> Any:
     return jax.jit(jax.vmap(one))
 
 
+def _chunked(fn: Any, n: int) -> Any:
+    """Call ``fn`` on envs [0, n), [n, 2n), ... and concatenate (for what does not fit)."""
+    import jax.numpy as jnp
+
+    def call(*args):
+        outs = [fn(*(a[i : i + n] for a in args)) for i in range(0, args[0].shape[0], n)]
+        return tuple(jnp.concatenate(o) for o in zip(*outs, strict=True))
+
+    return call
+
+
 def _time(fn: Any, args: tuple, reps: int) -> tuple:
     """(compile+first-run seconds, seconds per call over ``reps`` calls)."""
     import jax
@@ -126,27 +150,48 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
     """Figures and ratios of the depth proxy vs vmapped mjx.ray."""
     import jax.numpy as jnp
 
-    batches = (8, 32) if quick else (1024, 4096)
+    batches = (8,) if quick else (1024, 4096)
     reps = 2 if quick else 10
     cell, xpos, xmat, cp, cr = _scene_batch(cfg, max(batches), 16 if quick else 256)
-    renderers = {"proxy": proxy_renderer(cfg, cell), "mjx_ray": mjx_ray_renderer(cfg, cell)}
+    from rfusion_jax.sensors.culling import TileCull
+
+    renderers = {
+        "proxy": proxy_renderer(cfg, cell),  # the default: all pairs, one fused computation
+        "proxy_tiles": proxy_renderer(cfg, cell, TileCull()),
+        "mjx_ray": mjx_ray_renderer(cfg, cell),
+    }
+    if not quick:
+        renderers["proxy_tiles8x16"] = proxy_renderer(cfg, cell, TileCull((8, 16)))
     fig: dict = {}
     for b in batches:
         args = tuple(jnp.asarray(a[:b]) for a in (xpos, xmat, cp, cr))
         outs = {}
         for name, fn in renderers.items():
-            first, dt = _time(fn, args, reps)
+            call = fn
+            try:
+                first, dt = _time(call, args, reps)
+            except Exception as e:  # out of memory: run it in chunks of 1024 envs
+                if "RESOURCE_EXHAUSTED" not in str(e) and "memory" not in str(e).lower():
+                    raise
+                call = _chunked(fn, 1024)
+                first, dt = _time(call, args, reps)
+                fig[f"{name}_chunked_b{b}"] = 1024
             fig[f"{name}_images_per_s_b{b}"] = b / dt
             fig[f"{name}_compile_s_b{b}"] = first - dt
-            outs[name] = fn(*args)
-        dp, dm = np.asarray(outs["proxy"][0]), np.asarray(outs["mjx_ray"][0])
-        fig[f"agree_1mm_frac_b{b}"] = float(np.mean(np.abs(dp - dm) <= 1e-3))
-        fig[f"agree_seg_frac_b{b}"] = float(
-            np.mean(np.asarray(outs["proxy"][1]) == np.asarray(outs["mjx_ray"][1]))
-        )
+            outs[name] = call(*args)
+        dm, sm = np.asarray(outs["mjx_ray"][0]), np.asarray(outs["mjx_ray"][1])
+        for name in renderers:
+            if name != "mjx_ray":
+                dp, sp = np.asarray(outs[name][0]), np.asarray(outs[name][1])
+                fig[f"{name}_agree_1mm_frac_b{b}"] = float(np.mean(np.abs(dp - dm) <= 1e-3))
+                fig[f"{name}_agree_seg_frac_b{b}"] = float(np.mean(sp == sm))
+        del outs
     big = max(batches)
     ratios = {
-        "proxy_vs_mjx_ray": fig[f"proxy_images_per_s_b{big}"] / fig[f"mjx_ray_images_per_s_b{big}"]
+        f"{name}_vs_mjx_ray": fig[f"{name}_images_per_s_b{big}"]
+        / fig[f"mjx_ray_images_per_s_b{big}"]
+        for name in renderers
+        if name != "mjx_ray"
     }
     from rfusion_jax.sensors.camera import geoms_from_cell
 

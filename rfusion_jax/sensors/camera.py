@@ -102,7 +102,7 @@ def add_d415_noise(key: Any, depth: Any, seg: Any, normals: Any, rays: Any, cam_
     return jnp.where(valid, z, 0.0).astype(jnp.float32)
 
 
-def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms) -> Callable:
+def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms, cull: Any = None) -> Callable:
     """Bind the camera config, tool frame and static geoms into a pure per-env camera.
 
     Returns ``camera(key, xpos, xmat, size, active, tool_pos_m, yaw_rad) -> (depth, seg)``:
@@ -110,6 +110,7 @@ def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms) -> Callable:
     active (ngeom,) bool; tool_pos_m (3,), yaw_rad () the tool pose (``geometry`` frames).
     depth (H, W) float32 m (0 = missing), seg (H, W) int32 slot ids (-1 table/none/missing).
     jit/vmap friendly; with ``cam_cfg.noise`` off the key is unused and the image exact.
+    ``cull``: None (all pairs) or a ``sensors.culling.TileCull`` (same image, per-tile culling).
     """
     import jax.numpy as jnp
 
@@ -141,6 +142,7 @@ def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms) -> Callable:
             max(lo - margin, 0.0),
             hi + margin,
             with_normals=grazing,
+            cull=cull,
         )
         depth, seg = out[0], out[1]
         if not noisy:

@@ -177,10 +177,94 @@ def _safe(x: Any) -> Any:
     return jnp.where(jnp.abs(x) < 1e-12, jnp.where(x < 0, -1e-12, 1e-12), x)
 
 
-def _dot3(rays: Any, v: Any) -> Any:
-    """rays (P, 3) . v (..., 3) → (P, ...), written out so XLA fuses it (no dot kernel)."""
-    e = (slice(None),) + (None,) * (v.ndim - 1)
-    return rays[e + (0,)] * v[..., 0] + rays[e + (1,)] * v[..., 1] + rays[e + (2,)] * v[..., 2]
+def _dot(R: tuple, v: Any) -> Any:
+    """Ray components R = (rx, ry, rz) . v (..., 3), written out so XLA fuses it."""
+    return R[0] * v[..., 0] + R[1] * v[..., 1] + R[2] * v[..., 2]
+
+
+def type_hits(kind: int, R: tuple, c: Any, ax: Any, s: Any, planes: Any = None) -> Any:
+    """Ray distances to the geoms of one type (inf = miss), broadcasting rays against geoms.
+
+    R: ray components (rx, ry, rz), unit rays, each broadcastable against the geoms' leading
+    shape (e.g. (P, 1) against n geoms, or (T, p, 1) against (T, 1, K) gathered geoms).
+    c (..., 3) centers and ax (..., 3, 3) axes (columns) in the camera frame, s (..., 3) MuJoCo
+    sizes; planes (..., F, 4) mesh half-spaces in the geom frame (meshes only).
+    """
+    import jax.numpy as jnp
+
+    if kind == PLANE:
+        loc = jnp.einsum("...ij,...i->...j", ax, c)  # center along the plane's axes
+        dz = _dot(R, ax[..., :, 2])
+        t = loc[..., 2] / _safe(dz)  # the camera is at -loc in the plane's frame
+        px = -loc[..., 0] + t * _dot(R, ax[..., :, 0])
+        py = -loc[..., 1] + t * _dot(R, ax[..., :, 1])
+        ok = (dz <= -1e-15) & (t >= 0)
+        ok &= (s[..., 0] <= 0) | (jnp.abs(px) <= s[..., 0])
+        ok &= (s[..., 1] <= 0) | (jnp.abs(py) <= s[..., 1])
+        return jnp.where(ok, t, jnp.inf)
+    if kind == SPHERE:
+        return _root(_dot(R, c), jnp.sum(c * c, -1) - s[..., 0] ** 2)
+    if kind == CAPSULE:
+        a = ax[..., :, 2]
+        r, h = s[..., 0], s[..., 1]
+        b = _dot(R, c)
+        da = _dot(R, a)
+        ca = jnp.sum(c * a, -1)
+        cc = jnp.sum(c * c, -1)
+        # infinite cylinder about the axis: (1 - da^2) t^2 - 2 (b - da ca) t + cc - ca^2 - r^2
+        A = 1.0 - da * da
+        B = b - da * ca
+        disc = B * B - A * (cc - ca * ca - r * r)
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        Ai = 1.0 / jnp.maximum(A, 1e-12)
+        t0, t1 = (B - sq) * Ai, (B + sq) * Ai
+        ok0 = (t0 >= 0) & (jnp.abs(t0 * da - ca) <= h)
+        ok1 = (t1 >= 0) & (jnp.abs(t1 * da - ca) <= h)
+        tc = jnp.where(ok0, t0, jnp.where(ok1, t1, jnp.inf))
+        tc = jnp.where((disc >= 0) & (A > 1e-12), tc, jnp.inf)
+        hd = h * da
+        t_top = _root(b + hd, cc + 2 * h * ca + h * h - r * r)
+        t_bot = _root(b - hd, cc - 2 * h * ca + h * h - r * r)
+        return jnp.minimum(tc, jnp.minimum(t_top, t_bot))
+    if kind == ELLIPSOID:
+        o = -jnp.einsum("...ij,...i->...j", ax, c) / s  # scaled local origin
+        d = [_dot(R, ax[..., :, j]) / s[..., j] for j in range(3)]  # scaled local direction
+        qa = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        qb = -(d[0] * o[..., 0] + d[1] * o[..., 1] + d[2] * o[..., 2]) / qa
+        qc = (jnp.sum(o * o, -1) - 1.0) / qa
+        return _root(qb, qc)
+    if kind == BOX:
+        ca = jnp.einsum("...ij,...i->...j", ax, c)  # box center along its axes
+        tn, tf = -jnp.inf, jnp.inf
+        for i in range(3):
+            inv = 1.0 / _safe(_dot(R, ax[..., :, i]))
+            t1, t2 = (ca[..., i] - s[..., i]) * inv, (ca[..., i] + s[..., i]) * inv
+            tn = jnp.maximum(tn, jnp.minimum(t1, t2))
+            tf = jnp.minimum(tf, jnp.maximum(t1, t2))
+        return _slab_hit(tn, tf)
+    if kind == MESH:
+        nc = jnp.einsum("...ij,...fj->...fi", ax, planes[..., :3])  # normals, camera frame
+        num = planes[..., 3] + jnp.einsum("...fi,...i->...f", nc, c)  # (..., F)
+        # unrolled over the planes: elementwise chains that XLA fuses, no (..., F) block
+        tn, tf = -jnp.inf, jnp.inf
+        for f in range(planes.shape[-2]):
+            den = _dot(R, nc[..., f, :])
+            t = num[..., f] / _safe(den)
+            enter = den < 0
+            tn = jnp.maximum(tn, jnp.where(enter, t, -jnp.inf))
+            tf = jnp.minimum(tf, jnp.where(enter, jnp.inf, t))
+        return _slab_hit(tn, tf)
+    raise ValueError(f"geom type {kind} is not castable")
+
+
+def type_blocks(geoms: Geoms) -> list:
+    """[(mjtGeom, slice into the cast geoms)] for the types present, in ``Geoms`` order."""
+    out, off = [], 0
+    for kind, n in zip(_TYPE_ORDER, geoms.counts, strict=True):
+        if n:
+            out.append((kind, slice(off, off + n)))
+        off += n
+    return out
 
 
 def cast_distances(
@@ -195,87 +279,31 @@ def cast_distances(
     """
     import jax.numpy as jnp
 
-    out = []
-    off = 0
-    n_pl, n_sp, n_ca, n_el, n_bx, n_me = geoms.counts
-    sl = {}
-    for name, n in zip(("pl", "sp", "ca", "el", "bx", "me"), geoms.counts, strict=True):
-        sl[name] = slice(off, off + n)
-        off += n
-    if n_pl:
-        a, s = ax[sl["pl"]], size[sl["pl"]]
-        loc = jnp.einsum("gij,gi->gj", a, c[sl["pl"]])  # center along the plane's axes
-        dz = _dot3(rays, a[:, :, 2])  # (P, n)
-        t = loc[:, 2] / _safe(dz)  # origin in geom frame is -loc
-        px = -loc[:, 0] + t * _dot3(rays, a[:, :, 0])
-        py = -loc[:, 1] + t * _dot3(rays, a[:, :, 1])
-        ok = (dz <= -1e-15) & (t >= 0)
-        ok &= (s[:, 0] <= 0) | (jnp.abs(px) <= s[:, 0])
-        ok &= (s[:, 1] <= 0) | (jnp.abs(py) <= s[:, 1])
-        out.append(jnp.where(ok, t, jnp.inf))
-    if n_sp:
-        cs, s = c[sl["sp"]], size[sl["sp"]]
-        b = _dot3(rays, cs)
-        out.append(_root(b, jnp.sum(cs * cs, 1) - s[:, 0] ** 2))
-    if n_ca:
-        cs, a, s = c[sl["ca"]], ax[sl["ca"], :, 2], size[sl["ca"]]
-        r, h = s[:, 0], s[:, 1]
-        b = _dot3(rays, cs)  # (P, n)
-        da = _dot3(rays, a)
-        ca = jnp.sum(cs * a, 1)
-        cc = jnp.sum(cs * cs, 1)
-        # infinite cylinder about the axis: (1 - da^2) t^2 - 2 (b - da ca) t + cc - ca^2 - r^2
-        A = 1.0 - da * da
-        B = b - da * ca
-        C = cc - ca * ca - r * r
-        disc = B * B - A * C
-        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-        Ai = 1.0 / jnp.maximum(A, 1e-12)
-        t0, t1 = (B - sq) * Ai, (B + sq) * Ai
-        z0, z1 = t0 * da - ca, t1 * da - ca
-        ok0 = (t0 >= 0) & (jnp.abs(z0) <= h)
-        ok1 = (t1 >= 0) & (jnp.abs(z1) <= h)
-        tc = jnp.where(ok0, t0, jnp.where(ok1, t1, jnp.inf))
-        tc = jnp.where((disc >= 0) & (A > 1e-12), tc, jnp.inf)
-        hd = h * da
-        t_top = _root(b + hd, cc + 2 * h * ca + h * h - r * r)
-        t_bot = _root(b - hd, cc - 2 * h * ca + h * h - r * r)
-        out.append(jnp.minimum(tc, jnp.minimum(t_top, t_bot)))
-    if n_el:
-        cs, a, s = c[sl["el"]], ax[sl["el"]], size[sl["el"]]
-        o = -jnp.einsum("gij,gi->gj", a, cs) / s  # (n,3) scaled local origin
-        d = (
-            jnp.stack([_dot3(rays, a[:, :, j]) for j in range(3)], -1) / s
-        )  # (P,n,3) scaled local direction
-        qa = jnp.sum(d * d, -1)
-        qb = -jnp.sum(d * o, -1) / qa
-        qc = (jnp.sum(o * o, -1) - 1.0) / qa
-        out.append(_root(qb, qc))
-    if n_bx:
-        cs, a, s = c[sl["bx"]], ax[sl["bx"]], size[sl["bx"]]
-        ca = jnp.einsum("gij,gi->gj", a, cs)  # (n,3) box center along its axes
-        tn, tf = -jnp.inf, jnp.inf
-        for i in range(3):
-            inv = 1.0 / _safe(_dot3(rays, a[:, :, i]))  # (P, n)
-            t1, t2 = (ca[:, i] - s[:, i]) * inv, (ca[:, i] + s[:, i]) * inv
-            tn = jnp.maximum(tn, jnp.minimum(t1, t2))
-            tf = jnp.minimum(tf, jnp.maximum(t1, t2))
-        out.append(_slab_hit(tn, tf))
-    if n_me:
-        cs, a = c[sl["me"]], ax[sl["me"]]
-        pl = jnp.asarray(geoms.mesh_planes)  # (n, F, 4)
-        nc = jnp.einsum("gij,gfj->gfi", a, pl[..., :3])  # plane normals in camera frame
-        num = pl[..., 3] + jnp.einsum("gfi,gi->gf", nc, cs)  # (n, F)
-        # unrolled over the planes: (P, n) elementwise chains that XLA fuses, no (P, n, F)
-        tn, tf = -jnp.inf, jnp.inf
-        for f in range(pl.shape[1]):
-            den = _dot3(rays, nc[:, f])  # (P, n)
-            t = num[:, f] / _safe(den)
-            enter = den < 0
-            tn = jnp.maximum(tn, jnp.where(enter, t, -jnp.inf))
-            tf = jnp.minimum(tf, jnp.where(enter, jnp.inf, t))
-        out.append(_slab_hit(tn, tf))
+    R = (rays[:, 0:1], rays[:, 1:2], rays[:, 2:3])
+    planes = jnp.asarray(geoms.mesh_planes)
+    out = [
+        type_hits(k, R, c[sl], ax[sl], size[sl], planes if k == MESH else None)
+        for k, sl in type_blocks(geoms)
+    ]
     return out if per_type else jnp.concatenate(out, axis=1)
+
+
+def nearest_hits(geoms: Geoms, c: Any, ax: Any, s: Any, act: Any, r: Any) -> tuple:
+    """Nearest distance (P,) (inf = none) and cast-geom index (P,) of unit rays r (P, 3).
+
+    Nearest per type, then across types: the (P, G) block is never materialized.
+    """
+    import jax.numpy as jnp
+
+    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
+    win = jnp.zeros(r.shape[:-1], jnp.int32)
+    blocks = cast_distances(geoms, c, ax, s, r, per_type=True)
+    for (_, sl), tb in zip(type_blocks(geoms), blocks, strict=True):
+        tb = jnp.where(act[sl], tb, jnp.inf)
+        k, tk = jnp.argmin(tb, axis=-1), jnp.min(tb, axis=-1)
+        better = tk < tmin
+        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
+    return tmin, win
 
 
 def _camera_frame(
@@ -301,6 +329,7 @@ def render_depth(
     min_range_m: float,
     max_range_m: float,
     with_normals: bool = False,
+    cull: Any = None,
 ) -> tuple:
     """Depth and segmentation of one scene from one camera (noise-free).
 
@@ -312,6 +341,8 @@ def render_depth(
       rays (H, W, 3): unit ray directions in the camera frame (``geometry.pixel_rays``).
       min_range_m, max_range_m: depths outside [min, max] are missing.
       with_normals: also return unit surface normals (H, W, 3) in the camera frame.
+      cull: None (every pixel against every geom, fused) or a ``culling.TileCull``: pixels
+        cast per tile against the geoms whose bounding spheres reach the tile's cone.
 
     Returns:
       depth (H, W) float32, z along the optical axis (m), 0 = missing;
@@ -331,18 +362,12 @@ def render_depth(
         jnp.asarray(cam_rot, jnp.float32),
     )
     act = jnp.asarray(active)[jnp.asarray(geoms.ids)]
-    # nearest hit per type, then across types: never materializes the (P, G) block
-    tmin = jnp.full(r.shape[0], jnp.inf, jnp.float32)
-    win = jnp.zeros(r.shape[0], jnp.int32)
-    off = 0
-    blocks = cast_distances(geoms, c, ax, s, r, per_type=True)
-    for n, tb in zip([n for n in geoms.counts if n], blocks, strict=True):
-        tb = jnp.where(act[None, off : off + n], tb, jnp.inf)
-        k = jnp.argmin(tb, axis=1)
-        tk = jnp.min(tb, axis=1)
-        better = tk < tmin
-        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + off, win)
-        off += n
+    if cull is None:
+        tmin, win = nearest_hits(geoms, c, ax, s, act, r)
+    else:
+        from rfusion_jax.sensors.culling import nearest_hits_tiled
+
+        tmin, win = nearest_hits_tiled(geoms, c, ax, s, act, jnp.asarray(rays, jnp.float32), cull)
     depth = tmin * r[:, 2]
     ok = jnp.isfinite(tmin) & (depth >= min_range_m) & (depth <= max_range_m)
     slot = jnp.asarray(geoms.slot)[win]
