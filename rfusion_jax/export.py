@@ -26,21 +26,16 @@ SCHEMA_VERSION = 1
 
 
 def _layout_json(layout: Any) -> Any:
-    """The env's feature layout as JSON: ``{name: [start, stop]}`` for slices, else as given."""
+    """The env's feature layout as JSON (slices become ``[start, stop]``; the rest as given)."""
     if layout is None:
         return None
     if hasattr(layout, "to_json"):
         return layout.to_json()
     if isinstance(layout, dict):
-        out = {}
-        for k, v in layout.items():
-            if isinstance(v, slice):
-                out[str(k)] = [int(v.start or 0), int(v.stop)]
-            elif isinstance(v, (tuple, list)) and len(v) == 2:
-                out[str(k)] = [int(v[0]), int(v[1])]
-            else:
-                out[str(k)] = v
-        return out
+        layout = {
+            str(k): [int(v.start or 0), int(v.stop)] if isinstance(v, slice) else v
+            for k, v in layout.items()
+        }
     return json.loads(json.dumps(layout, default=str))
 
 
@@ -76,6 +71,7 @@ def export_policy(
             f"params map {first.shape[0]} → {last.shape[1]} but the env has "
             f"obs_size={obs_size}, num_actions={num_actions}"
         )
+    layout = _layout_json(getattr(env, "feature_layout", None))
     mask = None if obs_mask is None else [float(x) for x in np.asarray(obs_mask).ravel()]
     meta = artifact_meta(
         cfg,
@@ -87,8 +83,9 @@ def export_policy(
         activation="relu",
         layers=names,
         arrays={n: {"shape": list(a.shape), "dtype": str(a.dtype)} for n, a in arrays.items()},
-        feature_layout=_layout_json(getattr(env, "feature_layout", None)),
-        feature_layout_version=getattr(env, "feature_layout_version", None),
+        feature_layout=layout,
+        feature_layout_version=getattr(env, "feature_layout_version", None)
+        or (layout.get("version") if isinstance(layout, dict) else None),
         feature_mask=getattr(cfg.train, "feature_mask", "all") if cfg is not None else "all",
         obs_mask=mask,
         action_grid={
