@@ -28,6 +28,17 @@ from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, max_episode
 from rfusion_jax.agents.plots import plot_curves, read_metrics
 from rfusion_jax.common import atomic_write, print_table
 
+#: evaluation figures shown in the final table (eval.json holds them all)
+EVAL_ROWS = (
+    "episodes",
+    "finished_frac",
+    "return_mean",
+    "success_mean",
+    "error_m_median",
+    "travel_m_median",
+    "vantage_points_mean",
+)
+
 
 class TrainingDiverged(RuntimeError):
     """A NaN/inf appeared in the loss or the parameters; the message names the last good state."""
@@ -270,8 +281,9 @@ def main(cfg: Any, args: Any) -> int:
     for k in ("return", "success", "error_m", "travel_m", "env_steps_per_s"):
         if res.records and k in res.records[-1]:
             rows.append((f"last chunk {k}", float(res.records[-1][k])))
-    for k, v in (res.eval or {}).items():
-        rows.append((f"eval {k}", v))
+    for k in EVAL_ROWS:
+        if k in (res.eval or {}):
+            rows.append((f"eval {k}", res.eval[k]))
     rows += [
         ("checkpoint", str(res.checkpoint)),
         ("policy", str(res.policy)),
