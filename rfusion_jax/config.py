@@ -61,9 +61,12 @@ class WorldConfig:
     size_scale: tuple = _f((0.8, 1.2), "per-object size scale range (uniform)")
     density_kg_m3: tuple = _f((150.0, 700.0), "per-object density range (kg/m^3)")
     timestep_s: float = _f(0.004, "physics timestep (s)", 1e-4, 0.02)
-    settle_steps: int = _f(600, "maximum physics steps of a drop-and-settle", 1, 100000)
+    settle_steps: int = _f(800, "maximum physics steps of a drop-and-settle (rounded up to whole "
+                           "check intervals)", 1, 100000)
     settle_check_every: int = _f(50, "steps between at-rest checks", 1, 10000)
-    rest_speed_m_s: float = _f(0.01, "an object is at rest below this speed (m/s)", 0.0, 10.0)
+    rest_speed_m_s: float = _f(0.03, "a scene is at rest when every object's mean speed over a "
+                               "check interval (displacement + rotation x bounding radius) is "
+                               "below this (m/s); soft contacts leave mm-scale creep", 0.0, 10.0)
     solver_iterations: int = _f(4, "constraint solver iterations", 1, 100)
     ls_iterations: int = _f(4, "solver line-search iterations", 1, 100)
     max_geom_pairs: int = _f(48, "MJX contact cap: geom pairs per collision function (-1: none)",
@@ -75,9 +78,9 @@ class WorldConfig:
     batch_size: int = _f(256, "scenes settled at once", 1, 1 << 20)
     n_scenes: int = _f(200, "scenes in a training bank (§6.2 uses 200)", 1, 1 << 24)
     seed: int = _f(0, "bank seed", 0, 2**31 - 1)
-    damping_tau_lin_s: float = _f(2.0, "free-body linear damping time constant (s): a light "
+    damping_tau_lin_s: float = _f(1.0, "free-body linear damping time constant (s): a light "
                                   "drag so piles come to rest", 0.01, 1e4)
-    damping_tau_ang_s: float = _f(0.3, "free-body angular damping time constant (s): stands in "
+    damping_tau_ang_s: float = _f(0.15, "free-body angular damping time constant (s): stands in "
                                   "for rolling resistance (balls and capsules stop rolling)",
                                   0.01, 1e4)
     object_types: tuple = _f(("all",), "object types in the slots, cycled (slot i gets type "

@@ -36,14 +36,14 @@ def test_drops_do_not_overlap_and_stay_over_the_table(small_cfg, small_cell):
     assert (p[..., 2] > small_cfg.world.table_height_m).all()
 
 
-def test_training_bank_is_settled(small_bank, small_cell):
+def test_training_bank_is_settled(small_cfg, small_bank, small_cell):
     b = small_bank
     assert b.n_scenes == 8 and b.active.all() and (b.target == -1).all()
     assert np.isfinite(b.obj_pos).all() and np.isfinite(b.obj_quat).all()
     z = b.obj_pos[..., 2] - small_cell.table_height_m
     assert (z > 0).all() and (z < 0.3).all(), "settled objects lie on the table, not above it"
     assert b.at_rest.mean() >= 0.5
-    assert (b.max_speed_m_s[b.at_rest] < 0.01).all()
+    assert (b.max_speed_m_s[b.at_rest] < small_cfg.world.rest_speed_m_s).all()
     assert b.max_penetration_m.max() < 0.01
     assert (b.contacts_per_object > 0.5).all()
 

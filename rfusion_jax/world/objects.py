@@ -237,6 +237,26 @@ def rbound(g: GeomSpec) -> float:
     return float(np.max(np.linalg.norm(MESHES[g.mesh], axis=-1)))
 
 
+def object_box(obj: ObjectType) -> tuple[np.ndarray, np.ndarray]:
+    """Center (3,) and half-extents (3,) m of the object's box in its body frame at scale 1
+    (the tightest axis-aligned box around its geoms)."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for g in obj.geoms:
+        R = quat_to_mat(np.asarray(g.quat))
+        if g.kind == "mesh":
+            pts = MESHES[g.mesh] @ R.T + np.asarray(g.pos)
+            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+            continue
+        if g.kind == "box":
+            e = np.abs(R) @ np.asarray(g.size)
+        elif g.kind == "sphere":
+            e = np.full(3, g.size[0])
+        else:  # capsule along local z
+            e = g.size[0] + g.size[1] * np.abs(R[:, 2])
+        lo, hi = np.minimum(lo, np.asarray(g.pos) - e), np.maximum(hi, np.asarray(g.pos) + e)
+    return (lo + hi) / 2, (hi - lo) / 2
+
+
 def object_half_extent(obj: ObjectType) -> np.ndarray:
     """Half-extents (3,) m of an object's axis-aligned box in its body frame at scale 1
     (about the body origin: max |coordinate| of any geom point)."""

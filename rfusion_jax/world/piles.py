@@ -24,7 +24,7 @@ import numpy as np
 from mujoco import mjx
 
 from rfusion_jax.world.scene import SCENE_FIELDS, Cell
-from rfusion_jax.world.settle_c import SettleResult, slot_radius
+from rfusion_jax.world.settle_c import SettleResult, chunk_speeds, slot_radius
 
 
 @functools.lru_cache(maxsize=8)
@@ -40,19 +40,14 @@ def mjx_model(cell: Cell) -> Any:
 def batched_model(mx: Any, fields: dict) -> tuple[Any, Any]:
     """(model with (S, ...) scene fields, matching ``in_axes`` pytree for ``jax.vmap``)."""
     rep = {k: jnp.asarray(fields[k], jnp.float32).reshape((-1,) + getattr(mx, k).shape)
-           for k in SCENE_FIELDS if k in fields}
+           for k in SCENE_FIELDS if k in fields and hasattr(mx, k)}
     return mx.tree_replace(rep), scene_in_axes(mx, tuple(rep))
 
 
 def scene_in_axes(mx: Any, names: tuple = SCENE_FIELDS) -> Any:
     """``in_axes`` for a batched model: 0 on the scene fields ``names``, None elsewhere."""
     in_axes = jax.tree_util.tree_map(lambda _: None, mx)
-    return in_axes.tree_replace({k: 0 for k in names})
-
-
-def _speeds(qvel: jax.Array, dof_adr: np.ndarray, radius: jax.Array) -> jax.Array:
-    v = qvel[dof_adr[:, None] + np.arange(6)]
-    return jnp.linalg.norm(v[:, :3], axis=-1) + jnp.linalg.norm(v[:, 3:], axis=-1) * radius
+    return in_axes.tree_replace({k: 0 for k in names if hasattr(mx, k)})
 
 
 def _contact_stats(d: Any, geom_slot: np.ndarray, active: jax.Array) -> tuple:
@@ -73,7 +68,6 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
     """A jitted settle for one cell and check interval; the step limit and the rest speed are
     traced, so settling and timing fixed step counts share one compilation per batch shape."""
     mx = mjx_model(cell)
-    dof_adr = cell.slot_dof_adr
     geom_slot = cell.geom_slot
 
     in_axes = scene_in_axes(mx)
@@ -89,7 +83,6 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
         d = jax.vmap(lambda m, q: mjx.forward(m, d0.replace(qpos=q)), in_axes=(in_axes, 0))(
             mb, qpos0)
         S = qpos0.shape[0]
-        speed_b = jax.vmap(_speeds, in_axes=(0, None, 0))
 
         def cond(c):
             _, steps, rest, _ = c
@@ -97,13 +90,15 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
 
         def body(c):
             d, steps, rest, speed = c
+            q_before = d.qpos
             nd = step_b(mb, d)
             go = ~rest & (steps < limit)
             d = jax.tree_util.tree_map(
                 lambda new, old: jnp.where(go.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
                 nd, d)
             steps = steps + go * chunk
-            sp = jnp.where(active, speed_b(d.qvel, dof_adr, radius), 0.0).max(-1)
+            sp = chunk_speeds(cell, q_before, d.qpos, radius, chunk * mx.opt.timestep)
+            sp = jnp.where(active, sp, 0.0).max(-1)
             speed = jnp.where(go, sp, speed)
             rest = rest | (go & (sp < rest_speed))
             return d, steps, rest, speed

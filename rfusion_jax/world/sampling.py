@@ -1,9 +1,10 @@
 """Initial (pre-drop) states of scenes: training scenes (paper §6.2) and the five evaluation
 scenario types (§7, DESIGN settled readings). NumPy with an explicit ``Generator``.
 
-Objects are dropped from random poses around random pile centers. Drop positions never overlap
-(bounding spheres): each object takes a random height in ``world.drop_height_m`` and is raised
-just above whatever it would intersect, so a big pile becomes a loose column that collapses.
+Objects are dropped from random poses around random pile centers. Drop poses never overlap
+(oriented bounding boxes, separating-axis test): each object takes a random height in
+``world.drop_height_m`` and is raised just above whatever it would intersect, so a big pile
+becomes a loose heap that collapses.
 """
 
 from __future__ import annotations
@@ -12,19 +13,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.world.objects import (
-    OBJECT_TYPES,
-    object_half_extent,
-    object_radius,
-    sample_tags,
-)
+from rfusion_jax.world.objects import OBJECT_TYPES, object_box, quat_to_mat, sample_tags
 from rfusion_jax.world.scene import Cell, slot_scale_ok
 
 SCENARIOS = ("los_scattered", "los_1_pile", "nlos_1_pile", "nlos_2_piles", "nlos_big_small_pile")
 NLOS_SCENARIOS = (2, 3, 4)
-_RADIUS = np.array([object_radius(t) for t in OBJECT_TYPES])
-DROP_RADIUS_FRAC = 0.7  # drops keep bounding spheres shrunk to this apart (tighter, lower piles)
-_EXTENT = np.array([object_half_extent(t) for t in OBJECT_TYPES])
+_BOX = [object_box(t) for t in OBJECT_TYPES]
+_BOX_C, _BOX_H = np.array([b[0] for b in _BOX]), np.array([b[1] for b in _BOX])
 # Types that hide others well (large and flat; best first) and types small enough to be hidden.
 _NAMES = tuple(t.name for t in OBJECT_TYPES)
 OCCLUDER_TYPES = tuple(_NAMES.index(n) for n in ("notebook", "glove", "chalk_box", "sponge",
@@ -62,36 +57,64 @@ def _inset_bounds(cfg: Any, margin_m: float = 0.08) -> tuple[np.ndarray, np.ndar
     return c - h, c + h
 
 
-def _lowest_clear_z(xy: np.ndarray, z: np.ndarray, r: np.ndarray, p: np.ndarray, zi: float,
-                    ri: float) -> float:
-    """Lowest height ≥ zi where a sphere (p, ri) clears spheres (xy, z, r)."""
-    dxy2 = np.sum((xy - p) ** 2, -1)
-    need = (r + ri + 2e-3) ** 2
-    for _ in range(len(z) + 1):
-        hit = (dxy2 + (z - zi) ** 2) < need
-        if not hit.any():
-            break
-        zi = float(np.max(z[hit] + np.sqrt(np.maximum(need[hit] - dxy2[hit], 0.0))))
-    return zi
+def obb_overlap(c: np.ndarray, R: np.ndarray, h: np.ndarray, cs: np.ndarray, Rs: np.ndarray,
+                hs: np.ndarray) -> np.ndarray:
+    """Whether oriented box (c (3,), R (3, 3) columns = axes, h (3,) half-extents) overlaps each
+    of the boxes (cs (n, 3), Rs (n, 3, 3), hs (n, 3)): separating-axis test, (n,) bool."""
+    n = cs.shape[0]
+    if n == 0:
+        return np.zeros(0, bool)
+    axes = [np.broadcast_to(R[:, i], (n, 3)) for i in range(3)]
+    axes += [Rs[:, :, j] for j in range(3)]
+    axes += [np.cross(R[:, i], Rs[:, :, j]) for i in range(3) for j in range(3)]
+    d = cs - c
+    sep = np.zeros(n, bool)
+    for a in axes:
+        norm = np.linalg.norm(a, axis=-1)
+        ok = norm > 1e-9
+        a = a / np.where(ok, norm, 1.0)[:, None]
+        ra = np.abs(a @ R) @ h
+        rb = np.sum(np.abs(np.einsum("ni,nij->nj", a, Rs)) * hs, -1)
+        sep |= ok & (np.abs(np.sum(d * a, -1)) > ra + rb)
+    return ~sep
 
 
-def place_drops(rng: np.random.Generator, xy: np.ndarray, radius_m: np.ndarray,
-                z_lo: float, z_hi: float, jitter_m: float = 0.0, tries: int = 6) -> tuple:
-    """Drop positions for objects around ``xy`` (n, 2), in order: a random height in
-    [z_lo, z_hi], raised until the bounding spheres ``radius_m`` (n,) clear every earlier
-    object; of ``tries`` positions jittered by N(0, jitter_m) the lowest wins (piles stay low).
-    Returns xy (n, 2) and z (n,)."""
+def place_drops(rng: np.random.Generator, xy: np.ndarray, quat: np.ndarray,
+                box_center: np.ndarray, box_half: np.ndarray, z_floor: float, z_lo: float,
+                z_hi: float, jitter_m: float = 0.0, tries: int = 6, gap_m: float = 3e-3,
+                fixed_z: np.ndarray | None = None) -> tuple:
+    """Drop positions for objects around ``xy`` (n, 2), in order, with orientations ``quat``
+    (n, 4) and body-frame boxes (``box_center``, ``box_half`` (n, 3), scaled): a random height
+    in [z_lo, z_hi], above the table ``z_floor``, raised until the object's oriented box clears
+    every earlier one by ``gap_m``; of ``tries`` positions jittered by N(0, jitter_m) the lowest
+    wins (piles stay low). The first ``len(fixed_z)`` objects stay where they are (obstacles
+    at heights ``fixed_z``). Returns xy (n, 2) and z (n,) of the body origins."""
     n = xy.shape[0]
+    R = quat_to_mat(quat)
+    off = np.einsum("nij,nj->ni", R, box_center)  # box center relative to the body origin
+    half_z = np.sum(np.abs(R[:, 2, :]) * box_half, -1)  # world-z half-extent of each box
+    hg = box_half + gap_m / 2
     out_xy, z = np.array(xy, np.float64), np.zeros(n)
-    for i in range(n):
-        zi = max(rng.uniform(z_lo, z_hi), radius_m[i])
+    n_fixed = 0 if fixed_z is None else len(fixed_z)
+    z[:n_fixed] = [] if fixed_z is None else fixed_z
+    for i in range(n_fixed, n):
+        z_min = z_floor + half_z[i] - off[i, 2] + 1e-3
+        z_start = max(rng.uniform(z_lo, z_hi), z_min)
         cands = xy[i] + np.concatenate([np.zeros((1, 2)),
                                         rng.normal(0, jitter_m, (tries - 1, 2))])
         best = (np.inf, xy[i])
+        cs = np.concatenate([out_xy[:i], z[:i, None]], 1) + off[:i]
         for p in cands if jitter_m > 0 else cands[:1]:
-            zc = _lowest_clear_z(out_xy[:i], z[:i], radius_m[:i], p, zi, radius_m[i])
-            if zc < best[0]:
-                best = (zc, p)
+            zi = z_start
+            for _ in range(4 * n + 4):  # each round clears at least one obstacle
+                c = np.array([p[0], p[1], zi]) + off[i]
+                hit = obb_overlap(c, R[i], hg[i], cs, R[:i], hg[:i])
+                if not hit.any():
+                    break
+                top = np.max(cs[hit, 2] + half_z[:i][hit])
+                zi = top + half_z[i] - off[i, 2] + gap_m
+            if zi < best[0]:
+                best = (zi, p)
         z[i], out_xy[i] = best
     return out_xy, z
 
@@ -115,13 +138,27 @@ def _drop(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots
     """Drop ``slots`` (in this order) at ``xy`` into scene ``s`` of arrays ``a``."""
     lo, hi = _inset_bounds(cfg)
     xy = np.clip(xy, lo, hi)
-    r = DROP_RADIUS_FRAC * _RADIUS[cell.slot_type[slots]] * a["obj_scale"][s, slots]
+    sc = a["obj_scale"][s, slots][:, None]
+    t = cell.slot_type[slots]
+    quat = random_quat(rng, len(slots))
     z0 = cfg.world.table_height_m
-    xy, z = place_drops(rng, xy, r, z0 + cfg.world.drop_height_m[0],
-                        z0 + cfg.world.drop_height_m[1], jitter_m=jitter_m)
-    xy = np.clip(xy, lo, hi)
-    a["obj_pos"][s, slots] = np.concatenate([xy, z[:, None]], 1)
-    a["obj_quat"][s, slots] = random_quat(rng, len(slots))
+    # objects placed earlier in this scene (e.g. an NLOS stack) are obstacles too
+    prev = np.flatnonzero(a["active"][s])
+    if prev.size:
+        t_all = np.concatenate([cell.slot_type[prev], t])
+        sc_all = np.concatenate([a["obj_scale"][s, prev][:, None], sc])
+        xy_all = np.concatenate([a["obj_pos"][s, prev, :2], xy])
+        q_all = np.concatenate([a["obj_quat"][s, prev], quat])
+    else:
+        t_all, sc_all, xy_all, q_all = t, sc, xy, quat
+    xy_all, z_all = place_drops(rng, xy_all, q_all, _BOX_C[t_all] * sc_all,
+                                _BOX_H[t_all] * sc_all, z0, z0 + cfg.world.drop_height_m[0],
+                                z0 + cfg.world.drop_height_m[1], jitter_m=jitter_m,
+                                fixed_z=a["obj_pos"][s, prev, 2])
+    k = prev.size
+    xy = np.clip(xy_all[k:], lo, hi)
+    a["obj_pos"][s, slots] = np.concatenate([xy, z_all[k:, None]], 1)
+    a["obj_quat"][s, slots] = quat
     a["active"][s, slots] = True
 
 
@@ -136,20 +173,12 @@ def _stack_flat(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int,
     z = cfg.world.table_height_m
     xy = a["obj_pos"][s, slots[0], :2].copy()
     for i in slots:
-        h = _EXTENT[cell.slot_type[i], 2] * a["obj_scale"][s, i]
-        a["obj_pos"][s, i] = (xy[0], xy[1], z + h + 1e-3)
-        a["obj_quat"][s, i] = _yaw_quat(rng.uniform(0, 2 * np.pi))
+        c = _BOX_C[cell.slot_type[i]] * a["obj_scale"][s, i]
+        h = _BOX_H[cell.slot_type[i], 2] * a["obj_scale"][s, i]
+        a["obj_pos"][s, i] = (xy[0] - c[0], xy[1] - c[1], z + h - c[2] + 1e-3)
+        a["obj_quat"][s, i] = _yaw_quat(0.0)
+        a["active"][s, i] = True
         z += 2 * h + 3e-3
-    # objects dropped earlier above this stack must clear it: lift them if needed
-    top = z
-    for i in np.flatnonzero(a["active"][s]):
-        if i in slots:
-            continue
-        p = a["obj_pos"][s, i]
-        r = _RADIUS[cell.slot_type[i]] * a["obj_scale"][s, i]
-        if np.hypot(*(p[:2] - xy)) < r + 0.2 and p[2] - r < top:
-            a["obj_pos"][s, i, 2] = top + r + 3e-3
-            top = a["obj_pos"][s, i, 2] + r
 
 
 def training_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> InitialScenes:
@@ -216,16 +245,14 @@ def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.nda
             else:
                 which = rng.integers(0, n_piles, size=len(others))
             o_xy = centers[which] + rng.normal(0, sigma, size=(len(others), 2))
-            if nlos:
-                slots = np.array([tgt] + occ + others, int)
-                occ_xy = t_xy + rng.normal(0, 0.01, size=(len(occ), 2))
-                xy = np.concatenate([t_xy[None] + rng.normal(0, 0.005, (1, 2)), occ_xy, o_xy])
+            if nlos:  # the target lies flat under its occluders; the rest drop around them
+                a["obj_pos"][s, tgt, :2] = np.clip(t_xy, lo, hi)
+                _stack_flat(cell, cfg, rng, a, s, [tgt] + occ)
+                slots, xy = np.array(others, int), o_xy
             else:
                 slots = np.array(others + [tgt], int)
                 xy = np.concatenate([o_xy, t_xy[None] + rng.normal(0, sigma / 2, (1, 2))])
-        _drop(cell, cfg, rng, a, s, slots, xy)
-        if nlos:
-            _stack_flat(cell, cfg, rng, a, s, [tgt] + occ)
+        _drop(cell, cfg, rng, a, s, slots, xy, jitter_m=sigma / 2)
         target[s] = tgt
     return InitialScenes(**a, target=target, scenario=scenario)
 

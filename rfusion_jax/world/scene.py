@@ -34,7 +34,6 @@ from rfusion_jax.world.objects import (
     MESHES,
     N_TYPES,
     OBJECT_TYPES,
-    mass_properties,
     quat_to_mat,
 )
 from rfusion_jax.xp import xp_of
@@ -45,6 +44,7 @@ PARK_OFFSET_X_M = 3.0  # ... and this far beyond the workspace, on a grid
 PARK_SPACING_M = 0.6
 
 INERTIA_RATIO_MAX = 10.0
+NOMINAL_DENSITY = 1000.0  # MuJoCo's default geom density, which the cell is compiled with
 GEOM_GROUP_OBJECTS, GEOM_GROUP_TABLE, GEOM_GROUP_ROBOT = 0, 1, 3
 
 
@@ -353,14 +353,21 @@ def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarra
     iquat = np.broadcast_to(m.body_iquat, (S, nb, 4)).copy()
     inertia = np.broadcast_to(m.body_inertia, (S, nb, 3)).copy()
     grav = np.broadcast_to(m.body_gravcomp, (S, nb)).copy()
+    rho = np.asarray(obj_density, np.float64)
     for i in range(cell.n_slots):
         b = cell.slot_body[i]
-        mm, com, ii, qq = mass_properties(OBJECT_TYPES[cell.slot_type[i]], obj_scale[:, i],
-                                          np.asarray(obj_density)[:, i])
+        # Uniform scaling keeps the principal axes (the compiled body_iquat, which MuJoCo's
+        # bounding-volume tree is aligned with); mass ~ rho s^3, inertia ~ rho s^5 (the model
+        # is compiled at MuJoCo's default density, NOMINAL_DENSITY; objects.mass_properties
+        # gives the same numbers and is checked against it in the tests).
+        s_i, r_i = obj_scale[:, i], rho[:, i] / NOMINAL_DENSITY
+        ii = m.body_inertia[b][None] * (r_i * s_i**5)[:, None]
         # Thin objects (a pen) spin about their axis with tiny inertia and destabilize the
         # contact solver under heavy neighbours: floor each principal inertia at 1/10 of the max.
         ii = np.maximum(ii, ii.max(-1, keepdims=True) / INERTIA_RATIO_MAX)
-        mass[:, b], ipos[:, b], inertia[:, b], iquat[:, b] = mm, com, ii, qq
+        mass[:, b] = m.body_mass[b] * r_i * s_i**3
+        ipos[:, b] = m.body_ipos[b][None] * s_i[:, None]
+        inertia[:, b] = ii
         grav[:, b] = 1.0 - np.asarray(active)[:, i].astype(np.float64)
     f.update(body_mass=mass, body_ipos=ipos, body_iquat=iquat, body_inertia=inertia,
              body_gravcomp=grav)
@@ -371,6 +378,14 @@ def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarra
         damp[:, a:a + 3] = mass[:, b, None] / w[0]
         damp[:, a + 3:a + 6] = inertia[:, b].mean(-1, keepdims=True) / w[1]
     f["dof_damping"] = damp
+    # MuJoCo C's mid-phase culls geom pairs with each body's bounding-volume tree (body frame):
+    # it scales with the object, or contacts of grown objects are missed.
+    bvh = np.broadcast_to(m.bvh_aabb, (S,) + m.bvh_aabb.shape).copy()
+    for i in range(cell.n_slots):
+        b = cell.slot_body[i]
+        a, n = m.body_bvhadr[b], m.body_bvhnum[b]
+        bvh[:, a:a + n] *= obj_scale[:, i, None, None]
+    f["bvh_aabb"] = bvh
     biw = np.zeros((S, nb, 2))
     diw = np.zeros((S, m.nv))
     scratch = _copy_model(m) if S else None
@@ -385,7 +400,7 @@ def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarra
 
 SCENE_FIELDS = ("geom_size", "geom_pos", "geom_rbound", "geom_aabb", "body_mass", "body_ipos",
                 "body_iquat", "body_inertia", "body_gravcomp", "body_invweight0",
-                "dof_invweight0", "dof_damping")
+                "dof_invweight0", "dof_damping", "bvh_aabb")  # bvh_aabb: MuJoCo C only
 
 
 def cfg_world_damping(cell: Cell) -> tuple[float, float]:

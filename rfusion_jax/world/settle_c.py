@@ -2,8 +2,8 @@
 threads. The CPU twin of ``piles`` (MJX) and the reference the MJX path is validated against.
 
 Scenes run in chunks of ``world.settle_check_every`` steps; after each chunk a scene whose
-active objects all move slower than ``world.rest_speed_m_s`` stops (it is at rest) and the rest
-go on, up to ``world.settle_steps``. Never imports JAX.
+active objects all moved slower than ``world.rest_speed_m_s`` on average over it stops (it is
+at rest) and the rest go on, up to ``world.settle_steps``. Never imports JAX.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ class SettleResult(NamedTuple):
     """Settled states and diagnostics, leading axis S scenes.
 
     qpos (S, nq); steps (S,) int physics steps taken; at_rest (S,) bool; max_speed_m_s (S,)
-    fastest active object at the end (|v| + |ω| r); max_penetration_m (S,) deepest contact
-    (≥ 0); contacts_per_object (S,) penetrating contacts touching active objects per active
-    object (a contact between two objects counts for both).
+    fastest active object over the last check interval (``chunk_speeds``); max_penetration_m
+    (S,) deepest contact (≥ 0); contacts_per_object (S,) penetrating contacts touching active
+    objects per active object (a contact between two objects counts for both).
     """
 
     qpos: np.ndarray
@@ -43,6 +43,25 @@ def slot_radius(cell: Cell, obj_scale: np.ndarray) -> np.ndarray:
     """Bounding radius (S, N) m of every slot's object about its body origin."""
     r = np.array([object_radius(OBJECT_TYPES[t]) for t in cell.slot_type])
     return r * np.asarray(obj_scale)
+
+
+def chunk_speeds(cell: Cell, qpos_a: np.ndarray, qpos_b: np.ndarray, radius_m: np.ndarray,
+                 dt_s: float) -> np.ndarray:
+    """Mean speed bound (..., N) m/s of each slot over a check interval of ``dt_s`` seconds:
+    (|displacement| + rotation angle * radius) / dt. Averaging over the interval ignores the
+    contact solver's high-frequency chatter; only real motion (creep, rolling) counts.
+    NumPy or JAX (``qpos`` (..., nq))."""
+    from rfusion_jax.xp import xp_of
+
+    xp = xp_of(qpos_a, qpos_b)
+    idx = cell.slot_qpos_adr[:, None] + np.arange(7)
+    a, b = qpos_a[..., idx], qpos_b[..., idx]
+    dx = xp.sqrt(xp.sum((b[..., :3] - a[..., :3]) ** 2, -1))
+    qa = a[..., 3:] / xp.sqrt(xp.sum(a[..., 3:] ** 2, -1, keepdims=True))
+    qb = b[..., 3:] / xp.sqrt(xp.sum(b[..., 3:] ** 2, -1, keepdims=True))
+    cos_half = xp.clip(xp.abs(xp.sum(qa * qb, -1)), 0.0, 1.0)
+    ang = 2.0 * xp.arccos(cos_half)
+    return (dx + ang * radius_m) / dt_s
 
 
 def object_speeds(cell: Cell, qvel: np.ndarray, radius_m: np.ndarray) -> np.ndarray:
@@ -105,10 +124,12 @@ def settle_c(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray, ob
             n = chunk
             out, _ = runner.rollout([models[s] for s in todo], datas, state[todo], nstep=n,
                                     initial_warmstart=warm[todo])
+            q_before = state[todo, t_off:t_off + base.nq].copy()
             state[todo] = out[:, -1]
             steps[todo] += n
-            qvel = state[todo, v_off:v_off + base.nv]
-            sp = np.where(active[todo], object_speeds(cell, qvel, radius[todo]), 0.0).max(-1)
+            q_after = state[todo, t_off:t_off + base.nq]
+            sp = chunk_speeds(cell, q_before, q_after, radius[todo], n * base.opt.timestep)
+            sp = np.where(active[todo], sp, 0.0).max(-1)
             speed[todo] = sp
             rest[todo] = sp < world_cfg.rest_speed_m_s
     qpos = state[:, t_off:t_off + base.nq].copy()
