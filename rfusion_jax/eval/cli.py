@@ -28,8 +28,11 @@ def load_or_build_eval_bank(cfg: Any, out: Path, cell: Any) -> Any:
     cache = out / "bank-eval.npz"
     if cache.exists():
         return load_bank(cache, cfg)[0]
-    print(f"rfusion eval: building {cfg.eval.n_scenes} evaluation scenes (seed {cfg.eval.seed}) "
-          f"into {cache}; pass eval.bank=PATH to reuse a bank", file=sys.stderr)
+    print(
+        f"rfusion eval: building {cfg.eval.n_scenes} evaluation scenes (seed {cfg.eval.seed}) "
+        f"into {cache}; pass eval.bank=PATH to reuse a bank",
+        file=sys.stderr,
+    )
     bank = build_bank(cfg, cfg.eval.n_scenes, seed=cfg.eval.seed, eval=True, cell=cell)
     save_bank(cache, bank, cfg)
     return bank
@@ -44,7 +47,8 @@ def _policy_path(cfg: Any) -> str:
     raise FileNotFoundError(
         "eval.policy is empty and no shipped checkpoint (checkpoints/policy.npz) exists: train "
         "a policy (`rfusion train --config configs/train/paper.yaml train.out_dir=runs/paper`) "
-        "and pass eval.policy=runs/paper")
+        "and pass eval.policy=runs/paper"
+    )
 
 
 def _config_drift(cfg: Any, meta: dict) -> list[str]:
@@ -73,13 +77,15 @@ def explain(t: dict, ch: list[dict], suite: dict) -> list[str]:
             f"{rf['valid_measurements'][~bad].mean() if (~bad).any() else float('nan'):.1f} for "
             f"the rest; mean vantage points {rf['vantage_points'].mean():.1f}). The tail comes "
             "from episodes that stop (or run out) with a wrong estimate, not from the noise "
-            "core; the noise stays at its calibration (p90 round trip = δ).")
+            "core; the noise stays at its calibration (p90 round trip = δ)."
+        )
     if rf is not None and any(k.startswith("median travel") for k in failed):
         notes.append(
             f"Travel ratio above target: RFusion takes a median of "
             f"{np.median(rf['vantage_points']):.0f} vantage points; the array takes 10 (the "
             "reset's pose + 9). A policy that has not learned to stop early travels like a "
-            "fixed pattern; see the policy's training curves.")
+            "fixed pattern; see the policy's training curves."
+        )
     if any(k.startswith("success") for k in failed) and "retrieval" in suite["raw"]:
         r = suite["raw"]["retrieval"]
         far = rf["error_m"] > 0.05 if rf is not None else np.zeros_like(r["success"])
@@ -87,12 +93,15 @@ def explain(t: dict, ch: list[dict], suite: dict) -> list[str]:
             f"Success below target: {r['aborted'].mean():.0%} of trials aborted (3 failed grasps "
             f"in a row), {(~r['success'] & ~r['aborted']).mean():.0%} ran out of picks; among "
             f"failures {far[~r['success']].mean() if (~r['success']).any() else 0:.0%} started "
-            "from an estimate more than 5 cm off (the mask then misses the target).")
+            "from an estimate more than 5 cm off (the mask then misses the target)."
+        )
     if any(k.startswith("w/o rotation") for k in failed):
-        notes.append("Without rotation some 60-120° tags still localize: with the tag turned in "
-                     "the horizontal plane, its dipole is not orthogonal to the antennas at "
-                     "every vantage point (geometry changes the angle), and SNR margins set by "
-                     "rf.snr_ref_db leave some links above 3 dB.")
+        notes.append(
+            "Without rotation some 60-120° tags still localize: with the tag turned in "
+            "the horizontal plane, its dipole is not orthogonal to the antennas at "
+            "every vantage point (geometry changes the angle), and SNR margins set by "
+            "rf.snr_ref_db leave some links above 3 dB."
+        )
     return notes
 
 
@@ -124,35 +133,60 @@ def main(cfg: Any, args: Any) -> int:
     q_rf = P.load_q(_policy_path(cfg), env)
     drift = _config_drift(cfg, q_rf[2])
     if drift:
-        notes.append("The policy was trained under other settings than this evaluation: "
-                     + "; ".join(drift) + ".")
+        notes.append(
+            "The policy was trained under other settings than this evaluation: "
+            + "; ".join(drift)
+            + "."
+        )
     q_ro = None
     if ec.policy_rf_only:
         q_ro = P.load_q(ec.policy_rf_only, env)
         if q_ro[2].get("feature_mask") != "rf_only":
-            notes.append(f"eval.policy_rf_only={ec.policy_rf_only} was not trained with "
-                         "train.feature_mask=rf_only; it still sees only RF features here, "
-                         "through its file's mask.")
+            notes.append(
+                f"eval.policy_rf_only={ec.policy_rf_only} was not trained with "
+                "train.feature_mask=rf_only; it still sees only RF features here, "
+                "through its file's mask."
+            )
     else:
-        notes.append("RL-no-vision ablation not run: no RF-only policy (train one with "
-                     "train.feature_mask=rf_only and pass eval.policy_rf_only).")
-    notes.append("RL-no-vision localizes with the env's fused (RF + depth) estimate: the env has "
-                 "no RF-only localization switch, so only its policy is blind to vision.")
-    ctx = Context(cfg, cell, bank, env, P.make_params(q_rf, q_ro, env),
-                  {"rfusion": True, "rl_no_vision": q_ro is not None}, notes)
+        notes.append(
+            "RL-no-vision ablation not run: no RF-only policy (train one with "
+            "train.feature_mask=rf_only and pass eval.policy_rf_only)."
+        )
+    notes.append(
+        "RL-no-vision localizes with the env's fused (RF + depth) estimate: the env has "
+        "no RF-only localization switch, so only its policy is blind to vision."
+    )
+    ctx = Context(
+        cfg,
+        cell,
+        bank,
+        env,
+        P.make_params(q_rf, q_ro, env),
+        {"rfusion": True, "rl_no_vision": q_ro is not None},
+        notes,
+    )
     suite = run_suite(ctx, tuple(ec.experiments))
     t = tables(suite, cfg)
     ch = checks(t)
     notes += explain(t, ch, suite)
     trials = int(ec.n_trials)
-    meta = {"device": device_name(), "commit": git_commit(), "date": now_iso(),
-            "trials_per_cell": trials, "wall_s_total": time.perf_counter() - t0,
-            "wall_s": suite["wall_s"], "config_path": getattr(args, "config", None),
-            "jax": jax.__version__, "n_scenes": int(bank.n_scenes)}
+    meta = {
+        "device": device_name(),
+        "commit": git_commit(),
+        "date": now_iso(),
+        "trials_per_cell": trials,
+        "wall_s_total": time.perf_counter() - t0,
+        "wall_s": suite["wall_s"],
+        "config_path": getattr(args, "config", None),
+        "jax": jax.__version__,
+        "n_scenes": int(bank.n_scenes),
+    }
     path = write_report(out, suite, cfg, meta, notes, t)
     verdict = {None: "—", True: "PASS", False: "FAIL"}
-    print_table("rfusion eval: checks", [
-        (c["check"], f"{c['ours']} (target {c['target']}): {verdict[c['pass']]}") for c in ch])
+    print_table(
+        "rfusion eval: checks",
+        [(c["check"], f"{c['ours']} (target {c['target']}): {verdict[c['pass']]}") for c in ch],
+    )
     print(f"rfusion eval: report in {path}")
     return 0
 

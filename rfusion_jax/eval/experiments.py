@@ -58,8 +58,9 @@ class Context:
         if name not in self._fns:
             from rfusion_jax.env import make_env
 
-            cfg = dataclasses.replace(self.cfg, env=dataclasses.replace(self.cfg.env,
-                                                                        max_rotations=0))
+            cfg = dataclasses.replace(
+                self.cfg, env=dataclasses.replace(self.cfg.env, max_rotations=0)
+            )
             self._fns[name] = make_env(cfg, self.bank, self.cell)
         return self._fns[name]
 
@@ -88,10 +89,20 @@ def _tables(ctx: Context, bank: PileBank) -> dict:
     return bank_tables(ctx.cfg, bank, ctx.cell)
 
 
-def localize(ctx: Context, tables: dict, idx: np.ndarray, target: np.ndarray, keys: jax.Array,
-             kind: str, allow_stop: bool = True, half_side_m: float = 0.0,
-             env_name: str = "default", init_pos_m: np.ndarray | None = None,
-             use_init: np.ndarray | None = None, desc: str = "") -> dict:
+def localize(
+    ctx: Context,
+    tables: dict,
+    idx: np.ndarray,
+    target: np.ndarray,
+    keys: jax.Array,
+    kind: str,
+    allow_stop: bool = True,
+    half_side_m: float = 0.0,
+    env_name: str = "default",
+    init_pos_m: np.ndarray | None = None,
+    use_init: np.ndarray | None = None,
+    desc: str = "",
+) -> dict:
     """Localize trials (scene rows ``idx`` of ``tables``, targets, keys) with one policy kind,
     in batches of ``eval.batch_size`` (the last one padded); returns (n, ...) arrays plus the
     scene's tag pose (``tag_pos_m``, ``tag_axis``, ``tag_width_axis``) and ``scenario``."""
@@ -105,12 +116,22 @@ def localize(ctx: Context, tables: dict, idx: np.ndarray, target: np.ndarray, ke
         ix = np.concatenate([ix, np.full(b - ix.size, ix[0])]) if ix.size < b else ix
         scenes = P.gather_scenes(tables, np.asarray(idx)[ix], np.asarray(target)[ix])
         out = P.run_localize(
-            fn, ctx.params, scenes, keys[jnp.asarray(ix)], np.full(b, P.KIND_ID[kind]),
-            np.full(b, allow_stop), np.full(b, half_side_m, np.float32),
+            fn,
+            ctx.params,
+            scenes,
+            keys[jnp.asarray(ix)],
+            np.full(b, P.KIND_ID[kind]),
+            np.full(b, allow_stop),
+            np.full(b, half_side_m, np.float32),
             None if init_pos_m is None else init_pos_m[ix],
-            None if use_init is None else use_init[ix])
-        out.update(tag_pos_m=scenes.tag_pos_m, tag_axis=scenes.tag_axis,
-                   tag_width_axis=scenes.tag_width_axis, scenario_id=scenes.scenario)
+            None if use_init is None else use_init[ix],
+        )
+        out.update(
+            tag_pos_m=scenes.tag_pos_m,
+            tag_axis=scenes.tag_axis,
+            tag_width_axis=scenes.tag_width_axis,
+            scenario_id=scenes.scenario,
+        )
         parts.append({k: v[: min(b, n - s)] for k, v in out.items()})
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
@@ -125,8 +146,10 @@ def main_trials(ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         if rows.size:
             idx.append(rows[np.arange(int(ctx.cfg.eval.n_trials)) % rows.size])
     if not idx:
-        raise ValueError("the evaluation bank has no §7 scenario scenes (scenario ids 0-4); "
-                         "build it with `rfusion scenes --eval`")
+        raise ValueError(
+            "the evaluation bank has no §7 scenario scenes (scenario ids 0-4); "
+            "build it with `rfusion scenes --eval`"
+        )
     idx = np.concatenate(idx)
     return idx, ctx.bank.target[idx]
 
@@ -137,8 +160,10 @@ def run_main(ctx: Context) -> dict:
     idx, tgt = main_trials(ctx)
     keys = trial_keys(ec.seed, 1, idx.size)
     tables = _tables(ctx, ctx.bank)
-    hs = {"no_rl_vision": P.square_half_side(ec.square_m, ec.square_reading),
-          "no_rl_vision_side": P.square_half_side(ec.square_m, "side")}
+    hs = {
+        "no_rl_vision": P.square_half_side(ec.square_m, ec.square_reading),
+        "no_rl_vision_side": P.square_half_side(ec.square_m, "side"),
+    }
     if ec.square_reading == "side":
         hs["no_rl_vision_side"] = P.square_half_side(ec.square_m, "diagonal")
     runs = {}
@@ -148,8 +173,9 @@ def run_main(ctx: Context) -> dict:
             key = "eval.policy" if kind == "rfusion" else "eval.policy_rf_only"
             ctx.notes.append(f"{name}: no policy file ({key}); not run")
             continue
-        runs[name] = localize(ctx, tables, idx, tgt, keys, kind, half_side_m=hs.get(name, 0.0),
-                              desc=f"main: {name}")
+        runs[name] = localize(
+            ctx, tables, idx, tgt, keys, kind, half_side_m=hs.get(name, 0.0), desc=f"main: {name}"
+        )
         runs[name]["scene_idx"] = idx
     return runs
 
@@ -157,8 +183,16 @@ def run_main(ctx: Context) -> dict:
 def run_fixed13(ctx: Context) -> dict:
     """RFusion with the stop rule off (Fig. 8, 9): the same trials as ``main``."""
     idx, tgt = main_trials(ctx)
-    out = localize(ctx, _tables(ctx, ctx.bank), idx, tgt, trial_keys(ctx.cfg.eval.seed, 1,
-                   idx.size), "rfusion", allow_stop=False, desc="fig8: 13 vantage points")
+    out = localize(
+        ctx,
+        _tables(ctx, ctx.bank),
+        idx,
+        tgt,
+        trial_keys(ctx.cfg.eval.seed, 1, idx.size),
+        "rfusion",
+        allow_stop=False,
+        desc="fig8: 13 vantage points",
+    )
     return out
 
 
@@ -167,31 +201,50 @@ def prefix_metrics(cfg: Any, out: dict) -> dict:
     error (n, T, 3), travel (n, T) m to the grasp point, estimate ok, distinct points."""
     h_tool, h_est = out["hist_tool_m"], out["hist_est_m"]
     n, t = h_est.shape[:2]
-    off_fn = jax.vmap(jax.vmap(lambda p, c, a, w: tag_offset(p, c, a, w, jnp),
-                               in_axes=(0, None, None, None)))
+    off_fn = jax.vmap(
+        jax.vmap(lambda p, c, a, w: tag_offset(p, c, a, w, jnp), in_axes=(0, None, None, None))
+    )
     off = np.asarray(off_fn(h_est, out["tag_pos_m"], out["tag_axis"], out["tag_width_axis"]))
     seg = np.linalg.norm(np.diff(h_tool, axis=1), axis=-1)
     cum = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, 1)], 1)
     leg = np.linalg.norm(np.asarray(grasp_point(cfg, h_est, np)) - h_tool, axis=-1)
     eps = float(cfg.fusion.stop_same_point_m)
     taken = np.arange(t)[None, :] < np.arange(1, t + 1)[:, None]  # (T, T): prefix masks
-    dist_fn = jax.vmap(jax.vmap(lambda h, m: fusion.count_distinct(h, m, eps),
-                                in_axes=(None, 0)), in_axes=(0, None))
+    dist_fn = jax.vmap(
+        jax.vmap(lambda h, m: fusion.count_distinct(h, m, eps), in_axes=(None, 0)),
+        in_axes=(0, None),
+    )
     n_dist = np.asarray(dist_fn(jnp.asarray(h_tool), jnp.asarray(taken)))
-    return {"error_m": np.linalg.norm(off, axis=-1), "error_axis_m": np.abs(off),
-            "travel_m": cum + leg, "est_ok": out["hist_est_ok"], "n_distinct": n_dist}
+    return {
+        "error_m": np.linalg.norm(off, axis=-1),
+        "error_axis_m": np.abs(off),
+        "travel_m": cum + leg,
+        "est_ok": out["hist_est_ok"],
+        "n_distinct": n_dist,
+    }
 
 
 def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
     """First vantage-point count (n,) at which stop rule (X = move_m, k×) fires on the prefix
     (T if never), with the env's ``fusion.stop_min_points``."""
-    c = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=move_m,
-                                                            stop_consecutive=int(k)))
+    c = dataclasses.replace(
+        cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=move_m, stop_consecutive=int(k))
+    )
     t = out["hist_est_m"].shape[1]
-    f = jax.vmap(jax.vmap(lambda e, ok, m, nd: fusion.stop_rule(e, ok, m, nd, c),
-                          in_axes=(None, None, 0, 0)), in_axes=(0, 0, None, 0))
-    fired = np.asarray(f(jnp.asarray(out["hist_est_m"]), jnp.asarray(out["hist_est_ok"]),
-                         jnp.arange(1, t + 1), jnp.asarray(pm["n_distinct"])))
+    f = jax.vmap(
+        jax.vmap(
+            lambda e, ok, m, nd: fusion.stop_rule(e, ok, m, nd, c), in_axes=(None, None, 0, 0)
+        ),
+        in_axes=(0, 0, None, 0),
+    )
+    fired = np.asarray(
+        f(
+            jnp.asarray(out["hist_est_m"]),
+            jnp.asarray(out["hist_est_ok"]),
+            jnp.arange(1, t + 1),
+            jnp.asarray(pm["n_distinct"]),
+        )
+    )
     return np.where(fired.any(1), fired.argmax(1) + 1, t)
 
 
@@ -200,9 +253,13 @@ def tag_turned_bank(bank: PileBank, angle_deg: float) -> PileBank:
     ax, wd = bank.tag_axis_local.copy(), bank.tag_width_local.copy()
     rows = np.flatnonzero(bank.target >= 0)
     t = bank.target[rows]
-    _, a, w = fix_tag_orientation(bank.obj_quat[rows, t], bank.tag_pos_local[rows, t],
-                                  bank.tag_axis_local[rows, t], bank.tag_width_local[rows, t],
-                                  np.radians(angle_deg))
+    _, a, w = fix_tag_orientation(
+        bank.obj_quat[rows, t],
+        bank.tag_pos_local[rows, t],
+        bank.tag_axis_local[rows, t],
+        bank.tag_width_local[rows, t],
+        np.radians(angle_deg),
+    )
     ax[rows, t], wd[rows, t] = a, w
     ang = np.full(bank.n_scenes, np.float32(angle_deg))
     return dataclasses.replace(bank, tag_axis_local=ax, tag_width_local=wd, tag_angle_deg=ang)
@@ -219,13 +276,27 @@ def run_table1(ctx: Context) -> dict:
         tables = _tables(ctx, bank)
         keys = trial_keys(ec.seed, 100 + j, n)
         for var, env_name in (("rfusion", "default"), ("without_rotation", "no_rotation")):
-            out[f"{var}/{ang:g}"] = localize(ctx, tables, idx, bank.target[idx], keys, "rfusion",
-                                             env_name=env_name, desc=f"table1: {var} {ang:g}°")
+            out[f"{var}/{ang:g}"] = localize(
+                ctx,
+                tables,
+                idx,
+                bank.target[idx],
+                keys,
+                "rfusion",
+                env_name=env_name,
+                desc=f"table1: {var} {ang:g}°",
+            )
     return out
 
 
-def retrieval_trials(ctx: Context, idx: np.ndarray, estimate_m: np.ndarray, tag: int,
-                     inject_m: float | None = None, desc: str = "retrieval") -> dict:
+def retrieval_trials(
+    ctx: Context,
+    idx: np.ndarray,
+    estimate_m: np.ndarray,
+    tag: int,
+    inject_m: float | None = None,
+    desc: str = "retrieval",
+) -> dict:
     """Retrieval (``eval.retrieval.retrieve``) of trials on scenes ``idx`` from ``estimate_m``
     (n, 3), in batches. ``inject_m``: Fig. 10 mode, the estimate (and every re-localization)
     is the true tag plus an error of this size in a random horizontal direction; otherwise a
@@ -249,14 +320,29 @@ def retrieval_trials(ctx: Context, idx: np.ndarray, estimate_m: np.ndarray, tag:
                 from rfusion_jax.eval.retrieval import target_tags
 
                 return target_tags(live, _tgt) + horizontal_error(rng, _tgt.size, inject_m)
-            loc = localize(ctx, _tables(ctx, live), np.arange(_tgt.size), _tgt,
-                           trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size), "rfusion",
-                           init_pos_m=view_m.astype(np.float32), use_init=need,
-                           desc="re-localize")
+            loc = localize(
+                ctx,
+                _tables(ctx, live),
+                np.arange(_tgt.size),
+                _tgt,
+                trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size),
+                "rfusion",
+                init_pos_m=view_m.astype(np.float32),
+                use_init=need,
+                desc="re-localize",
+            )
             return loc["estimate_m"]
 
-        out = retrieve(cfg, ctx.cell, grasp, bank, tgt, estimate_m[ix], cfg.eval.seed * 7919
-                       + tag * 104729 + s, reloc)
+        out = retrieve(
+            cfg,
+            ctx.cell,
+            grasp,
+            bank,
+            tgt,
+            estimate_m[ix],
+            cfg.eval.seed * 7919 + tag * 104729 + s,
+            reloc,
+        )
         for k in OUTCOMES:
             res[k].append(out[k][:m])
     return {k: np.concatenate(v) for k, v in res.items()}
@@ -282,8 +368,9 @@ def run_fig10(ctx: Context) -> dict:
         rng = np.random.default_rng([int(ec.seed), 10, j])
         tags = target_tags(ctx.bank.take(idx), ctx.bank.target[idx])
         est = tags + horizontal_error(rng, idx.size, e_cm / 100.0)
-        out[f"{e_cm:g}"] = retrieval_trials(ctx, idx, est, 200 + j, inject_m=e_cm / 100.0,
-                                            desc=f"fig10: {e_cm:g} cm")
+        out[f"{e_cm:g}"] = retrieval_trials(
+            ctx, idx, est, 200 + j, inject_m=e_cm / 100.0, desc=f"fig10: {e_cm:g} cm"
+        )
     return out
 
 
@@ -318,7 +405,19 @@ def run_suite(ctx: Context, experiments: tuple) -> dict:
 
 
 __all__ = [
-    "MAIN_RUNS", "Context", "trial_keys", "localize", "main_trials", "run_main", "run_fixed13",
-    "prefix_metrics", "stop_points", "tag_turned_bank", "run_table1", "retrieval_trials",
-    "horizontal_error", "run_fig10", "run_suite",
+    "MAIN_RUNS",
+    "Context",
+    "trial_keys",
+    "localize",
+    "main_trials",
+    "run_main",
+    "run_fixed13",
+    "prefix_metrics",
+    "stop_points",
+    "tag_turned_bank",
+    "run_table1",
+    "retrieval_trials",
+    "horizontal_error",
+    "run_fig10",
+    "run_suite",
 ]

@@ -47,11 +47,12 @@ def _shift(a: jax.Array, di: int, dj: int) -> jax.Array:
     p = max(abs(di), abs(dj))
     ap = jnp.pad(a, p, mode="edge")
     h, w = a.shape
-    return ap[p + di: p + di + h, p + dj: p + dj + w]
+    return ap[p + di : p + di + h, p + dj : p + dj + w]
 
 
-def grasp_quality(height_m: jax.Array, valid: jax.Array, offset_px: int, clearance_m: float,
-                  flat_m: float) -> jax.Array:
+def grasp_quality(
+    height_m: jax.Array, valid: jax.Array, offset_px: int, clearance_m: float, flat_m: float
+) -> jax.Array:
     """Depth-only grasp quality (H, W) in [0, 1] from a height image (H, W) m (world z of
     each pixel's surface point) and its valid mask (H, W); missing pixels score 0."""
     z = jnp.where(valid, height_m, 0.0)
@@ -63,8 +64,9 @@ def grasp_quality(height_m: jax.Array, valid: jax.Array, offset_px: int, clearan
         side = jnp.maximum(jnp.where(vp, zp, z), jnp.where(vm, zm, z))
         clear = jnp.clip((z - side) / clearance_m, 0.0, 1.0) * (vp & vm)
         best = jnp.maximum(best, clear)
-    nb = [jnp.where(_shift(valid, a, b), _shift(z, a, b), z) for a in (-1, 0, 1)
-          for b in (-1, 0, 1)]
+    nb = [
+        jnp.where(_shift(valid, a, b), _shift(z, a, b), z) for a in (-1, 0, 1) for b in (-1, 0, 1)
+    ]
     rng = jnp.max(jnp.stack(nb), 0) - jnp.min(jnp.stack(nb), 0)
     return jnp.where(valid, best * jnp.exp(-rng / flat_m), 0.0)
 
@@ -85,12 +87,18 @@ def make_grasp(env: Any) -> Any:
         view = clip_to_reach(cfg, grasp_point(cfg, est, jnp), z_min, jnp)
         yaw = jnp.zeros((), jnp.float32)
         xpos, xmat = geom_poses(env.cell, scene.obj_pos, scene.obj_quat, scene.geom_size)
-        depth, seg = env.camera(key, xpos, xmat, scene.geom_size, env.geom_active(scene.active),
-                                view, yaw)
+        depth, seg = env.camera(
+            key, xpos, xmat, scene.geom_size, env.geom_active(scene.active), view, yaw
+        )
         cam_pos, cam_rot = camera_pose(view, yaw, cfg.tool, jnp)
         pts, ok = fusion.backproject(depth, cam_pos, cam_rot, cfg)
-        q = grasp_quality(pts[:, 2].reshape(h, w), ok.reshape(h, w), off,
-                          float(ec.grasp_clearance_m), float(ec.grasp_flat_m)).reshape(-1)
+        q = grasp_quality(
+            pts[:, 2].reshape(h, w),
+            ok.reshape(h, w),
+            off,
+            float(ec.grasp_clearance_m),
+            float(ec.grasp_flat_m),
+        ).reshape(-1)
         in_mask = ok & (jnp.sum((pts[:, :2] - est[:2]) ** 2, -1) <= r2)
         i = jnp.argmax(jnp.where(in_mask, q, -1.0))
         any_px = jnp.any(in_mask)
@@ -117,8 +125,10 @@ def fail_probability(quality: np.ndarray, cfg: Any) -> np.ndarray:
     ``fail_min + (fail_max - fail_min) * (1 - quality) ** fail_power`` (``eval.grasp_*``)."""
     ec = cfg.eval
     q = np.clip(np.asarray(quality, np.float64), 0.0, 1.0)
-    return ec.grasp_fail_min + (ec.grasp_fail_max - ec.grasp_fail_min) * (1.0 - q) ** \
-        ec.grasp_fail_power
+    return (
+        ec.grasp_fail_min
+        + (ec.grasp_fail_max - ec.grasp_fail_min) * (1.0 - q) ** ec.grasp_fail_power
+    )
 
 
 __all__ = ["finger_offset_px", "grasp_quality", "make_grasp", "run_grasp", "fail_probability"]

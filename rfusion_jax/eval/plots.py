@@ -74,20 +74,25 @@ def plot_all(t: dict, suite: dict, cfg: Any, paper: dict, out: Path) -> dict:
         _save(fig, out, "fig8_vantage_points", figs)
     if "fig9" in t:
         fig, ax = plt.subplots(figsize=(6, 3.6))
-        _bars(ax, list(t["fig9"]), [v["travel_m"] for v in t["fig9"].values()],
-              ylabel="travel (m)")
+        _bars(ax, list(t["fig9"]), [v["travel_m"] for v in t["fig9"].values()], ylabel="travel (m)")
         ax.set_title("Fig. 9: stopping criteria")
         _save(fig, out, "fig9_stopping", figs)
     if "fig10" in t:
         fig, ax = plt.subplots(figsize=(5, 3.6))
         es = list(t["fig10"])
         x = np.arange(len(es))
-        ax.bar(x, [t["fig10"][e]["mean_efficiency"] for e in es],
-               yerr=[t["fig10"][e]["ci95"] for e in es], capsize=4, color="#7b5ea7",
-               label="ours (95% CI)")
+        ax.bar(
+            x,
+            [t["fig10"][e]["mean_efficiency"] for e in es],
+            yerr=[t["fig10"][e]["ci95"] for e in es],
+            capsize=4,
+            color="#7b5ea7",
+            label="ours (95% CI)",
+        )
         pv = paper["fig10_retrieval_efficiency"]["mean_efficiency_by_error_cm"]
-        ax.scatter(x, [pv.get(e, np.nan) for e in es], color="#e07b00", marker="D",
-                   zorder=3, label="paper")
+        ax.scatter(
+            x, [pv.get(e, np.nan) for e in es], color="#e07b00", marker="D", zorder=3, label="paper"
+        )
         ax.set_xticks(x, [f"{e} cm" for e in es])
         ax.set(ylabel="mean retrieval efficiency", ylim=(0, 1.05), title="Fig. 10")
         ax.legend()
@@ -112,31 +117,58 @@ def plot_all(t: dict, suite: dict, cfg: Any, paper: dict, out: Path) -> dict:
         _save(fig, out, "fig12_travel_cdf", figs)
     if "fig13" in t:
         names = list(t["fig13"])
-        pm, pe = paper["fig13_ablations"]["median_travel_m"], \
-            paper["fig13_ablations"]["median_error_cm"]
+        pm, pe = (
+            paper["fig13_ablations"]["median_travel_m"],
+            paper["fig13_ablations"]["median_error_cm"],
+        )
         fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
-        _bars(a, names, [t["fig13"][k]["travel_m"] for k in names],
-              [pm.get({"array": "array_baseline"}.get(k, k)) for k in names], "travel (m)")
+        _bars(
+            a,
+            names,
+            [t["fig13"][k]["travel_m"] for k in names],
+            [pm.get({"array": "array_baseline"}.get(k, k)) for k in names],
+            "travel (m)",
+        )
         a.set_title("(a) traveled distance")
-        _bars(b, names, [t["fig13"][k]["error_cm"] for k in names],
-              [pe.get(k) for k in names], "error (cm)")
+        _bars(
+            b,
+            names,
+            [t["fig13"][k]["error_cm"] for k in names],
+            [pe.get(k) for k in names],
+            "error (cm)",
+        )
         b.set_title("(b) localization error")
         _save(fig, out, "fig13_ablations", figs)
     if "fig14" in t:
         names = list(t["fig14"])
         fig, ax = plt.subplots(figsize=(6, 3.6))
-        _bars(ax, names, [t["fig14"][k]["picks"] for k in names],
-              [paper["fig14_picks"]["median_picks"].get(k) for k in names], "picks")
+        _bars(
+            ax,
+            names,
+            [t["fig14"][k]["picks"] for k in names],
+            [paper["fig14_picks"]["median_picks"].get(k) for k in names],
+            "picks",
+        )
         ax.set_title("Fig. 14: picks per scenario")
         _save(fig, out, "fig14_picks", figs)
     if "table1" in t:
         fig, ax = plt.subplots(figsize=(5.5, 3.6))
         for var, c in (("rfusion", "#7b5ea7"), ("without_rotation", "#e07b00")):
             angs = [float(a) for a in t["table1"][var]]
-            ax.plot(angs, [v["error_cm"]["median"] for v in t["table1"][var].values()], "o-",
-                    color=c, label=f"{var} median error")
-            ax.plot(angs, [100 * v["failed_frac"] for v in t["table1"][var].values()], "x--",
-                    color=c, label=f"{var} % failed")
+            ax.plot(
+                angs,
+                [v["error_cm"]["median"] for v in t["table1"][var].values()],
+                "o-",
+                color=c,
+                label=f"{var} median error",
+            )
+            ax.plot(
+                angs,
+                [100 * v["failed_frac"] for v in t["table1"][var].values()],
+                "x--",
+                color=c,
+                label=f"{var} % failed",
+            )
         ax.set(xlabel="tag angle (deg)", ylabel="cm  /  % failed", title="Table 1")
         ax.legend(fontsize=7)
         _save(fig, out, "table1_orientation", figs)

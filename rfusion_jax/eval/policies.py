@@ -94,8 +94,12 @@ def load_q(path: str | Path, env: Any) -> tuple[tuple, np.ndarray, dict]:
 def make_params(rfusion: tuple | None, rf_only: tuple | None, env: Any) -> PolicyParams:
     """PolicyParams from ``load_q`` results; a missing network is replaced by a zero network
     of the env's size (its kind is then not run: the caller checks availability)."""
-    zero = ((np.zeros((env.obs_size, env.num_actions), np.float32),
-             np.zeros((env.num_actions,), np.float32)),)
+    zero = (
+        (
+            np.zeros((env.obs_size, env.num_actions), np.float32),
+            np.zeros((env.num_actions,), np.float32),
+        ),
+    )
     ones = np.ones(env.obs_size, np.float32)
     q1, m1 = (rfusion[0], rfusion[1]) if rfusion is not None else (zero, ones)
     q2, m2 = (rf_only[0], rf_only[1]) if rf_only is not None else (zero, ones)
@@ -123,7 +127,11 @@ def square_half_side(square_m: float, reading: str) -> float:
 
 
 def init_carry(
-    cfg: Any, key: jax.Array, kind: Any, pile_top_m: Any, allow_stop: Any = True,
+    cfg: Any,
+    key: jax.Array,
+    kind: Any,
+    pile_top_m: Any,
+    allow_stop: Any = True,
     half_side_m: Any = 0.0,
 ) -> Carry:
     """One trial's policy state; ``key`` draws RL-no-vision's random points (uniform in the
@@ -153,8 +161,9 @@ def square_corners(center_m: jax.Array, half_side_m: jax.Array, start_m: jax.Arr
     return c[(first + jnp.arange(N_SQUARE_CORNERS)) % N_SQUARE_CORNERS]
 
 
-def act(cfg: Any, env: Any, params: PolicyParams, state: Any, carry: Carry, key: jax.Array
-        ) -> tuple:
+def act(
+    cfg: Any, env: Any, params: PolicyParams, state: Any, carry: Carry, key: jax.Array
+) -> tuple:
     """One trial's next move: (target_pos_m (3,), allow_stop (), force_stop (), carry).
 
     ``state`` is the env state after ``n`` ≥ 1 vantage points (the reset took the first).
@@ -163,15 +172,15 @@ def act(cfg: Any, env: Any, params: PolicyParams, state: Any, carry: Carry, key:
     n = d.n_vantage
     k = carry.kind
     # RFusion: greedy Q over the move grid
-    a_rf = jnp.argmax(q_forward(params.q_rfusion, params.mask_rfusion, state.obs)).astype(
-        jnp.int32)
+    a_rf = jnp.argmax(q_forward(params.q_rfusion, params.mask_rfusion, state.obs)).astype(jnp.int32)
     t_rf = apply_action(cfg, d.tool_pos_m, a_rf, d.z_min_m, env.offsets, jnp)
     # Array baseline
     t_ar = array_target(cfg, d.init_pos_m, n - 1, d.scene.pile_top_m, jnp)
     stop_ar = n - 1 >= N_ARRAY_POINTS - 1
     # No-RL-vision: center from the candidate clusters after the first fusion
-    cl = fusion.cluster_candidates(d.fusion, cfg, jax.random.uniform(
-        key, (int(cfg.fusion.n_clusters),)))
+    cl = fusion.cluster_candidates(
+        d.fusion, cfg, jax.random.uniform(key, (int(cfg.fusion.n_clusters),))
+    )
     w = cl.mask.astype(jnp.float32)
     mean_c = jnp.sum(cl.centers_m * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
     mean_c = jnp.where(jnp.sum(w) > 0, mean_c, d.estimate_m)
@@ -182,11 +191,11 @@ def act(cfg: Any, env: Any, params: PolicyParams, state: Any, carry: Carry, key:
     t_sq = clip_to_reach(cfg, t_sq, d.z_min_m, jnp)
     stop_sq = n - 1 >= N_SQUARE_CORNERS - 1
     # RL-no-vision: random points 2..3, then the RF-only Q-network
-    a_ro = jnp.argmax(q_forward(params.q_rf_only, params.mask_rf_only, state.obs)).astype(
-        jnp.int32)
+    a_ro = jnp.argmax(q_forward(params.q_rf_only, params.mask_rf_only, state.obs)).astype(jnp.int32)
     t_ro_q = apply_action(cfg, d.tool_pos_m, a_ro, d.z_min_m, env.offsets, jnp)
     t_ro_r = clip_to_reach(
-        cfg, carry.random_m[jnp.clip(n - 1, 0, N_RANDOM_POINTS - 2)], d.z_min_m, jnp)
+        cfg, carry.random_m[jnp.clip(n - 1, 0, N_RANDOM_POINTS - 2)], d.z_min_m, jnp
+    )
     rand_phase = n < N_RANDOM_POINTS
     t_ro = jnp.where(rand_phase, t_ro_r, t_ro_q)
 
@@ -200,8 +209,15 @@ def act(cfg: Any, env: Any, params: PolicyParams, state: Any, carry: Carry, key:
 # Scenes and the shared localization rollout
 # ------------------------------------------------------------------------------------------
 
-SCENE_KEYS = ("obj_pos", "obj_quat", "active", "obj_radius_m", "geom_size", "pile_top_m",
-              "scenario")
+SCENE_KEYS = (
+    "obj_pos",
+    "obj_quat",
+    "active",
+    "obj_radius_m",
+    "geom_size",
+    "pile_top_m",
+    "scenario",
+)
 
 
 def gather_scenes(tables: dict, idx: np.ndarray, target: np.ndarray) -> Any:
@@ -213,21 +229,42 @@ def gather_scenes(tables: dict, idx: np.ndarray, target: np.ndarray) -> Any:
     idx = np.asarray(idx, np.int64)
     tgt = np.asarray(target, np.int64)
     rows = np.arange(idx.size)
-    g = {k: tables[k][idx] for k in list(SCENE_KEYS) + ["tag_pos_local", "tag_axis_local",
-                                                        "tag_width_local"]}
+    g = {
+        k: tables[k][idx]
+        for k in list(SCENE_KEYS) + ["tag_pos_local", "tag_axis_local", "tag_width_local"]
+    }
     tp, ta, tw = world_tag_pose(
-        g["obj_pos"][rows, tgt].astype(np.float32), g["obj_quat"][rows, tgt].astype(np.float32),
-        g["tag_pos_local"][rows, tgt], g["tag_axis_local"][rows, tgt],
-        g["tag_width_local"][rows, tgt])
-    return Scene(obj_pos=g["obj_pos"], obj_quat=g["obj_quat"], active=g["active"],
-                 obj_radius_m=g["obj_radius_m"], geom_size=g["geom_size"],
-                 target=tgt.astype(np.int32), tag_pos_m=tp.astype(np.float32),
-                 tag_axis=ta.astype(np.float32), tag_width_axis=tw.astype(np.float32),
-                 scenario=g["scenario"], pile_top_m=g["pile_top_m"])
+        g["obj_pos"][rows, tgt].astype(np.float32),
+        g["obj_quat"][rows, tgt].astype(np.float32),
+        g["tag_pos_local"][rows, tgt],
+        g["tag_axis_local"][rows, tgt],
+        g["tag_width_local"][rows, tgt],
+    )
+    return Scene(
+        obj_pos=g["obj_pos"],
+        obj_quat=g["obj_quat"],
+        active=g["active"],
+        obj_radius_m=g["obj_radius_m"],
+        geom_size=g["geom_size"],
+        target=tgt.astype(np.int32),
+        tag_pos_m=tp.astype(np.float32),
+        tag_axis=ta.astype(np.float32),
+        tag_width_axis=tw.astype(np.float32),
+        scenario=g["scenario"],
+        pile_top_m=g["pile_top_m"],
+    )
 
 
-SAVED = ("estimate_m", "estimate_ok", "tool_pos_m", "hist_tool_m", "hist_est_m", "hist_est_ok",
-         "n_vantage", "n_distinct")
+SAVED = (
+    "estimate_m",
+    "estimate_ok",
+    "tool_pos_m",
+    "hist_tool_m",
+    "hist_est_m",
+    "hist_est_ok",
+    "n_vantage",
+    "n_distinct",
+)
 
 
 def make_localize(env: Any) -> Any:
@@ -258,8 +295,9 @@ def make_localize(env: Any) -> Any:
     step_b = jax.vmap(one_step, in_axes=(None, 0, 0, 0))
 
     def localize(params, scenes, keys, kind, allow_stop, half_side_m, init_pos_m, use_init):
-        state, carry = jax.vmap(one_start)(keys, scenes, kind, allow_stop, half_side_m,
-                                           init_pos_m, use_init)
+        state, carry = jax.vmap(one_start)(
+            keys, scenes, kind, allow_stop, half_side_m, init_pos_m, use_init
+        )
         b = kind.shape[0]
         pick = lambda s: {"metrics": s.metrics, **{f: getattr(s.data, f) for f in SAVED}}  # noqa: E731
         done0 = state.done
@@ -274,14 +312,21 @@ def make_localize(env: Any) -> Any:
             cur = pick(nxt)
             saved = jax.tree_util.tree_map(
                 lambda new, old: jnp.where(first.reshape((b,) + (1,) * (new.ndim - 1)), new, old),
-                cur, saved)
+                cur,
+                saved,
+            )
             state = jax.tree_util.tree_map(
-                lambda new, old: jnp.where(finished.reshape((b,) + (1,) * (new.ndim - 1)), old,
-                                           new), nxt, state)
+                lambda new, old: jnp.where(
+                    finished.reshape((b,) + (1,) * (new.ndim - 1)), old, new
+                ),
+                nxt,
+                state,
+            )
             return (state, carry, finished | nxt.done, saved), None
 
         (state, _, finished, saved), _ = jax.lax.scan(
-            body, (state, carry, done0, saved0), jnp.arange(n_steps))
+            body, (state, carry, done0, saved0), jnp.arange(n_steps)
+        )
         out = {f: saved[f] for f in SAVED}
         out.update({k: v.astype(jnp.float32) for k, v in saved["metrics"].items()})
         out["finished"] = finished.astype(jnp.float32)
@@ -290,24 +335,52 @@ def make_localize(env: Any) -> Any:
     return jax.jit(localize)
 
 
-def run_localize(fn: Any, params: PolicyParams, scenes: Any, keys: Any, kind: np.ndarray,
-                 allow_stop: np.ndarray, half_side_m: np.ndarray,
-                 init_pos_m: np.ndarray | None = None, use_init: np.ndarray | None = None
-                 ) -> dict:
+def run_localize(
+    fn: Any,
+    params: PolicyParams,
+    scenes: Any,
+    keys: Any,
+    kind: np.ndarray,
+    allow_stop: np.ndarray,
+    half_side_m: np.ndarray,
+    init_pos_m: np.ndarray | None = None,
+    use_init: np.ndarray | None = None,
+) -> dict:
     """Call a ``make_localize`` function on NumPy inputs; returns NumPy outputs."""
     b = int(np.asarray(kind).shape[0])
     init = np.zeros((b, 3), np.float32) if init_pos_m is None else init_pos_m
     use = np.zeros((b,), bool) if use_init is None else use_init
     to_j = lambda x: jax.tree_util.tree_map(jnp.asarray, x)  # noqa: E731
-    out = fn(params, to_j(scenes), keys, jnp.asarray(kind, jnp.int32),
-             jnp.asarray(allow_stop, bool), jnp.asarray(half_side_m, jnp.float32),
-             jnp.asarray(init, jnp.float32), jnp.asarray(use, bool))
+    out = fn(
+        params,
+        to_j(scenes),
+        keys,
+        jnp.asarray(kind, jnp.int32),
+        jnp.asarray(allow_stop, bool),
+        jnp.asarray(half_side_m, jnp.float32),
+        jnp.asarray(init, jnp.float32),
+        jnp.asarray(use, bool),
+    )
     return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
 
 
 __all__ = [
-    "KINDS", "KIND_ID", "N_RANDOM_POINTS", "N_SQUARE_CORNERS", "PolicyParams", "Carry",
-    "resolve_policy_file", "load_q", "make_params", "q_forward", "square_half_side",
-    "init_carry", "square_corners", "act", "gather_scenes", "make_localize", "run_localize",
+    "KINDS",
+    "KIND_ID",
+    "N_RANDOM_POINTS",
+    "N_SQUARE_CORNERS",
+    "PolicyParams",
+    "Carry",
+    "resolve_policy_file",
+    "load_q",
+    "make_params",
+    "q_forward",
+    "square_half_side",
+    "init_carry",
+    "square_corners",
+    "act",
+    "gather_scenes",
+    "make_localize",
+    "run_localize",
     "SAVED",
 ]

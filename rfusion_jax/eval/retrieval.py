@@ -30,8 +30,15 @@ from rfusion_jax.eval.policies import gather_scenes
 from rfusion_jax.world.bank import PileBank, bank_tag_pose, declutter
 from rfusion_jax.world.build import resolve_backend
 
-OUTCOMES = ("success", "aborted", "picks", "wrong_picks", "failed_grasps", "attempts",
-            "relocalizations")
+OUTCOMES = (
+    "success",
+    "aborted",
+    "picks",
+    "wrong_picks",
+    "failed_grasps",
+    "attempts",
+    "relocalizations",
+)
 
 
 def set_rows(bank: PileBank, idx: np.ndarray, sub: PileBank) -> PileBank:
@@ -48,8 +55,14 @@ def set_rows(bank: PileBank, idx: np.ndarray, sub: PileBank) -> PileBank:
     return PileBank(**out)
 
 
-def declutter_rows(cfg: Any, cell: Any, bank: PileBank, idx: np.ndarray, slot: np.ndarray,
-                   pad_to: int | None = None) -> PileBank:
+def declutter_rows(
+    cfg: Any,
+    cell: Any,
+    bank: PileBank,
+    idx: np.ndarray,
+    slot: np.ndarray,
+    pad_to: int | None = None,
+) -> PileBank:
     """Pick ``slot`` out of scenes ``idx`` of ``bank`` and re-settle them; returns the whole
     bank with those rows replaced. ``pad_to``: settle a fixed-size batch (duplicates of the
     first row), so MJX compiles one shape."""

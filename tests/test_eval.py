@@ -1,0 +1,282 @@
+"""Evaluation on CPU: baseline geometry, the depth-only masked grasp, the abort rule, and a
+tiny end-to-end ``rfusion eval`` that writes every table and plot.
+
+One coarse env config (32 x 20 depth, 5 cm voxels, as tests/test_env.py) and one trial batch
+shape keep compilation to one localization program per env variant and one grasp program.
+"""
+
+import json
+import math
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rfusion_jax.config import load_config, to_dict
+from rfusion_jax.eval import policies as P
+from rfusion_jax.eval.baselines import N_ARRAY_POINTS, array_grid, array_target
+
+FAST = (
+    "camera.width=32",
+    "camera.height=20",
+    "camera.noise=false",
+    "fusion.voxel_m=0.05",
+    "eval.n_trials=1",
+    "eval.batch_size=5",
+    "eval.max_picks=4",
+    "eval.n_scenes=5",
+)
+
+
+@pytest.fixture(scope="module")
+def cfg(small_cfg):
+    return load_config(data=to_dict(small_cfg), overrides=list(FAST))
+
+
+@pytest.fixture(scope="module")
+def env(cfg, small_eval_bank, small_cell):
+    from rfusion_jax.env import make_env
+
+    return make_env(cfg, small_eval_bank, small_cell)
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory, env, cfg):
+    """A Q-network policy file with fresh (untrained) weights: the loader and the rollout are
+    under test here, not the policy's quality."""
+    from rfusion_jax import fusion
+    from rfusion_jax.agents.networks import init_params, make_network
+    from rfusion_jax.export import export_policy
+
+    net = make_network((16,), env.num_actions)
+    params = init_params(net, jax.random.key(3), env.obs_size)
+    path = tmp_path_factory.mktemp("policy") / "policy.npz"
+    fake_env = SimpleNamespace(
+        obs_size=env.obs_size, num_actions=env.num_actions, feature_layout=fusion.feature_slices()
+    )
+    return export_policy(path, params, cfg, fake_env)
+
+
+# ------------------------------------------------------------------------- geometry
+
+
+def test_array_baseline_nine_points_serpentine(cfg):
+    grid = array_grid(cfg)
+    assert grid.shape == (4, N_ARRAY_POINTS, 3)
+    sx, sy = cfg.eval.array_span_xy_m
+    cx, cy = cfg.world.workspace_center_xy_m
+    for order in grid:
+        xs, ys = np.unique(order[:, 0].round(6)), np.unique(order[:, 1].round(6))
+        np.testing.assert_allclose(xs, [cx - sx / 2, cx, cx + sx / 2], atol=1e-6)
+        np.testing.assert_allclose(ys, [cy - sy / 2, cy, cy + sy / 2], atol=1e-6)
+        assert len({tuple(p) for p in order.round(6)}) == 9
+        steps = np.linalg.norm(np.diff(order[:, :2], axis=0), axis=-1)
+        # serpentine: every step joins grid neighbours (half a span in x or in y)
+        assert np.all(np.isclose(steps, sx / 2) | np.isclose(steps, sy / 2))
+    # the order starts at the corner nearest the initial pose
+    init = np.array([cx + 0.3, cy - 0.4, 0.5], np.float32)
+    first = array_target(cfg, init, 0, np.float32(0.0))
+    np.testing.assert_allclose(first[:2], [cx + sx / 2, cy - sy / 2], atol=1e-6)
+
+
+def test_no_rl_vision_square_corners_diagonal_and_side():
+    h_diag = P.square_half_side(0.6, "diagonal")
+    h_side = P.square_half_side(0.6, "side")
+    assert math.isclose(h_side, 0.3) and math.isclose(2 * h_diag * math.sqrt(2), 0.6)
+    center = jnp.asarray([0.5, 0.1, 0.0])
+    for h, diag, side in ((h_diag, 0.6, 0.6 / math.sqrt(2)), (h_side, 0.6 * math.sqrt(2), 0.6)):
+        c = np.asarray(P.square_corners(center, jnp.float32(h), jnp.asarray([0.9, 0.9, 0.5])))
+        assert c.shape == (4, 2)
+        np.testing.assert_allclose(c.mean(0), [0.5, 0.1], atol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(c[0] - c[2]), diag, atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(np.diff(c, axis=0), axis=-1), side, atol=1e-5)
+        np.testing.assert_allclose(c[0], [0.5 + h, 0.1 + h], atol=1e-6)  # nearest corner first
+    with pytest.raises(ValueError, match="diagonal"):
+        P.square_half_side(0.6, "area")
+
+
+# ------------------------------------------------------------------------- grasp
+
+
+def test_grasp_quality_prefers_a_raised_flat_top():
+    from rfusion_jax.eval.grasp import grasp_quality
+
+    z = np.zeros((20, 32), np.float32)
+    z[8:13, 12:20] = 0.05  # a 5 cm block on the table
+    q = np.asarray(grasp_quality(jnp.asarray(z), jnp.ones(z.shape, bool), 4, 0.02, 0.02))
+    i, j = np.unravel_index(np.argmax(q), q.shape)
+    assert 8 <= i < 13 and 12 <= j < 20 and q[i, j] > 0.5
+    assert q[0, 0] == 0.0  # bare table: nothing to close around
+    q_missing = np.asarray(grasp_quality(jnp.asarray(z), jnp.zeros(z.shape, bool), 4, 0.02, 0.02))
+    assert np.all(q_missing == 0.0)
+
+
+def test_grasp_respects_mask_and_ignores_segmentation(cfg, env, small_eval_bank):
+    """The chosen grasp lies inside the mask; relabelling segmentation changes only which slot
+    is picked, never the grasp (the choice uses depth only)."""
+    from rfusion_jax.eval.experiments import _tables
+    from rfusion_jax.eval.grasp import make_grasp, run_grasp
+
+    ctx = SimpleNamespace(cfg=cfg, cell=env.cell)
+    tables = _tables(ctx, small_eval_bank)
+    idx = np.arange(5)
+    scenes = P.gather_scenes(tables, idx, small_eval_bank.target[idx])
+    est = scenes.tag_pos_m.copy()
+    est[4] = [cfg.world.workspace_center_xy_m[0] + 0.3, 0.45, 0.0]  # a corner: bare table?
+    keys = jax.random.split(jax.random.key(0), 5)
+    real = run_grasp(make_grasp(env), scenes, est, keys)
+
+    relabel = SimpleNamespace(
+        cfg=env.cfg,
+        cell=env.cell,
+        geom_active=env.geom_active,
+        camera=lambda *a: (lambda d, s: (d, jnp.where(s >= 0, 0, s)))(*env.camera(*a)),
+    )
+    fake = run_grasp(make_grasp(relabel), scenes, est, keys)
+    np.testing.assert_array_equal(real["grasp_m"], fake["grasp_m"])
+    np.testing.assert_array_equal(real["quality"], fake["quality"])
+    has = real["mask_px"] > 0
+    assert has[:4].all()
+    d_xy = np.linalg.norm(real["grasp_m"][:, :2] - est[:, :2], axis=-1)
+    assert np.all(d_xy[has] <= cfg.eval.mask_radius_m + 1e-4)
+    assert np.all((fake["slot"] == 0) | (fake["slot"] == -1))
+    assert np.all((real["slot"] >= 0) == (fake["slot"] >= 0))
+
+
+# ------------------------------------------------------------------------- abort rule
+
+
+def _scripted_grasp(script):
+    """A grasp function that returns scripted slots (one row per round) with quality 1."""
+    calls = {"n": 0}
+
+    def fn(scenes, est, keys):
+        r = calls["n"]
+        calls["n"] += 1
+        b = est.shape[0]
+        return {
+            "slot": np.asarray(script[min(r, len(script) - 1)], np.int32),
+            "quality": np.ones(b, np.float32),
+            "grasp_m": np.asarray(est),
+            "mask_px": np.full(b, 10),
+            "view_m": np.asarray(est) + 0.3,
+        }
+
+    return fn
+
+
+def test_abort_after_three_empty_grasps_wrong_item_is_a_pick(cfg, small_eval_bank, small_cell):
+    from rfusion_jax.eval.retrieval import retrieve
+
+    c = load_config(data=to_dict(cfg), overrides=["eval.grasp_fail_min=0.0", "eval.max_picks=8"])
+    bank = small_eval_bank.take(np.array([0, 1]))
+    tgt = bank.target.astype(np.int64)
+    other = np.array(
+        [np.flatnonzero(bank.active[i] & (np.arange(bank.n_slots) != tgt[i]))[0] for i in range(2)]
+    )
+    # trial 0: nothing ×3 → aborted; trial 1: nothing, nothing, wrong item, nothing ×2, target
+    script = [[-1, -1], [-1, -1], [-1, other[1]], [-1, -1], [-1, -1], [-1, tgt[1]]]
+    out = retrieve(
+        c,
+        small_cell,
+        _scripted_grasp(script),
+        bank,
+        tgt,
+        np.zeros((2, 3)),
+        0,
+        lambda live, view, need: np.zeros((2, 3), np.float32),
+    )
+    assert out["aborted"].tolist() == [True, False]
+    assert out["success"].tolist() == [False, True]
+    assert out["failed_grasps"].tolist() == [3, 4]
+    assert out["picks"].tolist() == [0, 2] and out["wrong_picks"].tolist() == [0, 1]
+    assert out["attempts"].tolist() == [3, 6]
+
+
+def test_fail_probability_is_monotone(cfg):
+    from rfusion_jax.eval.grasp import fail_probability
+
+    p = fail_probability(np.linspace(0, 1, 5), cfg)
+    assert np.all(np.diff(p) < 0)
+    assert math.isclose(p[0], cfg.eval.grasp_fail_max) and math.isclose(
+        p[-1], cfg.eval.grasp_fail_min
+    )
+
+
+# ------------------------------------------------------------------------- end to end
+
+
+def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_file, tmp_path):
+    from rfusion_jax.eval.cli import main
+    from rfusion_jax.world.bank import save_bank
+
+    bank = save_bank(tmp_path / "bank", small_eval_bank, cfg)
+    out = tmp_path / "report"
+    c = load_config(
+        data=to_dict(cfg),
+        overrides=[
+            f"eval.policy={policy_file}",
+            f"eval.policy_rf_only={policy_file}",
+            f"eval.bank={bank}",
+            f"eval.out_dir={out}",
+            "eval.table1_angles_deg=[0.0, 90.0]",
+            "eval.fig10_errors_cm=[1.0, 8.0]",
+        ],
+    )
+    assert main(c, SimpleNamespace(config=None)) == 0
+    md = (out / "REPORT.md").read_text()
+    for head in (
+        "Fig. 8",
+        "Fig. 9",
+        "Fig. 10",
+        "Fig. 11",
+        "Fig. 12 and 13",
+        "Fig. 14",
+        "Table 1",
+        "Table 2",
+        "Headline checks",
+    ):
+        assert head in md, head
+    for png in (
+        "fig8_vantage_points",
+        "fig9_stopping",
+        "fig10_retrieval_efficiency",
+        "fig11_error_cdf",
+        "fig12_travel_cdf",
+        "fig13_ablations",
+        "fig14_picks",
+        "table1_orientation",
+    ):
+        assert (out / f"{png}.png").stat().st_size > 1000, png
+    s = json.loads((out / "summary.json").read_text())
+    for k in (
+        "travel_ratio_vs_array",
+        "median_error_cm",
+        "p90_error_cm_x",
+        "p90_error_cm_y",
+        "p90_error_cm_z",
+        "success_rate_min_scenario",
+        "ablation_travel_m",
+        "trials_per_cell",
+        "device",
+        "commit",
+    ):
+        assert k in s, k
+    assert set(s["ablation_travel_m"]) >= {"no_rl_vision", "rl_no_vision"}
+    with np.load(out / "results.npz") as z:
+        names = set(z.files)
+        travel = z["main/array/travel_m"]
+        vp = z["main/array/vantage_points"]
+        sq = z["main/no_rl_vision/vantage_points"]
+    assert {
+        "main/rfusion/error_m",
+        "fixed13/hist_est_m",
+        "retrieval/picks",
+        "table1/without_rotation/90/error_m",
+        "fig10/8/success",
+    } <= names
+    assert travel.shape == (5,) and np.all(travel > 0.5)
+    assert np.all(vp == N_ARRAY_POINTS + 1)  # the reset's pose + 9 array points
+    assert np.all(sq == 5)  # no-RL-vision stops after the 5th measurement
