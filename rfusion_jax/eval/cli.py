@@ -105,6 +105,27 @@ def explain(t: dict, ch: list[dict], suite: dict) -> list[str]:
     return notes
 
 
+def replot(cfg: Any, out: Path) -> int:
+    """Rebuild the report of ``out`` from its results.npz and meta.json (no runs)."""
+    import json
+
+    from rfusion_jax.eval.report import load_raw, write_report
+
+    res, mj = out / "results.npz", out / "meta.json"
+    if not res.exists() or not mj.exists():
+        raise FileNotFoundError(
+            f"eval.replot=true needs {res} and {mj} from an earlier "
+            "`rfusion eval` into the same eval.out_dir"
+        )
+    doc = json.loads(mj.read_text())
+    meta = {**doc["meta"], "replot": True}
+    notes = [n for n in doc["notes"] if not n.startswith("No figures: matplotlib")]
+    suite = {"raw": load_raw(res), "wall_s": meta.get("wall_s", {})}
+    path = write_report(out, suite, cfg, meta, notes)
+    print(f"rfusion eval: report rebuilt in {path}")
+    return 0
+
+
 def main(cfg: Any, args: Any) -> int:
     import jax
 
@@ -125,6 +146,8 @@ def main(cfg: Any, args: Any) -> int:
     t0 = time.perf_counter()
     ec = cfg.eval
     out = Path(ec.out_dir)
+    if ec.replot:
+        return replot(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
     cell = build_cell(cfg)
     bank = load_or_build_eval_bank(cfg, out, cell)
@@ -191,4 +214,4 @@ def main(cfg: Any, args: Any) -> int:
     return 0
 
 
-__all__ = ["main", "explain", "load_or_build_eval_bank"]
+__all__ = ["main", "replot", "explain", "load_or_build_eval_bank"]

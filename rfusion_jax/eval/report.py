@@ -224,6 +224,19 @@ def save_raw(path: Path, suite: dict) -> None:
     atomic_write(path, buf.getvalue())
 
 
+def load_raw(path: str | Path) -> dict:
+    """Inverse of :func:`save_raw`: ``results.npz`` back into nested per-trial dicts."""
+    raw: dict = {}
+    with np.load(path, allow_pickle=False) as z:
+        for name in z.files:
+            d = raw
+            *parts, leaf = name.split("/")
+            for p in parts:
+                d = d.setdefault(p, {})
+            d[leaf] = z[name]
+    return raw
+
+
 def write_report(
     out_dir: str | Path, suite: dict, cfg: Any, meta: dict, notes: list[str], t: dict | None = None
 ) -> Path:
@@ -234,9 +247,23 @@ def write_report(
     out.mkdir(parents=True, exist_ok=True)
     t = tables(suite, cfg) if t is None else t
     ch = checks(t)
-    figs = plot_all(t, suite, cfg, paper_results(), out)
+    notes = list(notes)
+    try:
+        figs = plot_all(t, suite, cfg, paper_results(), out)
+    except ImportError:  # the GPU image has no matplotlib: replot elsewhere from results.npz
+        figs = {}
+        notes.append(
+            "No figures: matplotlib is not installed here. Rebuild the report with "
+            "its PNGs from results.npz: `rfusion eval --config SAME.yaml "
+            "eval.replot=true` where matplotlib is installed."
+        )
     s = summary(t, meta)
-    save_raw(out / "results.npz", suite)
+    if not meta.get("replot"):
+        save_raw(out / "results.npz", suite)
+        atomic_write(
+            out / "meta.json",
+            json.dumps({"meta": meta, "notes": notes}, indent=1, default=str) + "\n",
+        )
     atomic_write(out / "tables.json", json.dumps(t, indent=1) + "\n")
     atomic_write(out / "summary.json", json.dumps(s, indent=1) + "\n")
     md = render_markdown(t, ch, figs, paper_results(), meta, notes, cfg)
@@ -556,6 +583,7 @@ __all__ = [
     "checks",
     "summary",
     "save_raw",
+    "load_raw",
     "write_report",
     "render_markdown",
 ]
