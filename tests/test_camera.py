@@ -44,7 +44,8 @@ def _reference(m, d, cam_pos, cam_rot, rays, slot, geomgroup, cam_cfg, multi=Fal
 
 @pytest.fixture(scope="module")
 def cell_case():
-    """Proxy and MuJoCo C images of the cell: 100 random piles + one pile at 12 tool poses."""
+    """Proxy and MuJoCo C (mj_multiRay) images of the cell: 100 random piles (random size
+    scales) + one pile at 12 tool poses."""
     from rfusion_jax.world import sampling, scene
 
     cfg = load_config(overrides=["camera.noise=false"])
@@ -58,7 +59,6 @@ def cell_case():
     act = sc.active[N_RANDOM]
     pos[N_RANDOM, act, 2] = np.minimum(pos[N_RANDOM, act, 2], 0.12)  # below every camera
     scale = sc.obj_scale.copy()
-    scale[-1] = 1.0  # the tool-pose scene is at unit scale (mj_multiRay checks it)
     fields = scene.scene_model_fields(cell, scale, sc.obj_density, sc.active)
     n_pose = len(YAWS) * len(HEIGHTS)
     idx = np.r_[np.arange(N_RANDOM), np.full(n_pose, N_RANDOM)]
@@ -94,22 +94,17 @@ def cell_case():
     for b in range(B):
         s = int(idx[b])
         m = scene.scene_mjmodel(cell, fields, s)
-        # geoms flagged "same frame as the inertia" would follow the scene's new body_iquat
-        # in MuJoCo C; geom_poses (and MJX scenes) place them by geom_pos/geom_quat
-        m.geom_sameframe[:] = 0
         d = mujoco.MjData(m)
         for i in range(cell.n_slots):
             a = cell.slot_qpos_adr[i]
             d.qpos[a : a + 3], d.qpos[a + 3 : a + 7] = pos[s, i], sc.obj_quat[s, i]
         mujoco.mj_kinematics(m, d)
         cp, cr = geo.camera_pose(tool[b].astype(np.float64), float(yaw[b]), cfg.tool)
-        rd, rs = _reference(m, d, cp, cr, rays, cell.geom_slot, group, cfg.camera)
+        rd, rs = _reference(m, d, cp, cr, rays, cell.geom_slot, group, cfg.camera, multi=True)
         ref_d.append(rd)
         ref_s.append(rs)
-        if b >= N_RANDOM:
-            multi.append(
-                _reference(m, d, cp, cr, rays, cell.geom_slot, group, cfg.camera, multi=True)
-            )
+        if b >= N_RANDOM:  # and the one-ray-at-a-time mj_ray on the tool-pose scenes
+            multi.append(_reference(m, d, cp, cr, rays, cell.geom_slot, group, cfg.camera))
     single = jax.jit(make_camera(cfg.camera, cfg.tool, geoms))  # one env, noise off
     return dict(
         cfg=cfg,
@@ -120,7 +115,7 @@ def cell_case():
         single=single,
         ref_d=np.stack(ref_d),
         ref_s=np.stack(ref_s),
-        multi=multi,
+        mj_ray=multi,
         inputs=(xpos, xmat, size, active, tool, yaw),
     )
 
@@ -146,8 +141,8 @@ def test_tool_yaws_and_heights_match_mujoco(cell_case):
     dp, rd = cell_case["depth"][N_RANDOM:], cell_case["ref_d"][N_RANDOM:]
     sp, rs = cell_case["seg"][N_RANDOM:], cell_case["ref_s"][N_RANDOM:]
     assert np.mean(np.abs(dp - rd) <= 1e-3) >= 0.999 and np.mean(sp == rs) >= 0.999
-    md = np.stack([m[0] for m in cell_case["multi"]])
-    ms = np.stack([m[1] for m in cell_case["multi"]])
+    md = np.stack([m[0] for m in cell_case["mj_ray"]])
+    ms = np.stack([m[1] for m in cell_case["mj_ray"]])
     assert np.mean(np.abs(dp - md) <= 1e-3) >= 0.999 and np.mean(sp == ms) >= 0.999
     # the view turns with the yaw: different yaws give different images of the same pile
     assert np.mean(np.abs(dp[0] - dp[1]) > 1e-3) > 0.05
