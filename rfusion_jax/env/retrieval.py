@@ -137,6 +137,7 @@ class RetrievalEnv:
         self.num_actions = num_actions(cfg.env)
         self.obs_size = fusion.feature_size()
         self.feature_layout = fusion.layout_meta()
+        self.feature_layout_slices = fusion.feature_slices()
         self.max_vantage_points = int(cfg.env.max_vantage_points)
         # the reset takes vantage point 1, so an episode lasts at most T - 1 steps
         self.max_episode_steps = self.max_vantage_points - 1
@@ -211,20 +212,40 @@ class RetrievalEnv:
         pos = clip_to_reach(self.cfg, init_pos_m, z_min, jnp)
         return self._visit(empty_data(self.cfg, jnp, key, scene, pos, z_min), pos)
 
-    def reset(self, key: jax.Array) -> State:
-        """A fresh episode: scene, target, initial pose, and the first measurement."""
+    def _reset_input(self, key: jax.Array) -> tuple:
         key, k_scene, k_pos = jax.random.split(key, 3)
         scene = self.draw_scene(k_scene)
-        pos, _ = self.initial_pose(k_pos, scene.pile_top_m)
-        return self.reset_to(key, scene, pos)
+        pos, z_min = self.initial_pose(k_pos, scene.pile_top_m)
+        return empty_data(self.cfg, jnp, key, scene, pos, z_min), pos
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """Move by grid action ``action`` (int32 ()) and take the next vantage point."""
+    def _step_input(self, state: State, action: jax.Array) -> tuple:
         d = state.data
         target = apply_action(
             self.cfg, d.tool_pos_m, jnp.asarray(action, jnp.int32), d.z_min_m, self.offsets, jnp
         )
-        return self._visit(d, target)
+        return d, target
+
+    def reset(self, key: jax.Array) -> State:
+        """A fresh episode: scene, target, initial pose, and the first measurement."""
+        return self._visit(*self._reset_input(key))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Move by grid action ``action`` (int32 ()) and take the next vantage point."""
+        return self._visit(*self._step_input(state, action))
+
+    def step_and_reset(self, state: State, action: jax.Array, reset_key: jax.Array) -> tuple:
+        """``(step(state, action), reset(reset_key))`` as ONE vantage-point computation
+        vmapped over the pair: the same results, but the visit is traced and compiled once
+        (``wrappers.AutoReset`` uses it; compile time dominates on CPU)."""
+        pair = jax.tree_util.tree_map(
+            lambda a, b: jnp.stack([a, b]),
+            self._step_input(state, action),
+            self._reset_input(reset_key),
+        )
+        out = jax.vmap(self._visit)(*pair)
+        first = jax.tree_util.tree_map(lambda x: x[0], out)
+        second = jax.tree_util.tree_map(lambda x: x[1], out)
+        return first, second
 
     def step_to(
         self, state: State, target_pos_m: jax.Array, allow_stop: Any = True, force_stop: Any = False

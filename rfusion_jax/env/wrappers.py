@@ -12,9 +12,9 @@ On the step that ends an episode the returned state holds:
 * ``data``: the new episode.
 
 ``BatchedAutoReset`` has the same semantics on a batch of envs but resets only the envs that
-finished, gathered into a fixed-size slice (a static budget) instead of resetting every env
-under a mask; if more envs finish than the budget holds, it falls back to resetting all. Its
-results equal ``vmap(AutoReset(env).step)`` exactly (same keys, same draws).
+finished, gathered into fixed-size chunks of a static budget (one chunk when at most the
+budget finish, more in a ``while_loop`` otherwise) instead of resetting every env under a
+mask. Its results equal ``vmap(AutoReset(env).step)`` exactly (same keys, same draws).
 """
 
 from __future__ import annotations
@@ -75,8 +75,10 @@ class AutoReset(Wrapper):
 
     def step(self, state: Any, action: jax.Array) -> Any:
         state, reset_key = _split_reset_key(state)
-        nxt = self.env.step(state, action)
-        fresh = self.env.reset(reset_key)
+        if hasattr(self.env, "step_and_reset"):  # one compiled visit for both (same results)
+            nxt, fresh = self.env.step_and_reset(state, action, reset_key)
+        else:
+            nxt, fresh = self.env.step(state, action), self.env.reset(reset_key)
         return _finish(nxt, fresh, nxt.done)
 
 
@@ -112,19 +114,23 @@ class BatchedAutoReset(Wrapper):
         b = done.shape[0]
         m = max(1, min(b, math.ceil(self.reset_frac * b)))
 
-        def reset_all(_):
-            return jax.vmap(self.env.reset)(reset_key)
+        # Reset the finished envs m at a time ("finished first" order, padded to whole
+        # chunks); usually one chunk, more only when more than m finish at once. Envs in a
+        # chunk that did not finish get a reset that the select in _finish discards.
+        n_chunks = -(-b // m)
+        order = jnp.argsort(~done, stable=True)
+        order = jnp.concatenate([order, jnp.full((n_chunks * m - b,), order[-1])])
+        todo = (jnp.sum(done) + m - 1) // m
 
-        def reset_some(_):
-            # The first m envs in "finished first" order (a permutation, no duplicates); an
-            # unfinished env in the slice gets a reset that the select in _finish discards.
-            idx = jnp.argsort(~done, stable=True)[:m]
+        def body(carry):
+            i, fresh = carry
+            idx = jax.lax.dynamic_slice(order, (i * m,), (m,))
             part = jax.vmap(self.env.reset)(reset_key[idx])
-            # reset and step return the same State structure, so nxt is a full-batch template
-            return jax.tree_util.tree_map(lambda full, p: full.at[idx].set(p), nxt, part)
+            # reset and step return the same State structure: nxt is a full-batch template
+            fresh = jax.tree_util.tree_map(lambda f, p: f.at[idx].set(p), fresh, part)
+            return i + 1, fresh
 
-        # under an outer vmap (seeds) this cond becomes a select: both branches run
-        fresh = jax.lax.cond(jnp.sum(done) > m, reset_all, reset_some, None)
+        _, fresh = jax.lax.while_loop(lambda c: c[0] < todo, body, (jnp.int32(0), nxt))
         return _finish(nxt, fresh, done)
 
 

@@ -1,0 +1,206 @@
+"""Retrieval env on CPU: one env shape compiled once per session (64 envs × 100 steps with the
+batched auto-reset), then smoke, reach, determinism, auto-reset and CPU-reference parity
+checks on its outputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rfusion_jax.config import load_config
+from rfusion_jax.env import make_env
+from rfusion_jax.env.actions import tool_box
+from rfusion_jax.env.core import METRIC_NAMES
+from rfusion_jax.env.wrappers import AutoReset, BatchedAutoReset
+
+N_ENVS, N_STEPS = 64, 100
+# a coarse voxel grid (5 cm: 14 x 20 x 6) and a small image keep the CPU test quick
+ENV_OVERRIDES = ("camera.width=32", "camera.height=20", "camera.noise=false", "fusion.voxel_m=0.05")
+
+
+@pytest.fixture(scope="session")
+def env_cfg(small_cfg):
+    from rfusion_jax.config import to_dict
+
+    return load_config(data=to_dict(small_cfg), overrides=list(ENV_OVERRIDES))
+
+
+@pytest.fixture(scope="session")
+def env(env_cfg, small_bank, small_cell):
+    return make_env(env_cfg, small_bank, small_cell)
+
+
+@pytest.fixture(scope="session")
+def rollout(env):
+    """jit(reset + scan of N_STEPS auto-reset steps, vmapped) with given actions.
+
+    Single-env ``AutoReset`` under vmap (the env's step and reset share one compiled visit);
+    the trainer's ``BatchedAutoReset`` is checked against it on the toy env below."""
+    auto = AutoReset(env)
+
+    def run(key, actions):
+        state = jax.vmap(auto.reset)(jax.random.split(key, N_ENVS))
+
+        def body(s, a):
+            out = {"key": s.data.key, "prev_init": s.data.init_pos_m}
+            s = jax.vmap(auto.step)(s, a)
+            out.update(
+                obs=s.obs,
+                reward=s.reward,
+                done=s.done,
+                metrics=s.metrics,
+                terminal_obs=s.info["terminal_obs"],
+                tool=s.data.tool_pos_m,
+                z_min=s.data.z_min_m,
+                init=s.data.init_pos_m,
+            )
+            return s, out
+
+        _, outs = jax.lax.scan(body, state, actions)
+        return state, outs
+
+    return jax.jit(run)
+
+
+@pytest.fixture(scope="session")
+def actions():
+    rng = np.random.default_rng(0)
+    return jnp.asarray(rng.integers(0, 75, (N_STEPS, N_ENVS)), jnp.int32)
+
+
+@pytest.fixture(scope="session")
+def run0(rollout, actions):
+    first, outs = rollout(jax.random.PRNGKey(0), actions)
+    return jax.tree_util.tree_map(np.asarray, (first, outs))
+
+
+def test_smoke_finite_shapes_and_episodes_end(env, run0):
+    first, outs = run0
+    assert env.obs_size == env.feature_layout["size"] == first.obs.shape[-1]
+    assert outs["obs"].shape == (N_STEPS, N_ENVS, env.obs_size)
+    assert env.num_actions == 75
+    assert np.isfinite(outs["obs"]).all() and np.isfinite(outs["terminal_obs"]).all()
+    assert np.isfinite(outs["reward"]).all()
+    assert set(METRIC_NAMES) <= set(outs["metrics"])
+    for k, v in outs["metrics"].items():
+        assert v.shape == (N_STEPS, N_ENVS) and np.isfinite(v).all(), k
+    done = outs["done"]
+    # every env finishes several episodes (≤ T - 1 = 12 steps each); rewards only on done
+    assert (done.sum(0) >= N_STEPS // env.max_episode_steps).all()
+    assert np.all(outs["reward"][~done] == 0.0)
+    m = {k: v[done] for k, v in outs["metrics"].items()}
+    assert np.all((m["vantage_points"] >= 2) & (m["vantage_points"] <= env.max_vantage_points))
+    assert np.all(m["travel_m"] > 0) and np.all(m["error_m"] <= m["error_center_m"] + 1e-6)
+    assert set(np.unique(m["success"])) <= {0.0, 1.0}
+    # reward = success * (ζ − β d − η N), from the metrics
+    c = env.cfg.env
+    want = m["success"] * (c.zeta - c.beta * m["travel_m"] - c.eta * m["vantage_points"])
+    assert np.allclose(outs["reward"][done], want, atol=1e-5)
+
+
+def test_auto_reset_draws_fresh_scenes(run0):
+    _, outs = run0
+    done = outs["done"]
+    # the obs after a done is the new episode's first one, not the terminal obs
+    assert np.all(np.any(outs["obs"][done] != outs["terminal_obs"][done], axis=-1))
+    # a fresh initial pose after every done (never a replay of one cached first state)
+    assert np.all(np.any(outs["init"][done] != outs["prev_init"][done], axis=-1))
+    firsts = outs["obs"][done]
+    assert len(np.unique(np.round(firsts, 5), axis=0)) > 0.9 * len(firsts)
+    # within an episode the initial pose stays
+    assert np.all(outs["init"][~done] == outs["prev_init"][~done])
+
+
+def test_actions_never_leave_the_workspace(env_cfg, run0):
+    _, outs = run0
+    lo, hi = tool_box(env_cfg)
+    tool = outs["tool"]
+    assert np.all(tool >= lo - 1e-5) and np.all(tool <= hi + 1e-5)
+    assert np.all(tool[..., 2] >= outs["z_min"] - 1e-5)
+    assert np.all(outs["z_min"] >= lo[2] - 1e-6) and np.all(outs["z_min"] <= hi[2] + 1e-6)
+
+
+def test_same_key_same_episode(rollout, actions, run0):
+    first, outs = jax.tree_util.tree_map(np.asarray, rollout(jax.random.PRNGKey(0), actions))
+    np.testing.assert_array_equal(outs["obs"], run0[1]["obs"])
+    np.testing.assert_array_equal(outs["metrics"]["travel_m"], run0[1]["metrics"]["travel_m"])
+    # different keys (the envs of one batch) give different episodes
+    assert len(np.unique(np.round(first.obs, 5), axis=0)) == N_ENVS
+
+
+def test_cpu_reference_gives_the_same_features(env, env_cfg, small_bank, small_cell, actions, run0):
+    """Replay one env's first episode on MuJoCo C + NumPy with the same scene, poses and
+    draws: the features agree (float32 rounding; depth noise is off in this config)."""
+    from rfusion_jax.env.cpu_reference import CpuReferenceEnv
+    from rfusion_jax.env.retrieval import visit_draws
+
+    first, outs = run0
+    ref = CpuReferenceEnv(env_cfg, small_bank, small_cell, n_threads=1)
+    to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
+    # an env whose first episode gathers ≥ 3 valid ranges (a determined estimate)
+    t_end = np.argmax(outs["done"], axis=0)
+    nval = outs["metrics"]["valid_measurements"][t_end, np.arange(N_ENVS)]
+    e = int(np.argmax(nval >= 3))
+    assert nval[e] >= 3
+    scene = jax.tree_util.tree_map(lambda x: x[e], first.data.scene)
+
+    def draws(key):
+        _, rf, km, _ = visit_draws(env_cfg, key)
+        return to_np(rf), np.asarray(km), None
+
+    # an undetermined estimate (< 3 valid ranges) is not unique: float rounding may move it
+    # anywhere along the ring, so estimate-derived features are compared once it is determined
+    sl = env.feature_layout_slices
+    est = np.zeros(env.obs_size, bool)
+    est[sl["estimate_rel"]] = est[sl["estimate_quality"]] = True
+    ok_idx = sl["estimate_quality"].start
+
+    def same(a, b):
+        np.testing.assert_allclose(a[~est], b[~est], atol=1e-3)
+        assert a[ok_idx] == b[ok_idx]
+        if b[ok_idx] > 0.5:
+            np.testing.assert_allclose(a[est], b[est], atol=1e-3)
+
+    k0 = jax.random.split(jax.random.PRNGKey(0), N_ENVS)[e]
+    k_visit = jax.random.split(k0, 3)[0]
+    data, obs, *_ = ref.start(scene, first.data.init_pos_m[e], draws(k_visit))
+    same(obs, first.obs[e])
+    t, n_ok = 0, 0
+    while True:
+        k_step = jax.random.split(jnp.asarray(outs["key"][t, e]))[0]
+        data, obs, reward, done, metrics = ref.move(data, int(actions[t, e]), draws(k_step))
+        if not outs["done"][t, e]:  # on done, the state holds the next episode's pose
+            np.testing.assert_allclose(data.tool_pos_m, outs["tool"][t, e], atol=1e-6)
+        same(obs, outs["terminal_obs"][t, e])
+        n_ok += int(obs[ok_idx] > 0.5)
+        assert bool(done) == bool(outs["done"][t, e])
+        if done:
+            for k in ("travel_m", "vantage_points", "success", "rotations"):
+                np.testing.assert_allclose(metrics[k], outs["metrics"][k][t, e], atol=1e-4)
+            break
+        t += 1
+    assert n_ok >= 1  # the episode reached a determined estimate, compared in full
+
+
+def test_batched_auto_reset_equals_vmapped_auto_reset():
+    """BatchedAutoReset (resets only finished envs, with a budget and a fallback) gives the
+    same states as vmap(AutoReset) — on the trainer's toy env, cheap to compile."""
+    from toy_env import ToyEnv
+
+    env = ToyEnv(max_steps=3)
+    single, batched = AutoReset(env), BatchedAutoReset(env, reset_frac=0.25)
+    keys = jax.random.split(jax.random.PRNGKey(1), 16)
+    acts = jax.random.randint(jax.random.PRNGKey(2), (12, 16), 0, 9)
+
+    def run(step):
+        def f(s, a):
+            s = step(s, a)
+            return s, (s.obs, s.done, s.info["terminal_obs"], s.data.target)
+
+        return jax.lax.scan(f, jax.vmap(env.reset)(keys), acts)[1]
+
+    a = jax.jit(lambda: run(jax.vmap(single.step)))()
+    b = jax.jit(lambda: run(batched.step))()
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert np.asarray(a[1]).sum() > 16  # episodes ended, several at once
