@@ -99,8 +99,8 @@ def main(cfg: Any, args: Any) -> int:
     import jax.numpy as jnp
 
     t_hist = int(cfg.env.max_vantage_points)
-    batches = [256, 1024] if args.quick else [1024, 4096, 16384, 65536]
-    reps = 2 if args.quick else 10
+    batches = [256, 1024] if args.quick else [4096, 16384, 65536]
+    reps = 2 if args.quick else 5
     fuse_only, step = make_step(cfg)
     n_vox = fusion.fusion_spec(cfg).centers.shape[0]
     figures: dict = {"voxels": n_vox, "state_bytes_per_env": 2 * n_vox + 8}

@@ -12,12 +12,9 @@ Per vantage point: ``fuse`` (depth image + one range into the voxel grid) → ``
 from rfusion_jax.fusion.cloud import (
     FusionSpec,
     FusionState,
-    Plane,
     allowed_disagreements,
-    backproject,
     candidates,
     dense_mask,
-    fit_plane,
     fuse,
     fusion_spec,
     init_fusion,
@@ -50,6 +47,7 @@ from rfusion_jax.fusion.locate import (
     stop_rule,
     workspace_starts,
 )
+from rfusion_jax.fusion.plane import Plane, backproject, fit_plane
 
 __all__ = [
     "FEATURE_LAYOUT",

@@ -20,8 +20,12 @@ Why a grid and not points: its cost and memory are fixed per env (2 B × 26 250 
 compaction, no re-projection of old points into old images), nothing is ever dropped by a
 point budget, and the k-means input is a static 40 % thinning of the grid
 (``fusion.keep_frac``, the paper's subsampling). A point list with fixed capacity needs the
-same memory for ~4k points and must drop points once full. Measured costs: see the report of
-``rfusion bench fusion``.
+same memory for ~4k points and must drop points once full; the paper-literal alternative (the
+current image's filled columns, ~23k points at 40 %, re-tested against every stored image and
+ring) costs ~T× more work per step and T stored images. Measured: ``rfusion bench fusion``
+(per-env µs of ``fuse`` and of the whole stage, state bytes, vs the NumPy path); on the 2-core
+CPU box the NumPy path takes ~12 ms for ``fuse`` and ~60-100 ms for the whole stage per env,
+over half of it in k-means.
 
 Ring test. A voxel disagrees with a ring when ``| |c−tx| + |c−rx| − d | > tol + slack`` where
 ``c`` is its center and ``slack = (h/2)·Σ|∇d|`` bounds the change of the round trip over the
@@ -44,8 +48,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import f32, norm, pick_index, solve3
-from rfusion_jax.geometry import intrinsics_of, pixel_rays_of, workspace_bounds
+from rfusion_jax.fusion._util import f32, norm
+from rfusion_jax.fusion.plane import Plane
+from rfusion_jax.geometry import intrinsics_of, workspace_bounds
 from rfusion_jax.xp import xp_of
 
 COUNT_MAX = 15  # per-nibble saturation of the disagreement counts
@@ -79,13 +84,6 @@ class FusionState(NamedTuple):
     counts: Any  # (V,) uint8: tight disagreements + 16 * wide disagreements
     n_valid: Any  # () int32: valid rings fused
     n_views: Any  # () int32: depth images fused that carried information
-
-
-class Plane(NamedTuple):
-    normal: Any  # (3,) unit normal (z ≥ 0)
-    offset_m: Any  # () plane: normal · p = offset_m
-    inlier_frac: Any  # () fraction of valid points within the inlier distance
-    ok: Any  # () bool: fitted (False: the fallback plane was returned)
 
 
 def _noise_params(rf_cfg: Any) -> tuple[float, float, float]:
@@ -179,17 +177,6 @@ def init_fusion(cfg: Any, xp: Any = np, batch_shape: tuple = ()) -> FusionState:
     z8 = xp.zeros(tuple(batch_shape) + (n,), dtype=xp.uint8)
     zi = xp.zeros(tuple(batch_shape), dtype=xp.int32)
     return FusionState(vis=z8, counts=z8, n_valid=zi, n_views=zi)
-
-
-def backproject(depth_m: Any, cam_pos_m: Any, cam_rot: Any, cfg: Any) -> tuple[Any, Any]:
-    """Depth image (H, W) → world points (H*W, 3) and a valid mask (H*W,) (depth > 0)."""
-    xp = xp_of(depth_m, cam_pos_m, cam_rot)
-    rays = f32(xp, pixel_rays_of(cfg.camera)).reshape(-1, 3)
-    d = f32(xp, depth_m).reshape(-1)
-    ok = xp.isfinite(d) & (d > 0)
-    d = xp.where(ok, d, xp.zeros_like(d))
-    pts = f32(xp, cam_pos_m)[None, :] + (d[:, None] * rays) @ xp.matrix_transpose(f32(xp, cam_rot))
-    return pts, ok
 
 
 def _min_filter(xp: Any, d: Any, r: int) -> Any:
@@ -342,63 +329,3 @@ def voxel_index(p_m: Any, cfg: Any) -> tuple[Any, Any]:
     gi = xp.astype(xp.clip(g, 0, dims - 1), xp.int32)
     nx, ny, nz = s.dims
     return (gi[..., 0] * ny + gi[..., 1]) * nz + gi[..., 2], inside
-
-
-def fit_plane(
-    points_m: Any,
-    mask: Any,
-    draws: Any,
-    cfg: Any,
-    inlier_m: float = 0.01,
-    fallback_offset_m: float | None = None,
-) -> Plane:
-    """RANSAC + least-squares plane (the table, "the largest plane" of §3).
-
-    points_m (N, 3), mask (N,) bool, draws (R, 3) uniforms in [0, 1) (one hypothesis per row,
-    the caller draws them). Hypotheses from 3 masked points, scored by inlier count; the best
-    is refined by least squares z = a·x + b·y + c over its inliers. Falls back to the
-    horizontal plane at ``fallback_offset_m`` (default the config's table) with ``ok=False``
-    when fewer than 3 points or no well-posed fit exist.
-    """
-    xp = xp_of(points_m, mask, draws)
-    p = f32(xp, points_m)
-    m = xp.asarray(mask, dtype=xp.bool) & xp.all(xp.isfinite(p), axis=-1)
-    p = xp.where(m[:, None], p, xp.zeros_like(p))
-    n_ok = xp.sum(xp.astype(m, xp.int32))
-    idx = pick_index(xp, xp.astype(m, xp.int32), draws)  # (R, 3)
-    a, b, c = (
-        xp.take(p, idx[:, 0], axis=0),
-        xp.take(p, idx[:, 1], axis=0),
-        xp.take(p, idx[:, 2], axis=0),
-    )
-    nrm = xp.linalg.cross(b - a, c - a)
-    ln = norm(xp, nrm)
-    good = ln > 1e-6
-    nrm = nrm / ln[:, None]
-    nrm = xp.where(nrm[:, 2:3] < 0, -nrm, nrm)
-    off = xp.sum(nrm * a, axis=-1)
-    inl = m[None, :] & (xp.abs(p @ xp.matrix_transpose(nrm) - off[None, :]).T < inlier_m)
-    score = xp.where(good, xp.sum(xp.astype(inl, xp.int32), axis=-1), -1)
-    best = xp.argmax(score)
-    w = xp.astype(xp.take(inl, best, axis=0), xp.float32)
-    sw = xp.maximum(xp.sum(w), 1.0)
-    mu = xp.sum(p * w[:, None], axis=0) / sw
-    dx, dy, dz = p[:, 0] - mu[0], p[:, 1] - mu[1], p[:, 2] - mu[2]
-    ones = w
-    xx, xy, yy = xp.sum(w * dx * dx), xp.sum(w * dx * dy), xp.sum(w * dy * dy)
-    x1, y1 = xp.sum(w * dx), xp.sum(w * dy)
-    ata = xp.stack(
-        [xp.stack([xx, xy, x1]), xp.stack([xy, yy, y1]), xp.stack([x1, y1, xp.sum(ones)])]
-    )
-    atb = xp.stack([xp.sum(w * dx * dz), xp.sum(w * dy * dz), xp.sum(w * dz)])
-    sol, solved = solve3(xp, ata, atb)
-    n_ls = xp.stack([-sol[0], -sol[1], xp.ones_like(sol[0])])
-    n_ls = n_ls / norm(xp, n_ls)
-    off_ls = xp.sum(n_ls * mu) + sol[2] * n_ls[2]
-    frac_ls = xp.sum(xp.astype(m & (xp.abs(p @ n_ls - off_ls) < inlier_m), xp.float32))
-    ok = (n_ok >= 3) & solved & (xp.max(score) >= 3)
-    fb = float(cfg.world.table_height_m if fallback_offset_m is None else fallback_offset_m)
-    normal = xp.where(ok, n_ls, f32(xp, (0.0, 0.0, 1.0)))
-    offset = xp.where(ok, off_ls, f32(xp, fb))
-    frac = xp.where(ok, frac_ls / xp.maximum(xp.astype(n_ok, xp.float32), 1.0), f32(xp, 0.0))
-    return Plane(normal=normal, offset_m=offset, inlier_frac=frac, ok=ok)
