@@ -1,1 +1,14 @@
-"""rfusion_jax.agents"""
+"""rfusion_jax.agents: the pure-JAX DQN that learns the vantage-point policy (§4.2, §6.3).
+
+- ``networks``: the Q-network (flax linen MLP).
+- ``replay``: a JAX replay ring buffer laid out ``(rows, n_envs, ...)`` (vmappable, shardable).
+- ``dqn``: ``make_train(cfg, env) -> Trainer`` with jitted ``init(keys, hparams)``,
+  ``run_chunk(state) -> (state, metrics)`` and ``train(keys, hparams)`` (the whole run); many
+  agents (seeds, hyperparameters as data) at once; envs sharded over local devices.
+- ``checkpoint``: whole-train-state ``.npz`` checkpoints (bit-exact resume).
+- ``evaluate``: greedy / random / baseline rollouts on held-out scenes.
+- ``train_cli``: ``rfusion train`` (progress, JSONL, plots, checkpoints, resume, NaN guard,
+  export); ``plots``: training curves.
+
+Modules import JAX; importing this package alone does not.
+"""
