@@ -25,6 +25,12 @@ from rfusion_jax.world.scene import Cell, build_cell, scene_geom_size, scene_mod
 from rfusion_jax.world.settle_c import SettleResult, settle_c
 
 
+def _threads() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
 def resolve_backend(world_cfg: Any) -> str:
     """``mjx`` or ``mujoco_c`` for ``world.backend`` (auto: MJX only on a GPU/TPU)."""
     if world_cfg.backend != "auto":
@@ -130,10 +136,13 @@ def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any
         sc = (np.arange(n) % len(SCENARIOS) if scenarios is None
               else np.broadcast_to(np.asarray(scenarios, np.int32), (n,)))
     parts = []
-    starts = range(0, n, w.batch_size)
+    # MJX wants big batches; MuJoCo C only needs a few scenes per thread, so its batches are
+    # small enough for the progress bar to move
+    step = w.batch_size if backend == "mjx" else min(w.batch_size, max(16, 4 * _threads()))
+    starts = range(0, n, step)
     for b0 in bar(starts, total=len(starts), desc=f"settle ({backend})", disable=not progress
                   or None):
-        m = min(w.batch_size, n - b0)
+        m = min(step, n - b0)
         if not eval:
             init = training_scenes(cell, cfg, rng, m)
             parts.append(_bank_arrays(cell, init, settle(cell, init, cfg, backend)))
