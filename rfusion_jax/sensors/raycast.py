@@ -13,9 +13,11 @@ Why it is fast (see ``rfusion_jax/bench/sensors.py`` for the measurement):
 * geom types are grouped **statically** (from the model), so each type's closed form runs on
   its own geoms only and there is no per-pixel type branching;
 * a convex mesh is cast as the intersection of its half-spaces (coplanar faces merged);
-* the whole image is one fused elementwise + min-reduction computation, in float32;
-* geoms whose bounding sphere misses the view frustum are masked out per image, and pixels are
-  culled per tile against the bounding spheres (see ``render_depth``'s ``tile``).
+* the nearest hit is reduced per type and then across types (no (pixels × geoms) array),
+  mesh planes are unrolled (no (pixels × geoms × planes) array): elementwise chains and
+  min-reductions that XLA fuses, in float32;
+* optionally (``render_depth(..., cull=TileCull())``, :mod:`rfusion_jax.sensors.culling`)
+  pixels are cast per tile only against the geoms whose bounding spheres reach the tile.
 
 Distances follow ``mj_ray``: a ray starting inside a solid reports its exit point.
 """
