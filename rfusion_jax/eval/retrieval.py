@@ -64,18 +64,22 @@ def declutter_rows(
     pad_to: int | None = None,
 ) -> PileBank:
     """Pick ``slot`` out of scenes ``idx`` of ``bank`` and re-settle them; returns the whole
-    bank with those rows replaced. ``pad_to``: settle a fixed-size batch (duplicates of the
-    first row), so MJX compiles one shape."""
+    bank with those rows replaced. ``pad_to``: settle fixed-size chunks of this many scenes
+    (the last padded with duplicates of its first row), so MJX compiles one shape."""
     idx = np.asarray(idx, np.int64)
     slot = np.asarray(slot, np.int64)
-    n = idx.size
-    if pad_to is not None and n < pad_to:
-        idx_p = np.concatenate([idx, np.full(pad_to - n, idx[0])])
-        slot_p = np.concatenate([slot, np.full(pad_to - n, slot[0])])
-    else:
-        idx_p, slot_p = idx, slot
-    new = declutter(cfg, bank, idx_p, slot_p, cell=cell)
-    return set_rows(bank, idx, new.take(np.arange(n)))
+    step = idx.size if pad_to is None else int(pad_to)
+    for s in range(0, idx.size, step):
+        ci, cs = idx[s : s + step], slot[s : s + step]
+        n = ci.size
+        if pad_to is not None and n < pad_to:
+            ci_p = np.concatenate([ci, np.full(pad_to - n, ci[0])])
+            cs_p = np.concatenate([cs, np.full(pad_to - n, cs[0])])
+        else:
+            ci_p, cs_p = ci, cs
+        new = declutter(cfg, bank, ci_p, cs_p, cell=cell)
+        bank = set_rows(bank, ci, new.take(np.arange(n)))
+    return bank
 
 
 def target_tags(bank: PileBank, target: np.ndarray) -> np.ndarray:
@@ -114,7 +118,7 @@ def retrieve(
     z = lambda dt=np.int32: np.zeros(b, dt)  # noqa: E731
     done, success, aborted = z(bool), z(bool), z(bool)
     picks, wrong, nothing, consec, reloc = z(), z(), z(), z(), z()
-    pad = b if resolve_backend(cfg.world) == "mjx" else None
+    pad = min(b, int(cfg.world.batch_size)) if resolve_backend(cfg.world) == "mjx" else None
     for r in range(int(ec.max_picks)):
         if done.all():
             break
