@@ -24,7 +24,8 @@ import numpy as np
 
 from rfusion_jax.common import print_table, write_bench
 
-TIME_BUDGET_S = 420.0  # levers start only while the run is younger than this (10-min runs)
+TIME_BUDGET_S = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))  # levers start only
+# while the run is younger than this (10-min runs)
 
 
 def _cfg_with(cfg: Any, **world: Any) -> Any:
