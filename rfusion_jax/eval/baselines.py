@@ -87,10 +87,69 @@ def array_policy(cfg: Any) -> Any:
     def policy(state: Any) -> tuple[Any, Any]:
         d = state.data
         k = d.n_vantage - 1  # the reset measured vantage point 1 at the initial pose
-        target = array_target(cfg, d.init_pos_m, k, d.pile_top_m, jnp)
+        target = array_target(cfg, d.init_pos_m, k, d.scene.pile_top_m, jnp)
         return target, k >= N_ARRAY_POINTS - 1
 
     return policy
+
+
+def array_rollout(env: Any, n_envs: int) -> Any:
+    """Jitted ``run(key) -> metrics`` of ``n_envs`` array-baseline episodes (each (n_envs,)).
+
+    Reset (vantage point 1 at the random initial pose), then the 9 array points through
+    ``env.step_to`` with the stop rule off; the 9th ends the episode (the env adds the leg
+    to the grasp point). Needs ``env.max_vantage_points`` ≥ 10.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    if env.max_vantage_points < N_ARRAY_POINTS + 1:
+        raise ValueError(
+            f"the array baseline takes {N_ARRAY_POINTS + 1} vantage points; "
+            f"env.max_vantage_points={env.max_vantage_points} is too few"
+        )
+    policy = array_policy(env.cfg)
+
+    def one(key: Any) -> dict:
+        def body(s: Any, _: Any) -> tuple:
+            target, stop = policy(s)
+            s = env.step_to(s, target, allow_stop=False, force_stop=stop)
+            return s, None
+
+        s, _ = jax.lax.scan(body, env.reset(key), None, length=N_ARRAY_POINTS)
+        return {**s.metrics, "done": s.done.astype(jnp.float32)}
+
+    return jax.jit(lambda key: jax.vmap(one)(jax.random.split(key, n_envs)))
+
+
+def evaluate_array(env: Any, n_episodes: int, batch: int = 256, seed: int = 0) -> dict:
+    """Median/p90 travel and error of the array baseline over ``n_episodes`` (one compile)."""
+    import jax
+
+    run = array_rollout(env, batch)
+    key = jax.random.PRNGKey(seed)
+    parts = []
+    for _ in range(-(-n_episodes // batch)):
+        key, k = jax.random.split(key)
+        parts.append(jax.tree_util.tree_map(np.asarray, run(k)))
+    m = {k: np.concatenate([p[k] for p in parts])[:n_episodes] for k in parts[0]}
+    out = {"episodes": int(len(m["travel_m"])), "all_done": bool(m["done"].all())}
+    for k in (
+        "travel_m",
+        "error_m",
+        "error_center_m",
+        "error_x_m",
+        "error_y_m",
+        "error_z_m",
+        "vantage_points",
+        "rotations",
+        "valid_measurements",
+    ):
+        out[f"{k}_median"] = float(np.median(m[k]))
+        out[f"{k}_p90"] = float(np.percentile(m[k], 90))
+    out["success_rate"] = float(np.mean(m["success"]))
+    out["return_mean"] = float(np.mean(m["return"]))
+    return out
 
 
 __all__ = [
@@ -100,4 +159,6 @@ __all__ = [
     "array_order",
     "array_target",
     "array_policy",
+    "array_rollout",
+    "evaluate_array",
 ]
