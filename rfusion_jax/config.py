@@ -416,8 +416,10 @@ class EvalConfig:
                                   "fingers' surface for full clearance (m)", 0.001, 0.5)
     grasp_flat_m: float = _f(0.02, "grasp quality: 3x3 height range that scores 1/e (m)",
                              0.001, 0.5)
-    grasp_fail_min: float = _f(0.1, "chance a grasp of quality 1 holds nothing", 0.0, 1.0)
-    grasp_fail_max: float = _f(0.5, "chance a grasp of quality 0 holds nothing", 0.0, 1.0)
+    # calibrated (DESIGN): retrieval from a paper-like estimate (true tag + 1.1 cm) over 100
+    # §7 scenes of the five types aborts 3% of trials (paper: 2 of 50); 0.1/0.5 aborted 15%
+    grasp_fail_min: float = _f(0.05, "chance a grasp of quality 1 holds nothing", 0.0, 1.0)
+    grasp_fail_max: float = _f(0.3, "chance a grasp of quality 0 holds nothing", 0.0, 1.0)
     grasp_fail_power: float = _f(1.0, "fail chance = min + (max - min) (1 - quality)^power",
                                  0.01, 100.0)
     abort_after: int = _f(3, "abort after this many consecutive grasps that hold nothing (§9.5)",

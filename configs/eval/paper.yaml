@@ -26,8 +26,9 @@ eval:
   finger_half_open_m: 0.04        # grasp quality: Robotiq 2F-85 fingers ±4 cm
   grasp_clearance_m: 0.02         # grasp quality: 2 cm clearance under the fingers scores 1
   grasp_flat_m: 0.02              # grasp quality: 3x3 height range scoring 1/e
-  grasp_fail_min: 0.1             # grasp holds nothing: chance at quality 1 ...
-  grasp_fail_max: 0.5             # ... and at quality 0 (GG-CNN-like misses; see REPORT.md)
+  grasp_fail_min: 0.05            # grasp holds nothing: chance at quality 1 ... and at
+  grasp_fail_max: 0.3             # quality 0; calibrated: from true tag + 1.1 cm, 100 §7
+                                  # scenes abort 3% (paper 2/50); 0.1/0.5 aborted 15%
   grasp_fail_power: 1.0
   abort_after: 3                  # §9.5: abort after 3 consecutive grasps holding nothing
   max_picks: 15                   # attempts before a trial counts as failed
