@@ -69,6 +69,19 @@ def _bar(total: int, initial: int, desc: str):
     )
 
 
+def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two config dicts (``train.out_dir`` ignored)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        name = f"{prefix}{k}"
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_diff(va, vb, name + ".")
+        elif va != vb and name != "train.out_dir":
+            out.append(name)
+    return out
+
+
 def _keep_records(path: Path, upto_chunk: int) -> list[dict]:
     """Metrics records of chunks < ``upto_chunk`` (drops chunks done after the last checkpoint)."""
     recs = [r for r in read_metrics(path) if r["chunk"] < upto_chunk]
@@ -110,6 +123,14 @@ def run_training(
         template = jax.eval_shape(tr.init, dqn.agent_keys(0, tr.n_agents), tr.default_hparams())
         state, meta = ckpt.restore(last, template, tr.state_sharding)
         start = int(meta["chunk"])
+        changed = _config_diff(meta.get("config", {}), cfg.to_dict())
+        if changed:
+            print(
+                f"rfusion train: resuming {last.name} with a config that differs in "
+                f"{', '.join(changed[:8])}; per-agent hyperparameters (lr, γ, ε, target "
+                "period, ζ/β/η) continue from the checkpoint",
+                file=sys.stderr,
+            )
         records = _keep_records(metrics_path, start)
     else:
         if ckpt.latest(ck_dir) is not None:
