@@ -355,6 +355,8 @@ class TrainConfig:
     eval_bank: str = _f("", "pile bank of held-out evaluation scenes (§7); empty: build "
                         "train.eval_scenes scenes (seed eval.seed) into the run folder")
     eval_scenes: int = _f(32, "evaluation scenes built when train.eval_bank is empty", 1, 1 << 20)
+    max_wall_s: float = _f(0.0, "stop after the chunk that passes this wall time (s), with a "
+                           "checkpoint (--resume continues); 0: no limit", 0.0, 1e9)
     reset_frac: float = _f(1.0, "auto-reset budget: fraction of envs that can start a new "
                            "episode per step without resetting all (BatchedAutoReset); 1: every "
                            "env resets under a mask (AutoReset)", 0.0, 1.0)

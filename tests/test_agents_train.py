@@ -102,6 +102,12 @@ def test_resume_is_bit_exact(cfg, env, tr1, tmp_path):
     assert resumed.policy.exists() and (tmp_path / "killed" / "curves.png").exists()
     with pytest.raises(FileExistsError, match="--resume"):
         run_training(cfg, env, tmp_path / "full", trainer=tr1)
+    # a time-boxed run (train.max_wall_s) stops after one chunk with a checkpoint; resume ends equal
+    boxed = load_config(overrides=[*TINY, "train.max_wall_s=0.000001"])
+    cut = run_training(boxed, env, tmp_path / "boxed", trainer=tr1)
+    assert len(cut.records) == 1 and cut.checkpoint.name == "ckpt-0000000001.npz"
+    rest = run_training(cfg, env, tmp_path / "boxed", trainer=tr1, resume=True)
+    _assert_equal(full.state.params, rest.state.params)
 
 
 def test_nan_guard_stops_at_last_good_checkpoint(cfg, env, tr1, tmp_path):

@@ -184,7 +184,8 @@ def run_training(
                     if k in rec
                 }
             )
-            if (c + 1) % cfg.train.checkpoint_every == 0 or c + 1 == sizes.n_chunks:
+            out_of_time = 0 < cfg.train.max_wall_s <= time.perf_counter() - t_run
+            if (c + 1) % cfg.train.checkpoint_every == 0 or c + 1 == sizes.n_chunks or out_of_time:
                 last = ckpt.save(
                     ckpt.checkpoint_path(ck_dir, c + 1),
                     state,
@@ -193,6 +194,14 @@ def run_training(
                     chunk=c + 1,
                 )
                 ckpt.prune(ck_dir, keep=2)
+            if out_of_time and c + 1 < end:
+                print(
+                    f"rfusion train: train.max_wall_s={cfg.train.max_wall_s:g} reached after "
+                    f"chunk {c + 1}/{sizes.n_chunks}; --resume continues",
+                    file=sys.stderr,
+                )
+                end = c + 1
+                break
     finally:
         bar.close()
     plot_curves(records, out / "curves.png", title=f"DQN · {out.name}")

@@ -11,7 +11,8 @@ one seed, measured back to back after both are compiled.
 
 Figures: ``wall_s_to_target`` (-1 when the target was not reached within the run's steps),
 ``travel_ratio_vs_array``, ``median_error_cm`` (of the last evaluated policy), and the rest
-named below. ``--quick``: small sizes for a CPU smoke run (the target is not expected).
+named below. ``train.max_wall_s`` bounds the training part (e.g. 480 to stay inside a
+10-minute job). ``--quick``: small sizes for a CPU smoke run (the target is not expected).
 """
 
 from __future__ import annotations
@@ -137,7 +138,8 @@ def main(cfg: Any, args: Any) -> int:
             first_chunk_s = time.perf_counter() - tc0  # compile + one chunk
         else:
             train_s += time.perf_counter() - tc0
-        if (c + 1) % eval_every and c + 1 != tr.sizes.n_chunks:
+        out_of_time = 0 < tc.max_wall_s <= time.perf_counter() - t_start
+        if (c + 1) % eval_every and c + 1 != tr.sizes.n_chunks and not out_of_time:
             continue
         params = jax.tree.map(lambda x: x[0], state.params)
         ev = summarize(roll(params, key_eval))
@@ -155,6 +157,8 @@ def main(cfg: Any, args: Any) -> int:
         if ok:
             reached, wall_to_target, steps_to_target = True, time.perf_counter() - t_start, steps
             break
+        if out_of_time:
+            break  # train.max_wall_s: report the last evaluated policy
     _, ratio, err_cm = _meets(ev, array)
     seeds = _seeds_wall(cfg, env, n_chunks=1 if quick else 2, tr1=tr)
     figures = {
