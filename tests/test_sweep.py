@@ -1,7 +1,7 @@
 """Sweeps: the sweep file's checks, what is vmapped, and a tiny sweep on the toy env run
 locally (killed, resumed, equal to a variant trained alone) and through a local Ray instance.
 
-One sweep (2 learning rates × 2 seeds vmapped, × 2 network widths as separate jobs) is shared
+One sweep (2 learning rates × 2 seeds vmapped, × 2 env counts (shapes) as separate jobs) is shared
 by the module; Ray starts once (it costs seconds).
 """
 
@@ -25,17 +25,17 @@ from rfusion_jax.agents.train_cli import run_training
 from rfusion_jax.config import ConfigError, load_config
 
 TINY = {
-    "train.n_envs": 8,
     "train.chunk_steps": 160,
     "train.total_steps": 640,
     "train.buffer_size": 640,
     "train.min_buffer": 64,
     "train.batch_size": 32,
     "train.target_period": 20,
+    "train.hidden": [16],
     "train.n_devices": 1,
     "train.eval_episodes": 16,
 }
-PARAMS = {"train.lr": [0.003, 0.001], "train.hidden": [[16], [24]]}
+PARAMS = {"train.lr": [0.003, 0.001], "train.n_envs": [8, 16]}
 
 
 def toy_envs(cfg, cache_dir):
@@ -206,7 +206,7 @@ def local(sweep_file):
 
 def test_sweep_groups_kill_and_resume(local):
     groups, res = local["groups"], local["res"]
-    assert [len(g) for g in groups] == [4, 4]  # lr × seeds vmapped; hidden: two jobs
+    assert [len(g) for g in groups] == [4, 4]  # lr × seeds vmapped; n_envs: two jobs
     assert local["killed"] == ["ckpt-0000000002.npz"] * 4
     assert res.skipped == [v.vid for v in groups[0]]  # the finished job did not run again
     assert [[v.vid for v in g] for g in res.groups] == [[v.vid for v in groups[1]]]
@@ -222,7 +222,7 @@ def test_sweep_groups_kill_and_resume(local):
     assert len(rk) == 8 and [r["rank"] for r in rk] == list(range(1, 9))
     assert all(a["value"] >= b["value"] for a, b in zip(rk, rk[1:], strict=False))
     md = res.summary["md"].read_text()
-    assert "| 1 |" in md and "train.hidden" in md and res.summary["plot"].exists()
+    assert "| 1 |" in md and "train.n_envs" in md and res.summary["plot"].exists()
     assert len(res.summary["csv"].read_text().splitlines()) == 9
 
 

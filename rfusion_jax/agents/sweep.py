@@ -375,6 +375,30 @@ def config_hash(d: dict) -> str:
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
+def _leaves(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_leaves(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def nondefault(cfg: Config) -> dict:
+    """Dotted key -> value of every leaf that differs from the built-in defaults."""
+    defaults = _leaves(Config().to_dict())
+    return {k: v for k, v in _leaves(cfg.to_dict()).items() if k not in defaults or
+            defaults[k] != v}  # fmt: skip
+
+
+def config_id(cfg: Config) -> str:
+    """A variant's identity: hash of the values that differ from the built-in defaults
+    (``train.out_dir`` aside), so that a key added to the schema later, at its default, does
+    not orphan finished variants; a changed value does."""
+    return config_hash({k: v for k, v in nondefault(cfg).items() if k != "train.out_dir"})
+
+
 def program_key(cfg: Config) -> dict:
     """The part of a resolved config that the compiled training program depends on: the config
     with :data:`VMAPPED_KEYS` and ``train.out_dir`` blanked."""
@@ -413,7 +437,7 @@ def expand(
             cfg = load_config(base_path or None, list(cli_overrides), data=_nest(data))
         except ConfigError as e:
             raise _err(spec.path, f"variant {i} ({pt}, seed {seed}): {e}") from None
-        vid = f"{i:03d}-{config_hash(cfg.to_dict())}"
+        vid = f"{i:03d}-{config_id(cfg)}"
         tc = dataclasses.replace(cfg.train, out_dir=str(out_dir / vid))
         cfg = cfg.replace(train=tc)
         group = config_hash(program_key(cfg))
@@ -435,5 +459,6 @@ def group_variants(variants: list[Variant], max_vmap: int = 0) -> list[list[Vari
 
 __all__ = [
     "VMAPPED_KEYS", "MANAGED_KEYS", "Param", "SweepSpec", "Variant", "load_sweep", "points",
-    "expand", "group_variants", "program_key", "config_field", "config_hash",
+    "expand", "group_variants", "program_key", "config_field", "config_hash", "config_id",
+    "nondefault",
 ]  # fmt: skip

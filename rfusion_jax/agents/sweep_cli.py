@@ -27,9 +27,11 @@ from typing import Any
 from rfusion_jax.agents.sweep import (
     Variant,
     config_hash,
+    config_id,
     expand,
     group_variants,
     load_sweep,
+    nondefault,
 )
 from rfusion_jax.agents.sweep_summary import write_summary
 from rfusion_jax.common import atomic_write
@@ -48,13 +50,14 @@ def default_envs(cfg: Any, cache_dir: Path) -> tuple[Any, Any]:
 
 
 def env_key(cfg: Any) -> str:
-    """Hash of what the env depends on: every section but train (and the reward weights)."""
-    d = cfg.to_dict()
-    tc = d.pop("train")
-    d["train"] = {k: tc[k] for k in ("reset_frac", "bank", "eval_bank", "eval_scenes")}
-    for k in ("zeta", "beta", "eta"):
-        d["env"][k] = None
-    return config_hash(d)
+    """Hash of what the env and its banks depend on: every section but train (and the reward
+    weights), as values that differ from the defaults."""
+    keep = ("train.reset_frac", "train.bank", "train.eval_bank", "train.eval_scenes")
+    drop = ("env.zeta", "env.beta", "env.eta")
+    d = nondefault(cfg)
+    return config_hash(
+        {k: v for k, v in d.items() if (not k.startswith("train.") or k in keep) and k not in drop}
+    )
 
 
 def is_done(v: Variant) -> bool:
@@ -62,7 +65,7 @@ def is_done(v: Variant) -> bool:
     if not p.exists():
         return False
     try:
-        return json.loads(p.read_text()).get("config_hash") == config_hash(v.cfg.to_dict())
+        return json.loads(p.read_text()).get("config_hash") == config_id(v.cfg)
     except (OSError, ValueError):
         return False
 
@@ -231,6 +234,8 @@ def run_group(
         if (c + 1) % group[0].cfg.train.checkpoint_every == 0 or c + 1 == sizes.n_chunks:
             host = jax.device_get(state)
             for i, (v, out) in enumerate(zip(group, outs, strict=True)):
+                if not alive[i]:  # keep a diverged variant's last good checkpoint
+                    continue
                 one = jax.tree.map(lambda x, i=i: x[i : i + 1], host)
                 step = (c + 1) * sizes.env_steps_per_chunk
                 ckpt.save(ckpt.checkpoint_path(out / "checkpoints", c + 1), one, v.cfg, step=step,
@@ -255,7 +260,7 @@ def run_group(
             "seed": v.seed,
             "group": v.group,
             "group_size": n,
-            "config_hash": config_hash(v.cfg.to_dict()),
+            "config_hash": config_id(v.cfg),
             "records": records[i],
             "eval": evals[i] if alive[i] else None,
             "group_wall_s": time.perf_counter() - t_start,
@@ -358,9 +363,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="list variants and groups, run nothing")
     # positionals fill in the order they were added: the common KEY=VALUE list (nargs="*")
     # came first and would swallow the file, so the file goes in front of it
-    acts = p._actions
-    acts.remove(f)
-    acts.insert(next(i for i, a in enumerate(acts) if a.dest == "overrides"), f)
+    for acts in (p._actions, p._positionals._group_actions):
+        acts.remove(f)
+        acts.insert(next(i for i, a in enumerate(acts) if a.dest == "overrides"), f)
 
 
 def main(cfg: Any, args: Any) -> int:

@@ -57,9 +57,14 @@ def variant_row(v: Any, done: dict | None, final_chunks: int) -> dict:
 
 def rank_rows(rows: list[dict], metric: str, mode: str) -> list[dict]:
     """Rows sorted best first by ``metric`` (``mode`` max or min), a ``rank`` added (1 = best);
-    rows without the metric (pending, diverged) come last without a rank."""
-    have = [r for r in rows if isinstance(r.get(metric), (int, float)) and
-            not math.isnan(r[metric])]  # fmt: skip
+    rows without it, pending and diverged ones come last without a rank."""
+    have = [
+        r
+        for r in rows
+        if r["status"] == "done"
+        and isinstance(r.get(metric), (int, float))
+        and not math.isnan(r[metric])
+    ]
     finished = [r for r in rows if r["status"] == "done"]
     if finished and not have:
         names = sorted({k for r in finished for k, v in r.items() if isinstance(v, (int, float))})
