@@ -151,7 +151,7 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
     import jax.numpy as jnp
 
     batches = (8,) if quick else (1024, 4096)
-    reps = 2 if quick else 10
+    reps = 2 if quick else 5
     cell, xpos, xmat, cp, cr = _scene_batch(cfg, max(batches), 16 if quick else 256)
     from rfusion_jax.sensors.culling import TileCull
 
@@ -160,8 +160,6 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
         "proxy_tiles": proxy_renderer(cfg, cell, TileCull()),
         "mjx_ray": mjx_ray_renderer(cfg, cell),
     }
-    if not quick:
-        renderers["proxy_tiles8x16"] = proxy_renderer(cfg, cell, TileCull((8, 16)))
     fig: dict = {}
     for b in batches:
         args = tuple(jnp.asarray(a[:b]) for a in (xpos, xmat, cp, cr))
