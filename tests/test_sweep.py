@@ -268,7 +268,7 @@ def test_ray_sweep_through_cli_equals_local(local, sweep_file, ray_session, monk
     )
     monkeypatch.setattr(sweep_cli, "default_envs", toy_envs)
     assert cli.main(["sweep", str(ray_file), "--ray", "local"]) == 0
-    assert "ranked by return" in capsys.readouterr().out
+    assert "ranked by return" in " ".join(capsys.readouterr().out.split())  # rich may wrap
     for v in local["groups"][0] + local["groups"][1]:
         mine = json.loads((sweep_file.parent / "ray" / v.vid / "done.json").read_text())
         ref = json.loads((Path(v.cfg.train.out_dir) / "done.json").read_text())
@@ -278,3 +278,27 @@ def test_ray_sweep_through_cli_equals_local(local, sweep_file, ray_session, monk
         assert mine["eval"] == pytest.approx(ref["eval"], rel=1e-6)
     assert cli.main(["sweep", str(ray_file), "--ray", "local", "--dry-run"]) == 0
     assert "8 variant(s) (8 finished), 0 job(s)" in capsys.readouterr().err
+
+
+def test_ranking_skips_diverged_and_pending_and_names_missing_metrics():
+    from rfusion_jax.agents.sweep_summary import point_table, rank_rows
+
+    rows = [
+        {"vid": "a", "status": "done", "seed": 0, "train.lr": 0.1, "return": 1.0},
+        {"vid": "b", "status": "done", "seed": 1, "train.lr": 0.1, "return": 3.0},
+        {"vid": "c", "status": "diverged at chunk 2", "seed": 0, "train.lr": 1.0, "return": 9.0},
+        {"vid": "d", "status": "pending", "seed": 0, "train.lr": 0.01},
+        {"vid": "e", "status": "done", "seed": 0, "train.lr": 0.01, "return": 2.5},
+    ]
+    ranked = rank_rows([dict(r) for r in rows], "return", "max")
+    assert [r["vid"] for r in ranked if "rank" in r] == ["b", "e", "a"]
+    assert [r["vid"] for r in ranked if "rank" not in r] == ["c", "d"]
+    assert [r["vid"] for r in rank_rows([dict(r) for r in rows], "return", "min")][:3] == [
+        "a",
+        "e",
+        "b",
+    ]
+    pts = point_table(ranked, ["train.lr"], "return", "max")
+    assert [(p["train.lr"], p["mean"], p["n"]) for p in pts[:2]] == [(0.01, 2.5, 1), (0.1, 2.0, 2)]
+    with pytest.raises(ConfigError, match=r"no finished variant has metric 'succes'.*return"):
+        rank_rows([dict(r) for r in rows], "succes", "max")

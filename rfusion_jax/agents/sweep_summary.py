@@ -82,7 +82,7 @@ def point_table(rows: list[dict], keys: list[str], metric: str, mode: str) -> li
     for r in rows:
         pk = json.dumps([r.get(k) for k in keys])
         p = pts.setdefault(pk, {**{k: r.get(k) for k in keys}, "values": []})
-        if isinstance(r.get(metric), (int, float)):
+        if r["status"] == "done" and isinstance(r.get(metric), (int, float)):
             p["values"].append(float(r[metric]))
     out = []
     for p in pts.values():
@@ -168,7 +168,7 @@ def plot_sweep(path: Path, spec: Any, keys: list[str], ranked: list[dict], pts: 
     ax.set(xlabel=f"{m} (mean ± std over seeds)", title="points, best first")
     for j, q in enumerate(numeric):
         ax = axes[0, 2 + j]
-        xs = [(r[q.key], r[m]) for r in ranked if isinstance(r.get(m), (int, float))]
+        xs = [(r[q.key], r[m]) for r in ranked if "rank" in r]
         ax.scatter([a for a, _ in xs], [b for _, b in xs], s=18)
         if q.log:
             ax.set_xscale("log")
