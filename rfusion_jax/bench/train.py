@@ -11,13 +11,17 @@ one seed, measured back to back after both are compiled.
 
 Figures: ``wall_s_to_target`` (-1 when the target was not reached within the run's steps),
 ``travel_ratio_vs_array``, ``median_error_cm`` (of the last evaluated policy), and the rest
-named below. ``train.max_wall_s`` bounds the training part (e.g. 480 to stay inside a
-10-minute job). ``--quick``: small sizes for a CPU smoke run (the target is not expected).
+named below. Without ``--config`` the bench uses ``configs/train/gpu.yaml`` on an accelerator
+and ``configs/train/default.yaml`` on a CPU. The training part stops at ``train.max_wall_s``
+(default 0.6 × ``RFUSION_BENCH_BUDGET_S``, itself 420 s, to fit a 10-minute job with the seeds
+comparison). ``--quick``: small sizes for a CPU smoke run (the target is not expected).
 """
 
 from __future__ import annotations
 
+import os
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -101,6 +105,20 @@ def _seeds_wall(cfg: Any, env: Any, n_chunks: int, tr1: dqn.Trainer | None = Non
     return out
 
 
+def bench_config(cfg: Any, args: Any) -> Any:
+    """Without ``--config``: ``configs/train/gpu.yaml`` on an accelerator, else the laptop
+    ``configs/train/default.yaml``, with the command line's overrides on top."""
+    from rfusion_jax.config import load_config
+
+    if getattr(args, "config", None):
+        return cfg
+    name = "default.yaml" if jax.default_backend() == "cpu" else "gpu.yaml"
+    path = Path(__file__).resolve().parents[2] / "configs" / "train" / name
+    if not path.exists():  # installed without the configs folder: the given config
+        return cfg
+    return load_config(path, list(getattr(args, "overrides", []) or []))
+
+
 def main(cfg: Any, args: Any) -> int:
     from rfusion_jax.agents.train_cli import build_envs
     from rfusion_jax.common import enable_compilation_cache
@@ -108,8 +126,12 @@ def main(cfg: Any, args: Any) -> int:
 
     enable_compilation_cache()
     quick = bool(getattr(args, "quick", False))
+    cfg = bench_config(cfg, args)
     if quick:
         cfg = load_config(data=cfg.to_dict(), overrides=QUICK)
+    budget_s = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))
+    if cfg.train.max_wall_s == 0 and not quick:  # leave time for the seeds comparison
+        cfg = load_config(data=cfg.to_dict(), overrides=[f"train.max_wall_s={0.6 * budget_s}"])
     tc = cfg.train
     t0 = time.perf_counter()
     env, eval_env = build_envs(cfg, tc.out_dir)
