@@ -10,12 +10,15 @@ The evaluation scenes come from ``eval.bank`` or are built once (``eval.n_scenes
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from rfusion_jax.world.sampling import SCENARIOS
 
 
 def load_or_build_eval_bank(cfg: Any, out: Path, cell: Any) -> Any:
@@ -63,10 +66,48 @@ def _config_drift(cfg: Any, meta: dict) -> list[str]:
     return out
 
 
-def explain(t: dict, ch: list[dict], suite: dict) -> list[str]:
+def link_budget_note(cfg: Any, arr: dict) -> str:
+    """Why the array baseline (and everything else) localizes badly: too few valid ranges.
+    Reports the array's valid measurements and the aligned, unoccluded SNR vs range."""
+    from rfusion_jax.geometry import antenna_positions
+    from rfusion_jax.sensors.rf import snr_db
+
+    x = np.array([1.0, 0.0, 0.0])
+    snr = {}
+    for d in (0.45, 0.55, 0.65, 0.8, *np.arange(0.3, 2.0, 0.01)):
+        tag = np.zeros(3)
+        tx, rx = antenna_positions(
+            np.array([0.0, 0.0, d], np.float32), np.float32(0.0), cfg.tool, np
+        )
+        snr[d] = float(snr_db(tag, x, tx, rx, x, 0, cfg.rf))
+    d_lim = max([d for d, v in snr.items() if v >= cfg.rf.snr_threshold_db], default=0.0)
+    snr = {d: snr[d] for d in (0.45, 0.55, 0.65, 0.8)}
+    by_sc = ", ".join(
+        f"{SCENARIOS[i]} {np.mean(arr['valid_measurements'][arr['scenario_id'] == i]):.1f}"
+        for i in range(len(SCENARIOS))
+        if np.any(arr["scenario_id"] == i)
+    )
+    return (
+        f"RF link budget: the array baseline gets only {np.mean(arr['valid_measurements']):.1f} "
+        f"valid ranges of 10 on average ({by_sc}), so it cannot trilaterate (paper: 1.02 cm). "
+        "An aligned, unoccluded tag straight below the antennas has SNR "
+        + ", ".join(f"{v:.1f} dB at {d:.2f} m" for d, v in snr.items())
+        + f" (threshold {cfg.rf.snr_threshold_db:g} dB): ranges beyond ≈{d_lim:.2f} m, most of "
+        "the "
+        "workspace from any one pose, and NLOS tags (occlusion loss) fall below "
+        "it. The real system ranges across the whole workspace; the sensors' link budget "
+        "(rf.snr_ref_db, rf.path_loss_exp, rf.occlusion_db_per_obj) needs recalibrating, not "
+        "this evaluation."
+    )
+
+
+def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
     """Diagnostics for every failed check: the measured quantities that say why."""
     notes = []
     main = suite["raw"].get("main", {})
+    arr = main.get("array")
+    if cfg is not None and arr is not None and float(np.mean(arr["valid_measurements"])) < 6.0:
+        notes.append(link_budget_note(cfg, arr))
     failed = {c["check"] for c in ch if c["pass"] is False}
     rf = main.get("rfusion")
     if rf is not None and any(k.startswith(("median 3D", "p90 error")) for k in failed):
@@ -191,11 +232,14 @@ def main(cfg: Any, args: Any) -> int:
     suite = run_suite(ctx, tuple(ec.experiments))
     t = tables(suite, cfg)
     ch = checks(t)
-    notes += explain(t, ch, suite)
+    notes += explain(t, ch, suite, cfg)
     trials = int(ec.n_trials)
+    commit = git_commit()
+    if commit == "unknown":  # a copy of the tree without .git (e.g. a GPU machine)
+        commit = os.environ.get("RFUSION_COMMIT", "unknown")
     meta = {
         "device": device_name(),
-        "commit": git_commit(),
+        "commit": commit,
         "date": now_iso(),
         "trials_per_cell": trials,
         "wall_s_total": time.perf_counter() - t0,
