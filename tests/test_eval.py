@@ -280,3 +280,19 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     assert travel.shape == (5,) and np.all(travel > 0.5)
     assert np.all(vp == N_ARRAY_POINTS + 1)  # the reset's pose + 9 array points
     assert np.all(sq == 5)  # no-RL-vision stops after the 5th measurement
+    # Fig. 9 reads stopped episodes off the 13-point run: at the default rule (4 cm, 2x) they
+    # must be the main RFusion run itself (same trial keys, the policy never sees the rule)
+    from rfusion_jax.eval.experiments import prefix_metrics, stop_points
+    from rfusion_jax.eval.report import load_raw
+
+    raw = load_raw(out / "results.npz")
+    pm = prefix_metrics(c, raw["fixed13"])
+    n_stop = stop_points(c, raw["fixed13"], pm, c.fusion.stop_move_m, c.fusion.stop_consecutive)
+    rows = np.arange(n_stop.size)
+    np.testing.assert_array_equal(n_stop, raw["main"]["rfusion"]["vantage_points"])
+    np.testing.assert_allclose(
+        pm["travel_m"][rows, n_stop - 1], raw["main"]["rfusion"]["travel_m"], rtol=1e-5, atol=1e-5
+    )
+    np.testing.assert_allclose(
+        pm["error_m"][rows, n_stop - 1], raw["main"]["rfusion"]["error_m"], rtol=1e-5, atol=1e-5
+    )
