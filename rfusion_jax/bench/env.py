@@ -65,14 +65,28 @@ def _q(params: list, x: Any) -> Any:
     return x
 
 
-def time_rollout(env: Any, params: list, n_envs: int, n_steps: int, reset_frac: float) -> dict:
-    """Compile and time a scan of ``n_steps`` full env steps at ``n_envs`` envs."""
+def initial_states(env: Any, n_envs: int, base: Any) -> Any:
+    """``n_envs`` start states: ``base`` (a batch of reset states, compiled once) tiled, with
+    a fresh key per env so the copies' episodes diverge from the first step on."""
+    import jax
+    import jax.numpy as jnp
+
+    b = base.obs.shape[0]
+    reps = -(-n_envs // b)
+    tiled = jax.tree_util.tree_map(lambda x: jnp.concatenate([x] * reps)[:n_envs], base)
+    keys = jax.random.split(jax.random.PRNGKey(n_envs), n_envs)
+    return tiled.replace(data=tiled.data.replace(key=keys))
+
+
+def time_rollout(env: Any, params: list, state: Any, n_steps: int, reset_frac: float) -> dict:
+    """Compile and time a scan of ``n_steps`` full env steps from batched ``state``."""
     import jax
     import jax.numpy as jnp
 
     from rfusion_jax.env.wrappers import BatchedAutoReset
 
     auto = BatchedAutoReset(env, reset_frac=reset_frac)
+    n_envs = int(state.obs.shape[0])
 
     def run(state):
         def body(s, _):
@@ -83,13 +97,9 @@ def time_rollout(env: Any, params: list, n_envs: int, n_steps: int, reset_frac: 
         return jax.lax.scan(body, state, None, length=n_steps)
 
     t0 = time.perf_counter()
-    state = jax.jit(auto.reset)(jax.random.split(jax.random.PRNGKey(0), n_envs))
-    jax.block_until_ready(state)
-    reset_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
     fn = jax.jit(run).lower(state).compile()
     compile_s = time.perf_counter() - t0
-    state, _ = fn(state)  # warm-up
+    state, _ = fn(state)  # warm-up (and episodes out of lockstep)
     jax.block_until_ready(state)
     t0 = time.perf_counter()
     state, dones = fn(state)
@@ -99,13 +109,12 @@ def time_rollout(env: Any, params: list, n_envs: int, n_steps: int, reset_frac: 
         "steps_per_s": n_envs * n_steps / wall,
         "wall_s": wall,
         "compile_s": compile_s,
-        "first_reset_s": reset_s,
         "episodes_per_step": float(np.mean(dones)) / n_envs,
     }
 
 
-def stage_costs(env: Any, n_envs: int, reps: int = 3) -> dict:
-    """Seconds per call of each stage, jit(vmap) over ``n_envs`` envs (states mid-episode)."""
+def stage_costs(env: Any, state: Any, reps: int = 3) -> dict:
+    """Seconds per call of each stage, jit(vmap) over the envs of batched ``state``."""
     import jax
     import jax.numpy as jnp
 
@@ -115,73 +124,67 @@ def stage_costs(env: Any, n_envs: int, reps: int = 3) -> dict:
     from rfusion_jax.geometry import camera_pose
 
     cfg = env.cfg
+    d = state.data
+    n_envs = int(state.obs.shape[0])
     keys = jax.random.split(jax.random.PRNGKey(1), n_envs)
-    s = jax.jit(jax.vmap(env.reset))(keys)
-    s = jax.jit(jax.vmap(env.step))(s, jnp.full((n_envs,), 12, jnp.int32))
-    d = s.data
-    draws = jax.vmap(lambda k: visit_draws(cfg, k))(keys)
-    rf_d, km = draws[1], draws[2]
+    _, rf_d, km, _ = jax.vmap(lambda k: visit_draws(cfg, k))(keys)
+    out: dict = {}
 
-    def cam(p, y):
-        return camera_pose(p, y, cfg.tool, jnp)
-
-    stages = {
-        "rf": (
-            lambda sc, p, y, dr: sense_rf(cfg, sc, p, y, dr, jnp),
-            (d.scene, d.tool_pos_m, d.tool_yaw_rad, rf_d),
-        ),
-        "render": (
-            lambda k, sc, p, y: env.render(k, sc, p, y),
-            (keys, d.scene, d.tool_pos_m, d.tool_yaw_rad),
-        ),
-    }
-    depth = jax.jit(jax.vmap(stages["render"][0]))(*stages["render"][1])
-    i = jnp.zeros((n_envs,), jnp.int32)
-    tx, rx, rng = d.hist_tx_m[:, 0], d.hist_rx_m[:, 0], d.hist_range_m[:, 0]
-    stages["fuse"] = (
-        lambda fs, dep, p, y, a, b, r, v: fusion.fuse(fs, dep, *cam(p, y), a, b, r, v, cfg),
-        (d.fusion, depth, d.tool_pos_m, d.tool_yaw_rad, tx, rx, rng, d.hist_valid[:, 0]),
-    )
-    stages["cluster"] = (lambda fs, k: fusion.cluster_candidates(fs, cfg, k), (d.fusion, km))
-    cl = jax.jit(jax.vmap(stages["cluster"][0]))(*stages["cluster"][1])
-
-    def locate(a, b, r, v, fs, c, pm, po, tool, yaw, n):
-        est = fusion.locate_fused(a, b, r, v, fs, c, cfg, pm, po)
-        obs = fusion.encode_features(fs, c, est, tool, yaw, (a + b) / 2, r, v, r[0], v[0], n, cfg)
-        hist = jnp.broadcast_to(est.pos_m, a.shape)
-        return obs, fusion.stop_rule(hist, v, n, n, cfg)
-
-    stages["locate"] = (
-        locate,
-        (
-            d.hist_tx_m,
-            d.hist_rx_m,
-            d.hist_range_m,
-            d.hist_valid,
-            d.fusion,
-            cl,
-            d.estimate_m,
-            d.estimate_ok,
-            d.tool_pos_m,
-            d.tool_yaw_rad,
-            d.n_distinct + i,
-        ),
-    )
-    out = {}
-    for name, (f, args) in stages.items():
+    def timed(name: str, f: Any, *args: Any) -> Any:
         fn = jax.jit(jax.vmap(f)).lower(*args).compile()
-        jax.block_until_ready(fn(*args))
+        r = fn(*args)
+        jax.block_until_ready(r)
         t0 = time.perf_counter()
         for _ in range(reps):
             r = fn(*args)
         jax.block_until_ready(r)
         out[name] = (time.perf_counter() - t0) / reps
+        return r
+
+    pos, yaw = d.tool_pos_m, d.tool_yaw_rad
+    timed("rf", lambda sc, p, y, dr: sense_rf(cfg, sc, p, y, dr, jnp), d.scene, pos, yaw, rf_d)
+    depth = timed("render", env.render, keys, d.scene, pos, yaw)
+
+    def fuse(fs, dep, p, y, a, b, r, v):
+        cam_pos, cam_rot = camera_pose(p, y, cfg.tool, jnp)
+        return fusion.fuse(fs, dep, cam_pos, cam_rot, a, b, r, v, cfg)
+
+    tx, rx, rng, val = (
+        d.hist_tx_m[:, 0],
+        d.hist_rx_m[:, 0],
+        d.hist_range_m[:, 0],
+        d.hist_valid[:, 0],
+    )
+    timed("fuse", fuse, d.fusion, depth, pos, yaw, tx, rx, rng, val)
+    cl = timed("cluster", lambda fs, k: fusion.cluster_candidates(fs, cfg, k), d.fusion, km)
+
+    def locate(a, b, r, v, fs, c, pm, po, tool, yw, n):
+        est = fusion.locate_fused(a, b, r, v, fs, c, cfg, pm, po)
+        obs = fusion.encode_features(fs, c, est, tool, yw, (a + b) / 2, r, v, r[0], v[0], n, cfg)
+        hist = jnp.broadcast_to(est.pos_m, a.shape)
+        return obs, fusion.stop_rule(hist, v, n, n, cfg)
+
+    timed(
+        "locate",
+        locate,
+        d.hist_tx_m,
+        d.hist_rx_m,
+        d.hist_range_m,
+        d.hist_valid,
+        d.fusion,
+        cl,
+        d.estimate_m,
+        d.estimate_ok,
+        pos,
+        yaw,
+        d.n_distinct,
+    )
     return out
 
 
 def _is_oom(e: Exception) -> bool:
     text = str(e).lower()
-    return "resource_exhausted" in text or "out of memory" in text or "oom" in text
+    return "resource_exhausted" in text or "out of memory" in text
 
 
 def main(cfg: Any, args: Any) -> int:
@@ -221,9 +224,14 @@ def main(cfg: Any, args: Any) -> int:
     figures: dict = {}
     runs: dict = {}
     best = 0.0
+    b0 = min(batches)
+    t0 = time.perf_counter()
+    base = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b0))
+    jax.block_until_ready(base)
+    figures["reset_compile_and_run_s"] = time.perf_counter() - t0
     for b in batches:
         try:
-            r = time_rollout(env, params, b, n_steps, reset_frac)
+            r = time_rollout(env, params, initial_states(env, b, base), n_steps, reset_frac)
         except Exception as e:  # noqa: BLE001 - OOM surfaces as several XLA error types
             if not _is_oom(e):
                 raise
@@ -235,7 +243,7 @@ def main(cfg: Any, args: Any) -> int:
         figures[f"compile_s_b{b}"] = r["compile_s"]
         best = max(best, r["steps_per_s"])
     figures["env_steps_per_s"] = best
-    stages = stage_costs(env, stage_batch)
+    stages = stage_costs(env, initial_states(env, stage_batch, base))
     for k, v in stages.items():
         figures[f"stage_{k}_us_per_env"] = 1e6 * v / stage_batch
     b_best = max((int(k) for k, v in runs.items() if "steps_per_s" in v), default=0)
