@@ -179,7 +179,7 @@ def main(cfg: Any, args: Any) -> int:
     )
     from rfusion_jax.env import make_env
     from rfusion_jax.eval import policies as P
-    from rfusion_jax.eval.experiments import Context, run_suite
+    from rfusion_jax.eval.experiments import Context, has_rf_only_env, run_suite
     from rfusion_jax.eval.report import checks, tables, write_report
     from rfusion_jax.world.scene import build_cell
 
@@ -216,10 +216,11 @@ def main(cfg: Any, args: Any) -> int:
             "RL-no-vision ablation not run: no RF-only policy (train one with "
             "train.feature_mask=rf_only and pass eval.policy_rf_only)."
         )
-    notes.append(
-        "RL-no-vision localizes with the env's fused (RF + depth) estimate: the env has "
-        "no RF-only localization switch, so only its policy is blind to vision."
-    )
+    if not has_rf_only_env(cfg):
+        notes.append(
+            "RL-no-vision localizes with the env's fused (RF + depth) estimate: the env has "
+            "no RF-only localization switch, so only its policy is blind to vision."
+        )
     ctx = Context(
         cfg,
         cell,

@@ -53,14 +53,13 @@ class Context:
 
     def env_for(self, name: str) -> Any:
         """``default`` or ``no_rotation`` (the orientation module off: ``env.max_rotations=0``)."""
-        if name == "default":
+        if name == "default" or (name == "rf_only" and not has_rf_only_env(self.cfg)):
             return self.env
         if name not in self._fns:
             from rfusion_jax.env import make_env
 
-            cfg = dataclasses.replace(
-                self.cfg, env=dataclasses.replace(self.cfg.env, max_rotations=0)
-            )
+            change = {"no_rotation": {"max_rotations": 0}, "rf_only": {"rf_only": True}}[name]
+            cfg = dataclasses.replace(self.cfg, env=dataclasses.replace(self.cfg.env, **change))
             self._fns[name] = make_env(cfg, self.bank, self.cell)
         return self._fns[name]
 
@@ -76,6 +75,11 @@ class Context:
 
             self._fns["grasp"] = make_grasp(self.env)
         return self._fns["grasp"]
+
+
+def has_rf_only_env(cfg: Any) -> bool:
+    """Whether the env can localize from RF alone (``env.rf_only``) for RL-no-vision."""
+    return hasattr(cfg.env, "rf_only")
 
 
 def trial_keys(seed: int, tag: int, n: int) -> jax.Array:
@@ -173,8 +177,17 @@ def run_main(ctx: Context) -> dict:
             key = "eval.policy" if kind == "rfusion" else "eval.policy_rf_only"
             ctx.notes.append(f"{name}: no policy file ({key}); not run")
             continue
+        env_name = "rf_only" if kind == "rl_no_vision" else "default"
         runs[name] = localize(
-            ctx, tables, idx, tgt, keys, kind, half_side_m=hs.get(name, 0.0), desc=f"main: {name}"
+            ctx,
+            tables,
+            idx,
+            tgt,
+            keys,
+            kind,
+            half_side_m=hs.get(name, 0.0),
+            env_name=env_name,
+            desc=f"main: {name}",
         )
         runs[name]["scene_idx"] = idx
     return runs
@@ -406,6 +419,7 @@ def run_suite(ctx: Context, experiments: tuple) -> dict:
 
 __all__ = [
     "MAIN_RUNS",
+    "has_rf_only_env",
     "Context",
     "trial_keys",
     "localize",
