@@ -129,7 +129,10 @@ def test_sharded_over_two_devices_equals_one(cfg, env, tr1):
         pytest.skip("needs 2 devices (conftest sets 4 virtual CPU devices)")
     tr_2dev = dqn.make_train(cfg, env, n_agents=1, n_devices=2)
     keys, hp = dqn.agent_keys(5, 1), tr1.default_hparams()
-    s2 = _run(tr_2dev, tr_2dev.init(keys, hp))
+    s2 = tr_2dev.init(keys, hp)
+    hlo = tr_2dev.run_chunk.lower(s2).compile().as_text()
+    assert "all-reduce" in hlo  # the minibatch is split over the devices: gradients all-reduced
+    s2 = _run(tr_2dev, s2)
     assert len(s2.env_state.obs.sharding.device_set) == 2
     s1 = _run(tr1, tr1.init(keys, hp))
     for x, y in zip(_leaves(s1.params), _leaves(s2.params), strict=True):

@@ -14,10 +14,11 @@ seeds and such hyperparameters are trained by one program. Each agent's key is
 (PureJaxRL overwrote the seed keys with one dummy key; here nothing is shared).
 
 Data parallel: with several devices the env axis of the env state and of the replay buffer is
-sharded over a 1-D mesh (``NamedSharding``, axis ``"data"``); the program keeps its global
-meaning, so the compiler inserts the collectives (the minibatch gather and the gradient
-reduction). The same global batch on 1 or D devices gives the same result up to float
-reduction order.
+sharded over a 1-D mesh (``NamedSharding``, axis ``"data"``), and each sampled minibatch is
+constrained to be split along its batch axis; the program keeps its global meaning, so the
+compiler inserts the collectives (the minibatch gather from the sharded buffer and the
+all-reduce of the gradients). The same global batch on 1 or D devices gives the same result up
+to float reduction order.
 """
 
 from __future__ import annotations
@@ -101,6 +102,11 @@ def derive_sizes(tc: Any, n_devices: int) -> Sizes:
         raise ValueError(
             f"train.n_envs={n} must divide evenly over {n_devices} devices "
             f"(set train.n_envs to a multiple of {n_devices} or train.n_devices)"
+        )
+    if tc.batch_size % n_devices:
+        raise ValueError(
+            f"train.batch_size={tc.batch_size} must divide evenly over {n_devices} devices "
+            "(each device takes its slice of every minibatch)"
         )
     if tc.buffer_size < n:
         raise ValueError(
@@ -255,6 +261,8 @@ class Trainer:
     def _make_single_chunk(self) -> Callable:
         tc, sizes, opt = self.cfg.train, self.sizes, self.optimizer
         batch_size, double = int(tc.batch_size), bool(tc.double_dqn)
+        split_batch = sizes.n_devices > 1
+        batch_sharding = NamedSharding(self.mesh, P(MESH_AXIS))
 
         def loss_fn(params: Any, target_params: Any, batch: Transition, gamma: jax.Array):
             q = self.q_values(params, batch.obs)
@@ -271,6 +279,10 @@ class Trainer:
 
         def update(ts: TrainState, key: jax.Array) -> tuple[TrainState, tuple]:
             batch = replay.sample(ts.replay, key, batch_size)
+            if split_batch:  # each device takes its slice of the minibatch: grads all-reduced
+                batch = jax.tree.map(
+                    lambda x: jax.lax.with_sharding_constraint(x, batch_sharding), batch
+                )
             (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 ts.params, ts.target_params, batch, ts.hp.gamma
             )
