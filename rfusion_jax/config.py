@@ -429,6 +429,8 @@ class EvalConfig:
     max_picks: int = _f(15, "grasp attempts per trial before it counts as failed", 1, 1000)
     moved_tol_m: float = _f(0.02, "a target whose tag moved more than this after a pick is "
                             "re-localized (§5 'Recovering from errors') (m)", 0.0, 1.0)
+    resume: bool = _f(True, "reuse finished runs cached in eval.out_dir (run-*.npz) whose "
+                      "config and policy files match, so the suite can span several calls")
     replot: bool = _f(False, "rebuild the report (tables, PNGs, REPORT.md) from eval.out_dir's "
                       "results.npz and meta.json without running anything")
 

@@ -296,3 +296,11 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     np.testing.assert_allclose(
         pm["error_m"][rows, n_stop - 1], raw["main"]["rfusion"]["error_m"], rtol=1e-5, atol=1e-5
     )
+
+    # a second call reuses the cached runs (eval.resume) and writes the same tables
+    before = (out / "tables.json").read_text()
+    assert sorted(p.name for p in out.glob("run-*.npz")) == [
+        f"run-{n}.npz" for n in ("fig10", "fixed13", "main", "retrieval", "table1")
+    ]
+    assert main(c, SimpleNamespace(config=None)) == 0
+    assert (out / "tables.json").read_text() == before

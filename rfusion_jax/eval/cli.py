@@ -146,6 +146,23 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
     return notes
 
 
+def fingerprint(cfg: Any, policy_paths: list) -> str:
+    """Hash of everything a run's results depend on: the config (less report-only keys) and
+    the policy files' bytes."""
+    import hashlib
+    import json
+
+    from rfusion_jax.eval.policies import resolve_policy_file
+
+    d = cfg.to_dict()
+    for k in ("out_dir", "experiments", "replot", "resume"):
+        d["eval"].pop(k, None)
+    h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
+    for p in policy_paths:
+        h.update(resolve_policy_file(p).read_bytes())
+    return h.hexdigest()
+
+
 def replot(cfg: Any, out: Path) -> int:
     """Rebuild the report of ``out`` from its results.npz and meta.json (no runs)."""
     import json
@@ -230,7 +247,8 @@ def main(cfg: Any, args: Any) -> int:
         {"rfusion": True, "rl_no_vision": q_ro is not None},
         notes,
     )
-    suite = run_suite(ctx, tuple(ec.experiments))
+    fp = fingerprint(cfg, [_policy_path(cfg)] + ([ec.policy_rf_only] if ec.policy_rf_only else []))
+    suite = run_suite(ctx, tuple(ec.experiments), out if ec.resume else None, fp)
     t = tables(suite, cfg)
     ch = checks(t)
     notes += explain(t, ch, suite, cfg)

@@ -279,17 +279,17 @@ def tag_turned_bank(bank: PileBank, angle_deg: float) -> PileBank:
 
 
 def run_table1(ctx: Context) -> dict:
-    """RFusion with/without rotation per tag angle: {"{variant}/{angle}": localize output}."""
+    """RFusion with/without rotation per tag angle: {variant: {angle: localize output}}."""
     ec = ctx.cfg.eval
     n = int(ec.n_trials)
     idx = np.arange(n) % ctx.bank.n_scenes
-    out = {}
+    out: dict = {"rfusion": {}, "without_rotation": {}}
     for j, ang in enumerate(ec.table1_angles_deg):
         bank = tag_turned_bank(ctx.bank, ang)
         tables = _tables(ctx, bank)
         keys = trial_keys(ec.seed, 100 + j, n)
         for var, env_name in (("rfusion", "default"), ("without_rotation", "no_rotation")):
-            out[f"{var}/{ang:g}"] = localize(
+            out[var][f"{ang:g}"] = localize(
                 ctx,
                 tables,
                 idx,
@@ -387,16 +387,39 @@ def run_fig10(ctx: Context) -> dict:
     return out
 
 
-def run_suite(ctx: Context, experiments: tuple) -> dict:
-    """Run what ``experiments`` need; returns {run name: per-trial arrays} and wall times."""
+def run_suite(
+    ctx: Context, experiments: tuple, cache_dir: Any = None, fingerprint: str = ""
+) -> dict:
+    """Run what ``experiments`` need; returns {run name: per-trial arrays} and wall times.
+
+    ``cache_dir``: each finished run is saved there as ``run-NAME.npz`` (+ ``.json`` with
+    ``fingerprint`` and its wall time) and reused by a later call with the same fingerprint,
+    so a long suite can span several shorter calls (``eval.resume``)."""
+    import json
+    from pathlib import Path
+
+    from rfusion_jax.common import atomic_write
+    from rfusion_jax.eval.report import load_raw, save_raw
+
     exps = set(experiments)
     raw: dict = {}
     wall: dict = {}
 
     def timed(name, fn):
+        if cache_dir is not None:
+            npz, man = Path(cache_dir) / f"run-{name}.npz", Path(cache_dir) / f"run-{name}.json"
+            if npz.exists() and man.exists():
+                doc = json.loads(man.read_text())
+                if doc.get("fingerprint") == fingerprint:
+                    raw[name] = load_raw(npz)[name]
+                    wall[name] = float(doc.get("wall_s", 0.0))
+                    return
         t0 = time.perf_counter()
         raw[name] = fn(ctx)
         wall[name] = time.perf_counter() - t0
+        if cache_dir is not None:
+            save_raw(npz, {"raw": {name: raw[name]}})
+            atomic_write(man, json.dumps({"fingerprint": fingerprint, "wall_s": wall[name]}))
 
     if exps & {"fig11", "fig12", "fig13", "fig14", "table2"}:
         timed("main", run_main)

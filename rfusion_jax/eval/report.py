@@ -120,8 +120,7 @@ def tables(suite: dict, cfg: Any) -> dict:
         t["fig14"], t["table2"] = f14, t2
     if "table1" in raw:
         rows: dict = {"rfusion": {}, "without_rotation": {}}
-        for key, m in raw["table1"].items():
-            var, ang = key.split("/")
+        for var, ang, m in ((v, a, m) for v, d in raw["table1"].items() for a, m in d.items()):
             fail = 1.0 - float(np.mean(m["success"]))
             rows[var][ang] = {
                 "error_cm": _stats(m["error_m"], CM),
