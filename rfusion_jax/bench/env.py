@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rfusion_jax.common import artifact_meta, device_name, print_table, write_bench
+from rfusion_jax.common import device_name, print_table, write_bench
 
 BATCHES = (1024, 4096, 16384, 65536)
 QUICK_BATCHES = (64,)
@@ -40,7 +40,12 @@ def bench_bank(cfg: Any, n: int, quick: bool) -> Any:
             return bank
     except BankError:
         pass
-    bank = build_bank(cfg, n, seed=0, progress=not quick)
+    from rfusion_jax.config import load_config, to_dict
+
+    # settled on MuJoCo C threads: the env's cost does not depend on the physics backend, and
+    # this skips an MJX compile on accelerators
+    build_cfg = load_config(data=to_dict(cfg), overrides=["world.backend=mujoco_c"])
+    bank = build_bank(build_cfg, n, seed=0, progress=not quick)
     save_bank(path, bank, cfg)
     return bank
 
@@ -223,38 +228,8 @@ def main(cfg: Any, args: Any) -> int:
     reset_frac = 0.25
     figures: dict = {}
     runs: dict = {}
-    best = 0.0
-    b0 = min(batches)
-    t0 = time.perf_counter()
-    base = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b0))
-    jax.block_until_ready(base)
-    figures["reset_compile_and_run_s"] = time.perf_counter() - t0
-    for b in batches:
-        try:
-            r = time_rollout(env, params, initial_states(env, b, base), n_steps, reset_frac)
-        except Exception as e:  # noqa: BLE001 - OOM surfaces as several XLA error types
-            if not _is_oom(e):
-                raise
-            runs[str(b)] = {"oom": True, "error": str(e).splitlines()[0][:200]}
-            print(f"env bench: {b} envs ran out of memory; skipped")
-            continue
-        runs[str(b)] = r
-        figures[f"env_steps_per_s_b{b}"] = r["steps_per_s"]
-        figures[f"compile_s_b{b}"] = r["compile_s"]
-        best = max(best, r["steps_per_s"])
-    figures["env_steps_per_s"] = best
-    stages = stage_costs(env, initial_states(env, stage_batch, base))
-    for k, v in stages.items():
-        figures[f"stage_{k}_us_per_env"] = 1e6 * v / stage_batch
-    b_best = max((int(k) for k, v in runs.items() if "steps_per_s" in v), default=0)
-    if b_best:
-        figures["us_per_fused_vantage_point_per_env"] = 1e6 / runs[str(b_best)]["steps_per_s"]
-    ref = CpuReferenceEnv(cfg, bank, env.cell)
-    n_ref_envs = 2 * ref.n_threads if quick else 4 * ref.n_threads
-    cpu = ref.steps_per_s(n_ref_envs, 3 if quick else 12)
-    figures["cpu_reference_steps_per_s"] = cpu["steps_per_s"]
-    figures["cpu_reference_threads"] = cpu["threads"]
-    ratios = {"vs_cpu_reference": best / max(cpu["steps_per_s"], 1e-9)}
+    stages: dict = {}
+    ratios: dict = {}
     config = {
         "batches": list(batches),
         "n_steps": n_steps,
@@ -266,17 +241,58 @@ def main(cfg: Any, args: Any) -> int:
         "voxel_m": cfg.fusion.voxel_m,
         "hidden": hidden,
         "reset_frac": reset_frac,
-        "cpu_reference_envs": n_ref_envs,
-        "meta": artifact_meta(cfg)["commit"],
     }
-    path = write_bench(
-        "env",
-        figures,
-        ratios,
-        config,
-        out_dir=args.out,
-        extra={"runs": runs, "stages_s": stages, "device": device_name()},
-    )
+
+    def save() -> Path:  # after every part, so a run cut short keeps what it measured
+        best = max((v["steps_per_s"] for v in runs.values() if "steps_per_s" in v), default=0.0)
+        figures["env_steps_per_s"] = best
+        cpu = figures.get("cpu_reference_steps_per_s", 0.0)
+        if best and cpu:
+            ratios["vs_cpu_reference"] = best / cpu
+        return write_bench(
+            "env",
+            figures,
+            ratios,
+            config,
+            out_dir=args.out,
+            extra={"runs": runs, "stages_s": stages},
+        )
+
+    # the CPU reference first: MuJoCo C + NumPy over all host threads, random actions
+    ref = CpuReferenceEnv(cfg, bank, env.cell)
+    n_ref_envs = 2 * ref.n_threads if quick else 4 * ref.n_threads
+    cpu = ref.steps_per_s(n_ref_envs, 3 if quick else 12)
+    figures["cpu_reference_steps_per_s"] = cpu["steps_per_s"]
+    figures["cpu_reference_threads"] = cpu["threads"]
+    config["cpu_reference_envs"] = n_ref_envs
+    save()
+    t0 = time.perf_counter()
+    base = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), min(batches)))
+    jax.block_until_ready(base)
+    figures["reset_compile_and_run_s"] = time.perf_counter() - t0
+    for b in batches:
+        try:
+            r = time_rollout(env, params, initial_states(env, b, base), n_steps, reset_frac)
+        except Exception as e:  # noqa: BLE001 - OOM surfaces as several XLA error types
+            if not _is_oom(e):
+                raise
+            runs[str(b)] = {"oom": True, "error": str(e).splitlines()[0][:200]}
+            print(f"env bench: {b} envs ran out of memory; skipped", flush=True)
+            save()
+            continue
+        runs[str(b)] = r
+        figures[f"env_steps_per_s_b{b}"] = r["steps_per_s"]
+        figures[f"compile_s_b{b}"] = r["compile_s"]
+        figures["us_per_fused_vantage_point_per_env"] = 1e6 / r["steps_per_s"]
+        print(
+            f"env bench: {b} envs: {r['steps_per_s']:.4g} steps/s (compile {r['compile_s']:.1f} s)",
+            flush=True,
+        )
+        save()
+    stages.update(stage_costs(env, initial_states(env, stage_batch, base)))
+    for k, v in stages.items():
+        figures[f"stage_{k}_us_per_env"] = 1e6 * v / stage_batch
+    path = save()
     rows = [(k, v) for k, v in figures.items()] + [(k, v) for k, v in ratios.items()]
     print_table(f"env bench ({device_name()})", rows)
     print(f"wrote {path}")
