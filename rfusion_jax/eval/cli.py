@@ -206,12 +206,13 @@ def main(cfg: Any, args: Any) -> int:
     out = Path(ec.out_dir)
     if ec.replot:
         return replot(cfg, out)
+    policy_path = _policy_path(cfg)  # fail before any work when there is no policy
     out.mkdir(parents=True, exist_ok=True)
     cell = build_cell(cfg)
     bank = load_or_build_eval_bank(cfg, out, cell)
     env = make_env(cfg, bank, cell)
     notes: list[str] = []
-    q_rf = P.load_q(_policy_path(cfg), env)
+    q_rf = P.load_q(policy_path, env)
     drift = _config_drift(cfg, q_rf[2])
     if drift:
         notes.append(
@@ -247,7 +248,7 @@ def main(cfg: Any, args: Any) -> int:
         {"rfusion": True, "rl_no_vision": q_ro is not None},
         notes,
     )
-    fp = fingerprint(cfg, [_policy_path(cfg)] + ([ec.policy_rf_only] if ec.policy_rf_only else []))
+    fp = fingerprint(cfg, [policy_path] + ([ec.policy_rf_only] if ec.policy_rf_only else []))
     suite = run_suite(ctx, tuple(ec.experiments), out if ec.resume else None, fp)
     t = tables(suite, cfg)
     ch = checks(t)
