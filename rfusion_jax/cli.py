@@ -54,6 +54,7 @@ BENCHES: dict[str, str] = {
     "sensors": "rfusion_jax.bench.sensors",
     "env": "rfusion_jax.bench.env",
     "train": "rfusion_jax.bench.train",
+    "sweep": "rfusion_jax.bench.sweep",
     "fusion": "rfusion_jax.bench.fusion",
 }
 

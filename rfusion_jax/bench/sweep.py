@@ -1,0 +1,160 @@
+"""``rfusion bench sweep``: wall time of 16 vmapped sweep variants ÷ one variant, same device.
+
+The 16 variants are 4 learning rates (log-spaced around ``train.lr``) × 4 seeds on the
+``rfusion train`` env: variants of one sweep group, trained by one jitted program. Measured
+back to back in the same run, after both programs are compiled:
+
+* ``ratios.sixteen_vs_one_wall``: the training program alone (``run_chunk`` × ``chunks``,
+  blocked on the results), 16 variants ÷ 1;
+* ``ratios.sixteen_vs_one_wall_end_to_end``: ``sweep_cli.run_group`` end to end (compile,
+  per-variant metrics and checkpoints, export, held-out evaluation), 16 ÷ 1;
+* ``figures.actions_equal_frac_vs_alone``: for 4 of the vmapped variants vs the same variant
+  trained alone (same seed, same lr), the fraction of identical actions in the replay buffer
+  (1.0: the same trajectories); ``max_param_diff_vs_alone`` (and ÷ lr) the largest |Δ| of
+  their parameters: vmapped ops reorder float sums (≈1e-6), and Adam lifts that noise to up
+  to ≈ lr per update where a gradient is ≈ 0, so compare it with lr × updates, not with 0.
+
+``--quick``: a small world, 4 envs, 3 chunks of 32 env steps and no held-out evaluation, for a
+CPU smoke run (compiling the real env dominates there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from rfusion_jax.common import print_table, write_bench
+
+N_VARIANTS = 16
+QUICK = [
+    "world.n_slots=10",
+    "world.n_objects=10",
+    "world.settle_steps=400",
+    "world.backend=mujoco_c",
+    "world.eval_distractors=[4, 8]",
+    "world.nlos_views=[3, 4]",
+    "world.n_scenes=8",
+    "train.eval_scenes=5",
+    "train.n_envs=4",
+    "train.chunk_steps=32",
+    "train.buffer_size=256",
+    "train.min_buffer=16",
+    "train.batch_size=16",
+    "train.hidden=[64,64]",
+    "train.eval_episodes=0",
+    "train.n_devices=1",
+    "train.out_dir=runs/bench-sweep-quick",
+]
+
+
+def _variants(cfg: Any, out: Path) -> list:
+    """16 sweep variants of one group (4 lrs × 4 seeds) and the variant-0 config alone."""
+    from rfusion_jax.agents.sweep import Variant, config_hash, program_key
+    from rfusion_jax.config import load_config
+
+    lrs = [cfg.train.lr * 10 ** (e / 2) for e in (-1.0, -1 / 3, 1 / 3, 1.0)]
+    out_v = []
+    for i in range(N_VARIANTS):
+        lr, seed = lrs[i // 4], cfg.train.seed + i % 4
+        lr = min(max(lr, 1e-7), 1.0)
+        c = load_config(data=cfg.to_dict(), overrides=[f"train.lr={lr!r}", f"train.seed={seed}"])
+        c = c.replace(train=dataclasses.replace(c.train, n_seeds=1, out_dir=str(out / f"v{i:02d}")))
+        point = {"train.lr": lr}
+        out_v.append(Variant(i, f"v{i:02d}", point, seed, c, config_hash(program_key(c))))
+    return out_v
+
+
+def _program_wall(tr: Any, variants: list, chunks: int) -> tuple[dict, Any]:
+    """Init + one chunk (compiles on first use), then ``chunks`` chunks timed."""
+    from rfusion_jax.agents import dqn
+
+    n = len(variants)
+    keys = jax.numpy.concatenate([dqn.agent_keys(v.cfg.train.seed, 1) for v in variants])
+    t0 = time.perf_counter()
+    state = tr.init(keys, dqn.stack_hparams([v.cfg for v in variants], tr.total_vec_steps))
+    state, m = tr.run_chunk(state)
+    jax.block_until_ready((state, m))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(chunks):
+        state, m = tr.run_chunk(state)
+    jax.block_until_ready((state, m))
+    wall = time.perf_counter() - t0
+    return {f"compile_and_first_chunk_s_{n}": compile_s, f"wall_s_{n}": wall}, state
+
+
+def main(cfg: Any, args: Any) -> int:
+    from rfusion_jax.agents import dqn
+    from rfusion_jax.agents.sweep_cli import default_envs, env_key, run_group
+    from rfusion_jax.common import enable_compilation_cache
+    from rfusion_jax.config import load_config
+
+    enable_compilation_cache()
+    quick = bool(getattr(args, "quick", False))
+    if quick:
+        cfg = load_config(data=cfg.to_dict(), overrides=QUICK)
+
+    sizes = dqn.derive_sizes(cfg.train, 1)
+    chunks = 2 if quick else min(4, sizes.n_chunks)
+    # the timed chunks (plus the compiling one) are the whole run of the end-to-end part
+    total = (chunks + 1) * sizes.env_steps_per_chunk
+    cfg = load_config(data=cfg.to_dict(), overrides=[f"train.total_steps={total}"])
+    out = Path(cfg.train.out_dir)
+    t0 = time.perf_counter()
+    env, _ = default_envs(cfg, out / "banks" / env_key(cfg))  # where run_group looks
+    bank_s = time.perf_counter() - t0
+
+    variants = _variants(cfg, out / "program")
+    fig: dict = {"bank_s": bank_s, "timed_chunks": float(chunks)}
+    tr1 = dqn.make_train(cfg, env, n_agents=1)
+    tr16 = dqn.make_train(cfg, env, n_agents=N_VARIANTS)
+    r1, s1 = _program_wall(tr1, variants[:1], chunks)
+    r16, s16 = _program_wall(tr16, variants, chunks)
+    fig.update(r1)
+    fig.update(r16)
+    diff, diff_lr, same = 0.0, 0.0, 1.0
+    for i in (0, 5, 10, 15):  # each of 4 vmapped variants vs the same variant alone
+        si = s1 if i == 0 else _program_wall(tr1, variants[i : i + 1], chunks)[1]
+        for a, b in zip(jax.tree.leaves(s16.params), jax.tree.leaves(si.params), strict=True):
+            d = float(np.max(np.abs(np.asarray(a[i]) - np.asarray(b[0]))))
+            diff, diff_lr = max(diff, d), max(diff_lr, d / variants[i].cfg.train.lr)
+        acts = np.asarray(s16.replay.data.action[i]) == np.asarray(si.replay.data.action[0])
+        same = min(same, float(np.mean(acts)))
+    # same decisions (every replayed action) = same trajectories; the parameters then differ
+    # by float noise only, which Adam can lift to ~lr per update where a gradient is ~0
+    fig["actions_equal_frac_vs_alone"] = same
+    fig["max_param_diff_vs_alone"] = diff
+    fig["max_param_diff_over_lr_vs_alone"] = diff_lr
+    del s1, s16
+
+    for n in (1, N_VARIANTS):
+        group = _variants(cfg, out / f"run_group_{n}")[:n]
+        shutil.rmtree(out / f"run_group_{n}", ignore_errors=True)
+        t0 = time.perf_counter()
+        run_group(group, out, default_envs)
+        fig[f"run_group_s_{n}"] = time.perf_counter() - t0
+    ratios = {
+        "sixteen_vs_one_wall": fig[f"wall_s_{N_VARIANTS}"] / fig["wall_s_1"],
+        "sixteen_vs_one_wall_end_to_end": fig[f"run_group_s_{N_VARIANTS}"] / fig["run_group_s_1"],
+    }
+    steps = chunks * sizes.env_steps_per_chunk
+    fig["env_steps_per_s_1"] = steps / fig["wall_s_1"]
+    fig[f"env_steps_per_s_{N_VARIANTS}"] = N_VARIANTS * steps / fig[f"wall_s_{N_VARIANTS}"]
+    path = write_bench(
+        "sweep",
+        fig,
+        ratios,
+        config=cfg.to_dict(),
+        out_dir=args.out,
+        extra={"quick": quick, "variants": [v.point | {"seed": v.seed} for v in variants]},
+    )
+    print_table(
+        "bench sweep", [(k, float(v)) for k, v in {**fig, **ratios}.items()] + [("json", str(path))]
+    )
+    return 0
