@@ -106,10 +106,12 @@ def localize(
     init_pos_m: np.ndarray | None = None,
     use_init: np.ndarray | None = None,
     desc: str = "",
+    keep_hist: bool = False,
 ) -> dict:
     """Localize trials (scene rows ``idx`` of ``tables``, targets, keys) with one policy kind,
     in batches of ``eval.batch_size`` (the last one padded); returns (n, ...) arrays plus the
-    scene's tag pose (``tag_pos_m``, ``tag_axis``, ``tag_width_axis``) and ``scenario``."""
+    scene's tag pose (``tag_pos_m``, ``tag_axis``, ``tag_width_axis``) and ``scenario``.
+    The per-vantage-point histories (``hist_*``, (n, T, ...)) only with ``keep_hist``."""
     fn = ctx.localize_fn(env_name)
     n = int(np.asarray(idx).size)
     b = int(ctx.cfg.eval.batch_size)
@@ -137,7 +139,8 @@ def localize(
             scenario_id=scenes.scenario,
         )
         parts.append({k: v[: min(b, n - s)] for k, v in out.items()})
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    keys_out = [k for k in parts[0] if keep_hist or not k.startswith("hist_")]
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys_out}
 
 
 def main_trials(ctx: Context) -> tuple[np.ndarray, np.ndarray]:
@@ -205,6 +208,7 @@ def run_fixed13(ctx: Context) -> dict:
         "rfusion",
         allow_stop=False,
         desc="fig8: 13 vantage points",
+        keep_hist=True,
     )
     return out
 
