@@ -162,26 +162,29 @@ class RFConfig:
 
     delta_m: float = _f(0.035, "δ: the p90 of |round-trip error| at default settings (m)",
                         0.001, 1.0)
-    noise_sigma_m: float = _f(0.01384, "Gaussian core std of the round-trip error (m); "
+    noise_sigma_m: float = _f(0.01245, "Gaussian core std of the round-trip error (m); "
                               "calibrated so that p90 = δ, see data/rf_calibration.json",
                               0.0, 1.0)
-    outlier_rate: float = _f(0.1869, "probability a range is a multipath outlier (calibrated)",
+    outlier_rate: float = _f(0.2141, "probability a range is a multipath outlier (calibrated)",
                              0.0, 1.0)
-    outlier_halfwidth_m: float = _f(0.06799, "outliers are uniform over ±this (m) (calibrated)",
+    outlier_halfwidth_m: float = _f(0.06351, "outliers are uniform over ±this (m) (calibrated)",
                                     0.0, 5.0)
     calibration_file: str = _f("", "JSON with fitted noise parameters ('packaged': "
                                "rfusion_jax/data/rf_calibration.json); empty: the values above, "
                                "whose defaults are the packaged fit")
     tx_power_dbm: float = _f(0.0, "link budget reference: SNR of an aligned tag at ref range",
                              -50.0, 50.0)
-    snr_ref_db: float = _f(7.0, "SNR (dB) of an aligned, unoccluded tag with both antennas at "
+    snr_ref_db: float = _f(7.5, "SNR (dB) of an aligned, unoccluded tag with both antennas at "
                            "ref_range_m: a few dB above threshold at typical standoff, so a tag "
                            "at 30° stays valid and 60-120° fail without rotation (DESIGN.md)",
                            -20.0, 60.0)
-    ref_range_m: float = _f(0.45, "reference one-way range for snr_ref_db (m)", 0.05, 5.0)
+    ref_range_m: float = _f(0.65, "reference one-way range for snr_ref_db (m): the typical "
+                            "standoff of this cell (the env keeps the tool 0.2 m above the pile "
+                            "top: antenna-tag distances have a median of ≈0.62-0.65 m)", 0.05, 5.0)
     path_loss_exp: float = _f(2.0, "one-way path-loss exponent (backscatter: 2x in dB)", 1.0, 6.0)
-    occlusion_db_per_obj: float = _f(1.0, "attenuation per object between antenna and tag (dB)",
-                                     0.0, 30.0)
+    occlusion_db_per_obj: float = _f(0.3, "attenuation per object crossing an antenna-tag leg "
+                                     "(dB): the paper's items (cloth, plastic, paper) are nearly "
+                                     "transparent at 1 GHz; §9 localizes under piles", 0.0, 30.0)
     snr_threshold_db: float = _f(3.0, "a measurement is valid at SNR ≥ this (dB) (§4.3)",
                                  -20.0, 40.0)
     fidelity: int = _f(1, "1: fast spheroid model with calibrated noise; 2: per-hop channels",
@@ -197,7 +200,7 @@ class RFConfig:
     max_repeats: int = _f(4, "sweep repeats before moving on (§6.1)", 0, 100)
     multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
     multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
-    multipath_rel_amp: tuple = _f((0.001034, 0.1034), "tap amplitude relative to LOS, "
+    multipath_rel_amp: tuple = _f((0.001283, 0.1283), "tap amplitude relative to LOS, "
                                   "log-uniform; hi tuned by scripts/calibrate_rf.py so the "
                                   "level-2 p90 = δ")
     integration_gain_db: float = _f(20.0, "level 2: processing gain of a per-hop channel "

@@ -19,12 +19,13 @@ N_OBJ = 4
 
 
 def _scene(tag_angle_deg=0.0, yaw_rad=0.0, tag_z=0.05, batch=()):
-    """Tool 0.45 m above the table at the workspace center, tag below it (standoff ≈ 0.4 m)."""
+    """Tag at the workspace center, the tool straight above it at the typical standoff
+    (``rf.ref_range_m``, where an aligned tag sits at ``rf.snr_ref_db``)."""
     a = math.radians(tag_angle_deg)
     shape = tuple(batch)
     tag = np.broadcast_to(np.array([0.55, 0.0, tag_z]), shape + (3,)).copy()
     axis = np.broadcast_to(np.array([math.cos(a), math.sin(a), 0.0]), shape + (3,)).copy()
-    tool = np.broadcast_to(np.array([0.55, 0.0, 0.45]), shape + (3,)).copy()
+    tool = np.broadcast_to(np.array([0.55, 0.0, tag_z + CFG.rf.ref_range_m]), shape + (3,)).copy()
     yaw = np.full(shape, yaw_rad)
     centers = np.broadcast_to(
         np.array([[0.55, 0.0, 0.0], [0.55, 0.0, 0.25], [2.0, 2.0, 0.0], [0.55, 0.0, 0.3]]),
@@ -82,12 +83,13 @@ def test_orthogonal_tag_invalid_and_yaw_restores():
     assert bool(turned.valid)
     aligned = _measure_np(_scene(tag_angle_deg=0.0))
     assert float(turned.snr_db) == pytest.approx(float(aligned.snr_db), abs=1e-6)
-    # Table 1 without rotation: 30° stays valid, 60°-120° fail at typical standoff (≈0.4 m)
+    # Table 1 without rotation: 30° stays valid, 60°-120° fail at typical standoff
     snr = {a: float(_measure_np(_scene(tag_angle_deg=a)).snr_db) for a in (0, 30, 60, 90, 120)}
-    print(f"\nSNR (dB) by tag angle at 0.40 m standoff, no rotation: {snr}")
+    print(f"\nSNR (dB) by tag angle at typical standoff, no rotation: {snr}")
     assert 6.0 <= snr[0] <= 10.0
     assert snr[30] >= 3.0 and max(snr[60], snr[90], snr[120]) < 3.0
-    assert snr[0] - snr[60] == pytest.approx(10 * math.log10(4.0), abs=1e-6)
+    # cos^2 loss (the antennas' small lateral offset tilts the field a little)
+    assert snr[0] - snr[60] == pytest.approx(10 * math.log10(4.0), abs=0.05)
     # a dipole along the tool axis cannot be fixed by rotating: the robot moves on
     tag, _, tool, _, c, r, act, tgt = _scene(batch=(12,))
     yaws = np.arange(12) * math.radians(30.0)
@@ -113,7 +115,8 @@ def test_snr_two_way_path_loss_and_blockers():
     _, _, _, s1 = rf.link(far, axis, tool, yaw, c, r, act, tgt, CFG)
     d0 = np.linalg.norm(tag - tx) * np.linalg.norm(tag - rx)
     d1 = np.linalg.norm(far - tx) * np.linalg.norm(far - rx)
-    assert s0 - s1 == pytest.approx(10 * CFG.rf.path_loss_exp * math.log10(d1 / d0), abs=1e-9)
+    # (the field's projection normal to the line of sight changes polarization by < 0.05 dB)
+    assert s0 - s1 == pytest.approx(10 * CFG.rf.path_loss_exp * math.log10(d1 / d0), abs=0.05)
     # object 1 and 3 sit between (inactive); object 0 is the target; object 2 is far away
     assert int(rf.count_blockers(tag, tx, rx, c, r, act, tgt)) == 0
     act2 = np.array([True, True, True, True])

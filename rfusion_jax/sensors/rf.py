@@ -220,7 +220,25 @@ def snr_db(
     ref = float(rf_cfg.ref_range_m)
     path_db = 10.0 * float(rf_cfg.path_loss_exp) * (xp.log10(d_tx / ref) + xp.log10(d_rx / ref))
     occ_db = float(rf_cfg.occlusion_db_per_obj) * xp.asarray(n_blockers, dtype=d_tx.dtype)
-    return float(rf_cfg.snr_ref_db) - path_db + polarization_db(tag_axis, ant_axis) - occ_db
+    # polarization: the antenna's field at the tag is its axis projected normal to the line of
+    # sight (a linear antenna radiates no field along its propagation direction); each leg
+    # carries half of the loss, so straight below the antenna this is cos^2(psi) (Table 1)
+    pol_db = 0.5 * (polarization_db(tag_axis, field_axis(ant_axis, tx_m, tag_m))
+                    + polarization_db(tag_axis, field_axis(ant_axis, rx_m, tag_m)))
+    return float(rf_cfg.snr_ref_db) - path_db + pol_db - occ_db
+
+
+def field_axis(ant_axis: Any, ant_m: Any, tag_m: Any) -> Any:
+    """Direction (..., 3) of a linear antenna's field at the tag: ``ant_axis`` with its
+    component along the antenna→tag line of sight removed (unit length; the axis itself when
+    the tag lies on the axis, where no field reaches it anyway)."""
+    xp = xp_of(ant_axis, ant_m, tag_m)
+    k = tag_m - ant_m
+    k = k / xp.maximum(_norm(xp, k), 1e-9)[..., None]
+    a = ant_axis / xp.maximum(_norm(xp, ant_axis), 1e-12)[..., None]
+    e = a - xp.sum(a * k, axis=-1)[..., None] * k
+    n = _norm(xp, e)
+    return xp.where((n > 1e-6)[..., None], e / xp.maximum(n, 1e-6)[..., None], a)
 
 
 def range_noise_m(draws: RangeDraws, params: NoiseParams) -> Any:
