@@ -330,7 +330,7 @@ def run_sweep(
     env_factory = env_factory or default_envs  # looked up now: Ray pickles it by reference
     failed: list = []
     returned: dict = {}
-    if ray_address:
+    if ray_address and groups:
         got, failed = _ray_run(groups, sweep_dir, env_factory, spec, ray_address)
         returned = {r["vid"]: r for r in got}
     else:
