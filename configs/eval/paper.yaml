@@ -13,7 +13,7 @@ eval:
   bank: ""                # §7 evaluation bank; empty: build n_scenes into out_dir once
   n_scenes: 500           # evaluation scenes (cycled over the 5 types: 100 each)
   out_dir: reports/paper  # the committed report
-  batch_size: 1000        # trials per jitted batch (env state ~1 MB per trial)
+  batch_size: 1000        # trials per jitted batch (1000 ran on one H100, 80 GB)
   array_span_xy_m: [0.40, 0.55]   # §9.2a: 55 x 40 cm, long side along the workspace's y
   array_height_m: 0.50            # the array's fixed tool height above the table
   square_m: 0.6                   # §9.2b: the no-RL-vision square
