@@ -124,16 +124,17 @@ def test_nan_guard_stops_at_last_good_checkpoint(cfg, env, tr1, tmp_path):
     assert all(np.isfinite(x).all() for x in _leaves(good.params))
 
 
-def test_sharded_over_two_devices_equals_one(cfg, env, tr1):
-    if len(jax.devices()) < 2:
-        pytest.skip("needs 2 devices (conftest sets 4 virtual CPU devices)")
-    tr_2dev = dqn.make_train(cfg, env, n_agents=1, n_devices=2)
+@pytest.mark.parametrize("n_dev", [2, 4])
+def test_sharded_over_devices_equals_one(cfg, env, tr1, n_dev):
+    if len(jax.devices()) < n_dev:
+        pytest.skip(f"needs {n_dev} devices (conftest sets 4 virtual CPU devices)")
+    tr_2dev = dqn.make_train(cfg, env, n_agents=1, n_devices=n_dev)
     keys, hp = dqn.agent_keys(5, 1), tr1.default_hparams()
     s2 = tr_2dev.init(keys, hp)
     hlo = tr_2dev.run_chunk.lower(s2).compile().as_text()
     assert "all-reduce" in hlo  # the minibatch is split over the devices: gradients all-reduced
     s2 = _run(tr_2dev, s2)
-    assert len(s2.env_state.obs.sharding.device_set) == 2
+    assert len(s2.env_state.obs.sharding.device_set) == n_dev
     s1 = _run(tr1, tr1.init(keys, hp))
     for x, y in zip(_leaves(s1.params), _leaves(s2.params), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
