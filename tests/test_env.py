@@ -155,8 +155,16 @@ def test_cpu_reference_gives_the_same_features(env, env_cfg, small_bank, small_c
     est[sl["estimate_rel"]] = est[sl["estimate_quality"]] = True
     ok_idx = sl["estimate_quality"].start
 
+    # k-means over voxel centers meets exact distance ties that float32 rounding breaks either
+    # way (the fused voxel state itself is compared exactly above); features built on the
+    # cluster centers (x_u of RF-DOP, displacement) may then move by a fraction of a voxel
+    clus = np.zeros(env.obs_size, bool)
+    clus[sl["rf_dop"]] = clus[sl["displacement"]] = True
+    est &= ~clus
+
     def same(a, b):
-        np.testing.assert_allclose(a[~est], b[~est], atol=1e-3)
+        np.testing.assert_allclose(a[~est & ~clus], b[~est & ~clus], atol=1e-3)
+        np.testing.assert_allclose(a[clus], b[clus], atol=0.05)
         assert a[ok_idx] == b[ok_idx]
         if b[ok_idx] > 0.5:
             np.testing.assert_allclose(a[est], b[est], atol=1e-3)
@@ -164,6 +172,10 @@ def test_cpu_reference_gives_the_same_features(env, env_cfg, small_bank, small_c
     k0 = jax.random.split(jax.random.PRNGKey(0), N_ENVS)[e]
     k_visit = jax.random.split(k0, 3)[0]
     data, obs, *_ = ref.start(scene, first.data.init_pos_m[e], draws(k_visit))
+    # the fused voxel state (seen-empty, ring disagreements, counts) agrees exactly
+    fj = jax.tree_util.tree_map(lambda x: np.asarray(x[e]), first.data.fusion)
+    for f in ("vis", "counts", "n_valid", "n_views"):
+        np.testing.assert_array_equal(np.asarray(getattr(data.fusion, f)), getattr(fj, f))
     same(obs, first.obs[e])
     t, n_ok = 0, 0
     while True:
