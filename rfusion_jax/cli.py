@@ -22,9 +22,12 @@ _Cmd = tuple[str, str, Callable[[argparse.ArgumentParser], None]]
 def _scenes_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, default=None, help="scenes to build (default world.n_scenes)")
     p.add_argument("--out", default="runs/scenes", help="output folder for the bank and plots")
-    p.add_argument("--eval", action="store_true",
-                   help="build evaluation scenes (§7: the five scenario types) instead of "
-                        "training scenes (§6.2)")
+    p.add_argument(
+        "--eval",
+        action="store_true",
+        help="build evaluation scenes (§7: the five scenario types) instead of "
+        "training scenes (§6.2)",
+    )
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
@@ -41,12 +44,18 @@ def _no_args(p: argparse.ArgumentParser) -> None:
 
 
 COMMANDS: dict[str, _Cmd] = {
-    "scenes": ("rfusion_jax.world.bank_cli", "build a pile bank (drop-and-settle) with plots",
-               _scenes_args),
+    "scenes": (
+        "rfusion_jax.world.bank_cli",
+        "build a pile bank (drop-and-settle) with plots",
+        _scenes_args,
+    ),
     "train": ("rfusion_jax.agents.train_cli", "train the DQN policy", _train_args),
     "eval": ("rfusion_jax.eval.cli", "run the paper's experiments, write a report", _no_args),
-    "sweep": ("rfusion_jax.agents.sweep_cli", "run a config sweep (vmapped variants, jobs, Ray)",
-              lambda p: importlib.import_module("rfusion_jax.agents.sweep_cli").add_args(p)),
+    "sweep": (
+        "rfusion_jax.agents.sweep_cli",
+        "run a config sweep (vmapped variants, jobs, Ray)",
+        lambda p: importlib.import_module("rfusion_jax.agents.sweep_cli").add_args(p),
+    ),
 }
 
 BENCHES: dict[str, str] = {
@@ -61,8 +70,12 @@ BENCHES: dict[str, str] = {
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="YAML config file (default: built-in defaults)")
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                   help="dotted overrides, e.g. world.n_objects=20")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="dotted overrides, e.g. world.n_objects=20",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,13 +22,19 @@ def git_commit(short: bool = False) -> str:
     """The code version: git sha of the checkout (``unknown`` outside a git checkout)."""
     here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                             text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        )
         sha = out.stdout.strip()
         if out.returncode != 0 or not sha:
             return "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
         sha = sha[:10] if short else sha
         return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
@@ -41,8 +47,12 @@ def now_iso() -> str:
 
 def artifact_meta(cfg: Any = None, **extra: Any) -> dict:
     """What every artifact carries: code version, commit, date and the resolved config."""
-    meta = {"package": "rfusion_jax", "version": __version__, "commit": git_commit(),
-            "date": now_iso()}
+    meta = {
+        "package": "rfusion_jax",
+        "version": __version__,
+        "commit": git_commit(),
+        "date": now_iso(),
+    }
     if cfg is not None:
         meta["config"] = cfg.to_dict() if hasattr(cfg, "to_dict") else cfg
     meta.update(extra)
@@ -94,15 +104,26 @@ def atomic_write(path: str | Path, data: bytes | str) -> None:
         raise
 
 
-def write_bench(name: str, figures: dict, ratios: dict, config: dict,
-                out_dir: str | Path = "bench/results", device: str | None = None,
-                extra: dict | None = None) -> Path:
+def write_bench(
+    name: str,
+    figures: dict,
+    ratios: dict,
+    config: dict,
+    out_dir: str | Path = "bench/results",
+    device: str | None = None,
+    extra: dict | None = None,
+) -> Path:
     """Write ``bench/results/NAME-DEVICE.json`` in the shape ``shared/BENCH.md`` asks for."""
     device = device_name() if device is None else device
-    doc = {"benchmark": name, "device": device, "commit": git_commit(), "date": now_iso(),
-           "config": config,
-           "figures": {k: float(v) for k, v in figures.items()},
-           "ratios": {k: float(v) for k, v in ratios.items()}}
+    doc = {
+        "benchmark": name,
+        "device": device,
+        "commit": git_commit(),
+        "date": now_iso(),
+        "config": config,
+        "figures": {k: float(v) for k, v in figures.items()},
+        "ratios": {k: float(v) for k, v in ratios.items()},
+    }
     if extra:
         doc["extra"] = extra
     path = Path(out_dir) / f"{name}-{device_slug(device)}.json"
@@ -128,8 +149,9 @@ def print_table(title: str, rows: list[tuple]) -> None:
             print(f"  {k:40s} {v}")
 
 
-def progress(it: Iterable, total: int | None = None, desc: str = "",
-             disable: bool | None = None) -> Iterator:
+def progress(
+    it: Iterable, total: int | None = None, desc: str = "", disable: bool | None = None
+) -> Iterator:
     """A progress bar over ``it`` (tqdm); silenced by RFUSION_NO_PROGRESS=1."""
     from tqdm.auto import tqdm
 
@@ -142,8 +164,11 @@ def enable_compilation_cache(path: str | None = None) -> None:
     """Turn on JAX's persistent compilation cache (compile time dominates on CPU)."""
     import jax
 
-    path = path or os.environ.get("RFUSION_JAX_CACHE") or str(Path.home() / ".cache" /
-                                                              "rfusion_jax" / "jax")
+    path = (
+        path
+        or os.environ.get("RFUSION_JAX_CACHE")
+        or str(Path.home() / ".cache" / "rfusion_jax" / "jax")
+    )
     try:
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

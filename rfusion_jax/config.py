@@ -32,8 +32,13 @@ class ConfigError(ValueError):
     """A configuration value or file is wrong; the message says which field and what is allowed."""
 
 
-def _f(default: Any, help: str, lo: float | None = None, hi: float | None = None,
-       choices: tuple | None = None) -> Any:
+def _f(
+    default: Any,
+    help: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    choices: tuple | None = None,
+) -> Any:
     md = {"help": help, "lo": lo, "hi": hi, "choices": choices}
     if isinstance(default, (list, dict)):
         raise TypeError("use tuples for sequence defaults (configs are frozen)")
@@ -49,7 +54,9 @@ def _f(default: Any, help: str, lo: float | None = None, hi: float | None = None
 class WorldConfig:
     """The cell, the object library and pile settling (paper §6.2, §7)."""
 
-    n_slots: int = _f(35, "object slots in the model (fixed shape); inactive slots are parked", 1, 64)
+    n_slots: int = _f(
+        35, "object slots in the model (fixed shape); inactive slots are parked", 1, 64
+    )
     n_objects: int = _f(35, "active objects per training scene (≤ n_slots)", 1, 64)
     min_piles: int = _f(0, "fewest piles in a training scene", 0, 3)
     max_piles: int = _f(3, "most piles in a training scene", 0, 3)
@@ -61,40 +68,70 @@ class WorldConfig:
     size_scale: tuple = _f((0.8, 1.2), "per-object size scale range (uniform)")
     density_kg_m3: tuple = _f((150.0, 700.0), "per-object density range (kg/m^3)")
     timestep_s: float = _f(0.004, "physics timestep (s)", 1e-4, 0.02)
-    settle_steps: int = _f(800, "maximum physics steps of a drop-and-settle (rounded up to whole "
-                           "check intervals)", 1, 100000)
+    settle_steps: int = _f(
+        800,
+        "maximum physics steps of a drop-and-settle (rounded up to whole check intervals)",
+        1,
+        100000,
+    )
     settle_check_every: int = _f(50, "steps between at-rest checks", 1, 10000)
-    rest_speed_m_s: float = _f(0.03, "a scene is at rest when every object's mean speed over a "
-                               "check interval (displacement + rotation x bounding radius) is "
-                               "below this (m/s); soft contacts leave mm-scale creep", 0.0, 10.0)
+    rest_speed_m_s: float = _f(
+        0.03,
+        "a scene is at rest when every object's mean speed over a "
+        "check interval (displacement + rotation x bounding radius) is "
+        "below this (m/s); soft contacts leave mm-scale creep",
+        0.0,
+        10.0,
+    )
     solver_iterations: int = _f(4, "constraint solver iterations", 1, 100)
     ls_iterations: int = _f(4, "solver line-search iterations", 1, 100)
-    max_geom_pairs: int = _f(48, "MJX contact cap: geom pairs per collision function (-1: none)",
-                             -1, 100000)
-    max_contact_points: int = _f(96, "MJX contact cap: contacts per collision function (-1: none)",
-                                 -1, 100000)
-    backend: str = _f("auto", "physics backend for banks: mjx, mujoco_c, or auto (by device)",
-                      choices=("auto", "mjx", "mujoco_c"))
+    max_geom_pairs: int = _f(
+        48, "MJX contact cap: geom pairs per collision function (-1: none)", -1, 100000
+    )
+    max_contact_points: int = _f(
+        96, "MJX contact cap: contacts per collision function (-1: none)", -1, 100000
+    )
+    backend: str = _f(
+        "auto",
+        "physics backend for banks: mjx, mujoco_c, or auto (by device)",
+        choices=("auto", "mjx", "mujoco_c"),
+    )
     batch_size: int = _f(256, "scenes settled at once", 1, 1 << 20)
     n_scenes: int = _f(200, "scenes in a training bank (§6.2 uses 200)", 1, 1 << 24)
     seed: int = _f(0, "bank seed", 0, 2**31 - 1)
-    damping_tau_lin_s: float = _f(1.0, "free-body linear damping time constant (s): a light "
-                                  "drag so piles come to rest", 0.01, 1e4)
-    damping_tau_ang_s: float = _f(0.15, "free-body angular damping time constant (s): stands in "
-                                  "for rolling resistance (balls and capsules stop rolling)",
-                                  0.01, 1e4)
-    object_types: tuple = _f(("all",), "object types in the slots, cycled (slot i gets type "
-                             "i mod len); 'all': the whole library (world/objects.py names)")
+    damping_tau_lin_s: float = _f(
+        1.0,
+        "free-body linear damping time constant (s): a light drag so piles come to rest",
+        0.01,
+        1e4,
+    )
+    damping_tau_ang_s: float = _f(
+        0.15,
+        "free-body angular damping time constant (s): stands in "
+        "for rolling resistance (balls and capsules stop rolling)",
+        0.01,
+        1e4,
+    )
+    object_types: tuple = _f(
+        ("all",),
+        "object types in the slots, cycled (slot i gets type "
+        "i mod len); 'all': the whole library (world/objects.py names)",
+    )
     eval_distractors: tuple = _f((5, 15), "distractors per evaluation scene (§7: 5-15)")
-    nlos_views: tuple = _f((4, 5), "grid of downward views (x, y) over the workspace, at the "
-                           "lowest and highest tool height, that must not see an NLOS target")
-    nlos_retries: int = _f(20, "resampling rounds for scenes whose LOS/NLOS property fails",
-                           0, 1000)
+    nlos_views: tuple = _f(
+        (4, 5),
+        "grid of downward views (x, y) over the workspace, at the "
+        "lowest and highest tool height, that must not see an NLOS target",
+    )
+    nlos_retries: int = _f(
+        20, "resampling rounds for scenes whose LOS/NLOS property fails", 0, 1000
+    )
 
     def validate(self) -> None:
         if self.n_objects > self.n_slots:
-            raise ConfigError(f"world.n_objects={self.n_objects} must be ≤ world.n_slots="
-                              f"{self.n_slots}")
+            raise ConfigError(
+                f"world.n_objects={self.n_objects} must be ≤ world.n_slots={self.n_slots}"
+            )
         if self.min_piles > self.max_piles:
             raise ConfigError("world.min_piles must be ≤ world.max_piles")
         _check_len("world.workspace_m", self.workspace_m, 3, positive=True)
@@ -138,7 +175,9 @@ class CameraConfig:
     max_range_m: float = _f(3.0, "maximum depth (m); beyond is missing", 0.1, 20.0)
     noise: bool = _f(True, "apply the D415 noise model (off for parity tests)")
     noise_z2_coef: float = _f(0.0012, "depth noise std per z^2 (1/m): sigma = coef * z^2", 0.0, 0.1)
-    grazing_cos: float = _f(0.15, "pixels whose |cos(incidence)| is below this go missing", 0.0, 1.0)
+    grazing_cos: float = _f(
+        0.15, "pixels whose |cos(incidence)| is below this go missing", 0.0, 1.0
+    )
     edge_dropout: float = _f(0.3, "probability an object-edge pixel goes missing", 0.0, 1.0)
 
     def validate(self) -> None:
@@ -153,99 +192,164 @@ class CameraConfig:
             raise ConfigError(
                 f"camera.width={self.width} x camera.height={self.height} does not follow the "
                 f"{self.fov_h_deg:g} x {self.fov_v_deg:g} deg field of view (pixel aspect fx/fy = "
-                f"{px_aspect:.2f}, allowed 0.85..1.18); use camera.width={w_fit} for this height")
+                f"{px_aspect:.2f}, allowed 0.85..1.18); use camera.width={w_fit} for this height"
+            )
 
 
 @dataclass(frozen=True)
 class RFConfig:
     """RFID round-trip ranging (§3, §4.3, §6.1) and its noise model."""
 
-    delta_m: float = _f(0.035, "δ: the p90 of |round-trip error| at default settings (m)",
-                        0.001, 1.0)
-    noise_sigma_m: float = _f(0.01245, "Gaussian core std of the round-trip error (m); "
-                              "calibrated so that p90 = δ, see data/rf_calibration.json",
-                              0.0, 1.0)
-    outlier_rate: float = _f(0.2141, "probability a range is a multipath outlier (calibrated)",
-                             0.0, 1.0)
-    outlier_halfwidth_m: float = _f(0.06351, "outliers are uniform over ±this (m) (calibrated)",
-                                    0.0, 5.0)
-    calibration_file: str = _f("", "JSON with fitted noise parameters ('packaged': "
-                               "rfusion_jax/data/rf_calibration.json); empty: the values above, "
-                               "whose defaults are the packaged fit")
-    tx_power_dbm: float = _f(0.0, "link budget reference: SNR of an aligned tag at ref range",
-                             -50.0, 50.0)
-    snr_ref_db: float = _f(7.5, "SNR (dB) of an aligned, unoccluded tag with both antennas at "
-                           "ref_range_m: a few dB above threshold at typical standoff, so a tag "
-                           "at 30° stays valid and 60-120° fail without rotation (DESIGN.md)",
-                           -20.0, 60.0)
-    ref_range_m: float = _f(0.65, "reference one-way range for snr_ref_db (m): the typical "
-                            "standoff of this cell (the env keeps the tool 0.2 m above the pile "
-                            "top: antenna-tag distances have a median of ≈0.62-0.65 m)", 0.05, 5.0)
+    delta_m: float = _f(
+        0.035, "δ: the p90 of |round-trip error| at default settings (m)", 0.001, 1.0
+    )
+    noise_sigma_m: float = _f(
+        0.01245,
+        "Gaussian core std of the round-trip error (m); "
+        "calibrated so that p90 = δ, see data/rf_calibration.json",
+        0.0,
+        1.0,
+    )
+    outlier_rate: float = _f(
+        0.2141, "probability a range is a multipath outlier (calibrated)", 0.0, 1.0
+    )
+    outlier_halfwidth_m: float = _f(
+        0.06351, "outliers are uniform over ±this (m) (calibrated)", 0.0, 5.0
+    )
+    calibration_file: str = _f(
+        "",
+        "JSON with fitted noise parameters ('packaged': "
+        "rfusion_jax/data/rf_calibration.json); empty: the values above, "
+        "whose defaults are the packaged fit",
+    )
+    tx_power_dbm: float = _f(
+        0.0, "link budget reference: SNR of an aligned tag at ref range", -50.0, 50.0
+    )
+    snr_ref_db: float = _f(
+        7.5,
+        "SNR (dB) of an aligned, unoccluded tag with both antennas at "
+        "ref_range_m: a few dB above threshold at typical standoff, so a tag "
+        "at 30° stays valid and 60-120° fail without rotation (DESIGN.md)",
+        -20.0,
+        60.0,
+    )
+    ref_range_m: float = _f(
+        0.65,
+        "reference one-way range for snr_ref_db (m): the typical "
+        "standoff of this cell (the env keeps the tool 0.2 m above the pile "
+        "top: antenna-tag distances have a median of ≈0.62-0.65 m)",
+        0.05,
+        5.0,
+    )
     path_loss_exp: float = _f(2.0, "one-way path-loss exponent (backscatter: 2x in dB)", 1.0, 6.0)
-    occlusion_db_per_obj: float = _f(0.3, "attenuation per object crossing an antenna-tag leg "
-                                     "(dB): the paper's items (cloth, plastic, paper) are nearly "
-                                     "transparent at 1 GHz; §9 localizes under piles", 0.0, 30.0)
-    snr_threshold_db: float = _f(3.0, "a measurement is valid at SNR ≥ this (dB) (§4.3)",
-                                 -20.0, 40.0)
-    fidelity: int = _f(1, "1: fast spheroid model with calibrated noise; 2: per-hop channels",
-                       choices=(1, 2))
+    occlusion_db_per_obj: float = _f(
+        0.3,
+        "attenuation per object crossing an antenna-tag leg "
+        "(dB): the paper's items (cloth, plastic, paper) are nearly "
+        "transparent at 1 GHz; §9 localizes under piles",
+        0.0,
+        30.0,
+    )
+    snr_threshold_db: float = _f(
+        3.0, "a measurement is valid at SNR ≥ this (dB) (§4.3)", -20.0, 40.0
+    )
+    fidelity: int = _f(
+        1, "1: fast spheroid model with calibrated noise; 2: per-hop channels", choices=(1, 2)
+    )
     band_mhz: tuple = _f((950.0, 1200.0), "hopping radio's band (MHz) (§6.1)")
     radio_band_mhz: tuple = _f((47.0, 6000.0), "what the radio can tune (BladeRF 2.0, MHz)")
     hop_step_mhz: float = _f(27.0, "hop step (MHz) (§6.1)", 0.1, 1000.0)
-    low_hops_more_than: int = _f(5, "repeat the sweep if more than this many hops are low "
-                                 "(§6.1 says 10, but its 950-1200 MHz / 27 MHz plan has 10 hops, "
-                                 "so 'more than 10' never fires; 5 = half the hops keeps the rule "
-                                 "live and leaves ≥ 5 hops, ≥ 108 MHz, for ranging); must be < "
-                                 "the number of hops", 0, 1000)
+    low_hops_more_than: int = _f(
+        5,
+        "repeat the sweep if more than this many hops are low "
+        "(§6.1 says 10, but its 950-1200 MHz / 27 MHz plan has 10 hops, "
+        "so 'more than 10' never fires; 5 = half the hops keeps the rule "
+        "live and leaves ≥ 5 hops, ≥ 108 MHz, for ranging); must be < "
+        "the number of hops",
+        0,
+        1000,
+    )
     max_repeats: int = _f(4, "sweep repeats before moving on (§6.1)", 0, 100)
     multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
     multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
-    multipath_rel_amp: tuple = _f((0.001283, 0.1283), "tap amplitude relative to LOS, "
-                                  "log-uniform; hi tuned by scripts/calibrate_rf.py so the "
-                                  "level-2 p90 = δ")
-    integration_gain_db: float = _f(20.0, "level 2: processing gain of a per-hop channel "
-                                    "estimate over the tag's reply samples (dB)", 0.0, 60.0)
-    hop_snr_jitter_db: float = _f(2.0, "level 2: per-sweep, per-hop SNR jitter (dB std): "
-                                  "interference, tag power-up; why a repeated sweep can help",
-                                  0.0, 20.0)
-    min_good_hops: int = _f(3, "level 2: a sweep needs at least this many hops ≥ threshold",
-                            2, 1000)
-    max_range_m: float = _f(4.0, "level 2 estimator: round-trip search range (m); < the "
-                            "ambiguity c / hop_step (27 MHz: 11.1 m)", 0.1, 1000.0)
-    range_grid_m: float = _f(0.02, "level 2 estimator: coarse grid step (m); well inside the "
-                             "main lobe c / bandwidth", 1e-4, 10.0)
+    multipath_rel_amp: tuple = _f(
+        (0.001283, 0.1283),
+        "tap amplitude relative to LOS, "
+        "log-uniform; hi tuned by scripts/calibrate_rf.py so the "
+        "level-2 p90 = δ",
+    )
+    integration_gain_db: float = _f(
+        20.0,
+        "level 2: processing gain of a per-hop channel estimate over the tag's reply samples (dB)",
+        0.0,
+        60.0,
+    )
+    hop_snr_jitter_db: float = _f(
+        2.0,
+        "level 2: per-sweep, per-hop SNR jitter (dB std): "
+        "interference, tag power-up; why a repeated sweep can help",
+        0.0,
+        20.0,
+    )
+    min_good_hops: int = _f(
+        3, "level 2: a sweep needs at least this many hops ≥ threshold", 2, 1000
+    )
+    max_range_m: float = _f(
+        4.0,
+        "level 2 estimator: round-trip search range (m); < the "
+        "ambiguity c / hop_step (27 MHz: 11.1 m)",
+        0.1,
+        1000.0,
+    )
+    range_grid_m: float = _f(
+        0.02,
+        "level 2 estimator: coarse grid step (m); well inside the main lobe c / bandwidth",
+        1e-4,
+        10.0,
+    )
     refine_iters: int = _f(3, "level 2 estimator: phase-slope refinement iterations", 0, 50)
 
     def validate(self) -> None:
         _check_range_pair("rf.band_mhz", self.band_mhz, 1.0, 1e5)
         lo, hi = self.radio_band_mhz
         if self.band_mhz[0] < lo or self.band_mhz[1] > hi:
-            raise ConfigError(f"rf.band_mhz={self.band_mhz} lies outside the radio's band "
-                              f"rf.radio_band_mhz={self.radio_band_mhz}")
+            raise ConfigError(
+                f"rf.band_mhz={self.band_mhz} lies outside the radio's band "
+                f"rf.radio_band_mhz={self.radio_band_mhz}"
+            )
         if self.hop_step_mhz > self.band_mhz[1] - self.band_mhz[0]:
             raise ConfigError("rf.hop_step_mhz is wider than rf.band_mhz: fewer than 2 hops")
         _check_range_pair("rf.multipath_excess_m", self.multipath_excess_m, 0.0, 100.0)
         _check_range_pair("rf.multipath_rel_amp", self.multipath_rel_amp, 0.0, 10.0)
         n_hops = len(self.hops_mhz)
         if self.low_hops_more_than >= n_hops:
-            raise ConfigError(f"rf.low_hops_more_than={self.low_hops_more_than} must be < the "
-                              f"number of hops ({n_hops}), else the repeat rule never fires")
+            raise ConfigError(
+                f"rf.low_hops_more_than={self.low_hops_more_than} must be < the "
+                f"number of hops ({n_hops}), else the repeat rule never fires"
+            )
         if self.min_good_hops > n_hops:
-            raise ConfigError(f"rf.min_good_hops={self.min_good_hops} exceeds the number of "
-                              f"hops ({n_hops})")
+            raise ConfigError(
+                f"rf.min_good_hops={self.min_good_hops} exceeds the number of hops ({n_hops})"
+            )
         c = 299_792_458.0
         ambiguity_m = c / (self.hop_step_mhz * 1e6)
         if self.max_range_m >= ambiguity_m:
-            raise ConfigError(f"rf.max_range_m={self.max_range_m} must be < the hop plan's "
-                              f"ambiguity c / rf.hop_step_mhz = {ambiguity_m:.2f} m")
+            raise ConfigError(
+                f"rf.max_range_m={self.max_range_m} must be < the hop plan's "
+                f"ambiguity c / rf.hop_step_mhz = {ambiguity_m:.2f} m"
+            )
         lobe_m = c / ((self.hops_mhz[-1] - self.hops_mhz[0]) * 1e6)
         if self.range_grid_m > lobe_m / 4:
-            raise ConfigError(f"rf.range_grid_m={self.range_grid_m} must be ≤ a quarter of the "
-                              f"main lobe c / bandwidth = {lobe_m:.3f} m")
+            raise ConfigError(
+                f"rf.range_grid_m={self.range_grid_m} must be ≤ a quarter of the "
+                f"main lobe c / bandwidth = {lobe_m:.3f} m"
+            )
         if self.calibration_file and self.calibration_file != "packaged":
             if not Path(self.calibration_file).exists():
-                raise ConfigError(f"rf.calibration_file={self.calibration_file!r} does not "
-                                  "exist; use '' (the rf.* values) or 'packaged'")
+                raise ConfigError(
+                    f"rf.calibration_file={self.calibration_file!r} does not "
+                    "exist; use '' (the rf.* values) or 'packaged'"
+                )
 
     @property
     def hops_mhz(self) -> tuple:
@@ -257,40 +361,72 @@ class RFConfig:
 class FusionConfig:
     """Dense RF-visual fusion, clusters, features and localization (§3, §4.1, §4.3)."""
 
-    ring_tol_m: float = _f(0.06, "tight ring tolerance (m): ≈4σ of the noise core, not δ; "
-                           "a candidate may disagree with a few rings at this width", 0.001, 1.0)
-    ring_tol_wide_m: float = _f(0.20, "wide ring tolerance (m): the noise model's outlier "
-                                "extent, so even one ring narrows candidates at keep_prob",
-                                0.001, 2.0)
-    keep_prob: float = _f(0.99, "per-step probability, under the rf noise model, that the true "
-                          "tag survives the rings (sets the allowed disagreements)", 0.5, 0.9999)
-    max_disagree: int = _f(-1, "allowed disagreements per ring tier: -1 derives them from "
-                           "keep_prob and the rf noise model; ≥0 fixes them", -1, 100)
-    unseen_height_m: float = _f(1.0, "out-of-view voxels up to this height above the table are "
-                                "candidates (one voxel: the paper's extended table plane; "
-                                "default: every unseen voxel, so raised out-of-view tags survive)",
-                                0.0, 10.0)
-    carve_margin_m: float = _f(0.01, "free-space carving keeps this margin (m) in front of the "
-                               "observed surface, on top of half a voxel diagonal", 0.0, 0.5)
+    ring_tol_m: float = _f(
+        0.06,
+        "tight ring tolerance (m): ≈4σ of the noise core, not δ; "
+        "a candidate may disagree with a few rings at this width",
+        0.001,
+        1.0,
+    )
+    ring_tol_wide_m: float = _f(
+        0.20,
+        "wide ring tolerance (m): the noise model's outlier "
+        "extent, so even one ring narrows candidates at keep_prob",
+        0.001,
+        2.0,
+    )
+    keep_prob: float = _f(
+        0.99,
+        "per-step probability, under the rf noise model, that the true "
+        "tag survives the rings (sets the allowed disagreements)",
+        0.5,
+        0.9999,
+    )
+    max_disagree: int = _f(
+        -1,
+        "allowed disagreements per ring tier: -1 derives them from "
+        "keep_prob and the rf noise model; ≥0 fixes them",
+        -1,
+        100,
+    )
+    unseen_height_m: float = _f(
+        1.0,
+        "out-of-view voxels up to this height above the table are "
+        "candidates (one voxel: the paper's extended table plane; "
+        "default: every unseen voxel, so raised out-of-view tags survive)",
+        0.0,
+        10.0,
+    )
+    carve_margin_m: float = _f(
+        0.01,
+        "free-space carving keeps this margin (m) in front of the "
+        "observed surface, on top of half a voxel diagonal",
+        0.0,
+        0.5,
+    )
     dop_cap: float = _f(30.0, "RF-DOP sigma cap: the value used while DOP is undefined", 1.0, 1e6)
-    stop_same_point_m: float = _f(0.01, "vantage points closer than this (m) count as one", 0.0, 1.0)
+    stop_same_point_m: float = _f(
+        0.01, "vantage points closer than this (m) count as one", 0.0, 1.0
+    )
     keep_frac: float = _f(0.4, "subsampling: fraction of dense points kept ('by 60%')", 0.01, 1.0)
     voxel_m: float = _f(0.02, "candidate grid resolution over the workspace (m)", 0.002, 0.2)
     n_clusters: int = _f(4, "k of k-means (footnote 2)", 1, 64)
     kmeans_iters: int = _f(8, "fixed k-means iterations", 1, 200)
     irls_iters: int = _f(10, "robust least-squares iterations", 1, 200)
     huber_m: float = _f(0.02, "robust loss scale (m)", 1e-4, 1.0)
-    outlier_m: float = _f(0.05, "residuals beyond this are rejected (m): ≈3.5σ of the noise "
-                          "core", 1e-3, 10.0)
+    outlier_m: float = _f(
+        0.05, "residuals beyond this are rejected (m): ≈3.5σ of the noise core", 1e-3, 10.0
+    )
     stop_move_m: float = _f(0.04, "stop rule X: estimates within X (m) (§8.2)", 0.0, 1.0)
     stop_consecutive: int = _f(2, "stop rule k: the last k estimates agree (§8.2)", 1, 20)
-    stop_min_points: int = _f(3, "the stop rule fires only after this many distinct points",
-                              1, 100)
+    stop_min_points: int = _f(3, "the stop rule fires only after this many distinct points", 1, 100)
 
     def validate(self) -> None:
         if self.ring_tol_wide_m < self.ring_tol_m:
-            raise ConfigError(f"fusion.ring_tol_wide_m={self.ring_tol_wide_m} must be ≥ "
-                              f"fusion.ring_tol_m={self.ring_tol_m}")
+            raise ConfigError(
+                f"fusion.ring_tol_wide_m={self.ring_tol_wide_m} must be ≥ "
+                f"fusion.ring_tol_m={self.ring_tol_m}"
+            )
 
 
 @dataclass(frozen=True)
@@ -299,8 +435,7 @@ class EnvConfig:
 
     action_extent_m: tuple = _f((0.40, 0.60, 0.05), "action grid extent x, y, z (m) (§4.2)")
     action_counts: tuple = _f((5, 5, 3), "grid points per axis (5x5x3 = 75 actions)")
-    max_vantage_points: int = _f(13, "episode ends after this many vantage points (Fig. 8)",
-                                 1, 100)
+    max_vantage_points: int = _f(13, "episode ends after this many vantage points (Fig. 8)", 1, 100)
     zeta: float = _f(5.0, "reward ζ for a grasp (§4.2)", -1e3, 1e3)
     beta: float = _f(1.0, "reward β per metre traveled", -1e3, 1e3)
     eta: float = _f(0.1, "reward η per vantage point", -1e3, 1e3)
@@ -308,11 +443,20 @@ class EnvConfig:
     # picks inside a 5 cm circular attention mask around it (§5, §6.3), so an estimate within
     # the mask radius of the tag puts the tag under the mask. Distance is to the closest point
     # of the tag rectangle, as the paper measures error (§7).
-    grasp_tol_m: float = _f(0.05, "grasped if the estimate is within this of the tag (m): "
-                            "the 5 cm attention-mask radius (§6.3)", 0.001, 1.0)
-    pile_clearance_m: float = _f(0.20, "the tool stays this far above the top of the pile (m); "
-                                 "≥ camera.min_range_m so the pile stays in depth range",
-                                 0.0, 1.0)
+    grasp_tol_m: float = _f(
+        0.05,
+        "grasped if the estimate is within this of the tag (m): "
+        "the 5 cm attention-mask radius (§6.3)",
+        0.001,
+        1.0,
+    )
+    pile_clearance_m: float = _f(
+        0.20,
+        "the tool stays this far above the top of the pile (m); "
+        "≥ camera.min_range_m so the pile stays in depth range",
+        0.0,
+        1.0,
+    )
     pregrasp_height_m: float = _f(0.15, "grasp point: estimate raised by this (m)", 0.0, 1.0)
     rotation_step_deg: float = _f(30.0, "orientation module rotation step (deg)", 1.0, 180.0)
     max_rotations: int = _f(6, "rotations per vantage point before moving on", 0, 36)
@@ -345,35 +489,58 @@ class TrainConfig:
     double_dqn: bool = _f(True, "double-DQN targets")
     n_seeds: int = _f(1, "seeds trained at once (vmapped)", 1, 4096)
     seed: int = _f(0, "base seed", 0, 2**31 - 1)
-    feature_mask: str = _f("all", "features the policy sees: all or rf_only",
-                           choices=("all", "rf_only"))
+    feature_mask: str = _f(
+        "all", "features the policy sees: all or rf_only", choices=("all", "rf_only")
+    )
     out_dir: str = _f("runs/default", "run folder (config, metrics, checkpoints, plots)")
     n_devices: int = _f(0, "devices the envs are sharded over (0: all local devices)", 0, 4096)
     max_grad_norm: float = _f(10.0, "gradient clipping by global norm", 1e-6, 1e6)
     checkpoint_every: int = _f(1, "chunks between checkpoints", 1, 1 << 30)
-    eval_episodes: int = _f(256, "greedy episodes on held-out scenes at the end of a run",
-                            0, 1 << 24)
-    bank: str = _f("", "pile bank of training scenes (.npz from `rfusion scenes`); empty: build "
-                   "world.n_scenes scenes (seed world.seed) into the run folder")
-    eval_bank: str = _f("", "pile bank of held-out evaluation scenes (§7); empty: build "
-                        "train.eval_scenes scenes (seed eval.seed) into the run folder")
+    eval_episodes: int = _f(
+        256, "greedy episodes on held-out scenes at the end of a run", 0, 1 << 24
+    )
+    bank: str = _f(
+        "",
+        "pile bank of training scenes (.npz from `rfusion scenes`); empty: build "
+        "world.n_scenes scenes (seed world.seed) into the run folder",
+    )
+    eval_bank: str = _f(
+        "",
+        "pile bank of held-out evaluation scenes (§7); empty: build "
+        "train.eval_scenes scenes (seed eval.seed) into the run folder",
+    )
     eval_scenes: int = _f(32, "evaluation scenes built when train.eval_bank is empty", 1, 1 << 20)
-    max_wall_s: float = _f(0.0, "stop after the chunk that passes this wall time (s), with a "
-                           "checkpoint (--resume continues); 0: no limit", 0.0, 1e9)
-    reset_frac: float = _f(1.0, "auto-reset budget: fraction of envs that can start a new "
-                           "episode per step without resetting all (BatchedAutoReset); 1: every "
-                           "env resets under a mask (AutoReset)", 0.0, 1.0)
+    max_wall_s: float = _f(
+        0.0,
+        "stop after the chunk that passes this wall time (s), with a "
+        "checkpoint (--resume continues); 0: no limit",
+        0.0,
+        1e9,
+    )
+    reset_frac: float = _f(
+        1.0,
+        "auto-reset budget: fraction of envs that can start a new "
+        "episode per step without resetting all (BatchedAutoReset); 1: every "
+        "env resets under a mask (AutoReset)",
+        0.0,
+        1.0,
+    )
 
     def validate(self) -> None:
         if self.eps_end > self.eps_start:
-            raise ConfigError(f"train.eps_end={self.eps_end} must be ≤ train.eps_start="
-                              f"{self.eps_start}")
+            raise ConfigError(
+                f"train.eps_end={self.eps_end} must be ≤ train.eps_start={self.eps_start}"
+            )
         if self.min_buffer > self.buffer_size:
-            raise ConfigError(f"train.min_buffer={self.min_buffer} exceeds train.buffer_size="
-                              f"{self.buffer_size}: learning would never start")
+            raise ConfigError(
+                f"train.min_buffer={self.min_buffer} exceeds train.buffer_size="
+                f"{self.buffer_size}: learning would never start"
+            )
         if self.buffer_size < self.n_envs:
-            raise ConfigError(f"train.buffer_size={self.buffer_size} must be ≥ train.n_envs="
-                              f"{self.n_envs} (one replay row holds one step of every env)")
+            raise ConfigError(
+                f"train.buffer_size={self.buffer_size} must be ≥ train.n_envs="
+                f"{self.n_envs} (one replay row holds one step of every env)"
+            )
         if not self.hidden or any(int(h) < 1 for h in self.hidden):
             raise ConfigError(f"train.hidden={self.hidden} must list positive layer widths")
         if self.reset_frac <= 0.0:
@@ -391,51 +558,96 @@ class EvalConfig:
     # Array baseline (§9.2a): the paper's 55 × 40 cm aperture; DESIGN puts the long side along
     # the workspace's long axis (world y: workspace_m = 0.7 × 1.0), so x spans 40, y spans 55.
     array_span_xy_m: tuple = _f((0.40, 0.55), "array baseline: 3x3 grid span in x, y (m)")
-    array_height_m: float = _f(0.50, "array baseline: tool height above the table (m)",
-                               0.0, 2.0)
-    experiments: tuple = _f(("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14",
-                             "table1", "table2"), "experiments to run")
-    policy_rf_only: str = _f("", "RL-no-vision policy (trained with train.feature_mask=rf_only): "
-                             ".npz or run folder; empty: that ablation is reported as missing")
-    bank: str = _f("", "evaluation pile bank (.npz, §7 scenes); empty: build eval.n_scenes "
-                   "scenes (seed eval.seed) into the report folder")
-    n_scenes: int = _f(200, "evaluation scenes built when eval.bank is empty (cycled over the "
-                       "five scenario types; trials reuse them with new poses and noise)",
-                       5, 1 << 24)
+    array_height_m: float = _f(0.50, "array baseline: tool height above the table (m)", 0.0, 2.0)
+    experiments: tuple = _f(
+        ("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14", "table1", "table2"),
+        "experiments to run",
+    )
+    policy_rf_only: str = _f(
+        "",
+        "RL-no-vision policy (trained with train.feature_mask=rf_only): "
+        ".npz or run folder; empty: that ablation is reported as missing",
+    )
+    bank: str = _f(
+        "",
+        "evaluation pile bank (.npz, §7 scenes); empty: build eval.n_scenes "
+        "scenes (seed eval.seed) into the report folder",
+    )
+    n_scenes: int = _f(
+        200,
+        "evaluation scenes built when eval.bank is empty (cycled over the "
+        "five scenario types; trials reuse them with new poses and noise)",
+        5,
+        1 << 24,
+    )
     batch_size: int = _f(256, "trials per jitted batch", 1, 1 << 22)
     square_m: float = _f(0.6, "no-RL-vision: the paper's '0.6 m square' (§9.2b)", 0.01, 2.0)
-    square_reading: str = _f("diagonal", "square_m is the square's diagonal (DESIGN: reproduces "
-                             "the paper's travel) or its side; the report shows both",
-                             choices=("diagonal", "side"))
+    square_reading: str = _f(
+        "diagonal",
+        "square_m is the square's diagonal (DESIGN: reproduces "
+        "the paper's travel) or its side; the report shows both",
+        choices=("diagonal", "side"),
+    )
     stop_moves_cm: tuple = _f((1.0, 4.0, 6.0), "Fig. 9: stop-rule X values (cm)")
     stop_counts: tuple = _f((2, 3), "Fig. 9: stop-rule k values (consecutive estimates)")
-    fig10_errors_cm: tuple = _f((1.0, 2.0, 4.0, 8.0), "Fig. 10: injected localization errors "
-                                "(cm), in a random horizontal direction")
-    table1_angles_deg: tuple = _f((0.0, 30.0, 60.0, 90.0, 120.0, 150.0), "Table 1: tag dipole "
-                                  "angles from world x (deg)")
-    mask_radius_m: float = _f(0.05, "grasp attention mask radius around the estimate (m) "
-                              "(§6.3 '5 cm circular mask', read as a radius)", 0.001, 1.0)
-    finger_half_open_m: float = _f(0.04, "grasp quality: finger offset from the grasp center "
-                                   "(m); Robotiq 2F-85 opens 8.5 cm", 0.005, 0.2)
-    grasp_clearance_m: float = _f(0.02, "grasp quality: height the center stands above both "
-                                  "fingers' surface for full clearance (m)", 0.001, 0.5)
-    grasp_flat_m: float = _f(0.02, "grasp quality: 3x3 height range that scores 1/e (m)",
-                             0.001, 0.5)
+    fig10_errors_cm: tuple = _f(
+        (1.0, 2.0, 4.0, 8.0),
+        "Fig. 10: injected localization errors (cm), in a random horizontal direction",
+    )
+    table1_angles_deg: tuple = _f(
+        (0.0, 30.0, 60.0, 90.0, 120.0, 150.0), "Table 1: tag dipole angles from world x (deg)"
+    )
+    mask_radius_m: float = _f(
+        0.05,
+        "grasp attention mask radius around the estimate (m) "
+        "(§6.3 '5 cm circular mask', read as a radius)",
+        0.001,
+        1.0,
+    )
+    finger_half_open_m: float = _f(
+        0.04,
+        "grasp quality: finger offset from the grasp center (m); Robotiq 2F-85 opens 8.5 cm",
+        0.005,
+        0.2,
+    )
+    grasp_clearance_m: float = _f(
+        0.02,
+        "grasp quality: height the center stands above both "
+        "fingers' surface for full clearance (m)",
+        0.001,
+        0.5,
+    )
+    grasp_flat_m: float = _f(
+        0.02, "grasp quality: 3x3 height range that scores 1/e (m)", 0.001, 0.5
+    )
     # calibrated (DESIGN): retrieval from a paper-like estimate (true tag + 1.1 cm) over 100
     # §7 scenes of the five types aborts 3% of trials (paper: 2 of 50); 0.1/0.5 aborted 15%
     grasp_fail_min: float = _f(0.05, "chance a grasp of quality 1 holds nothing", 0.0, 1.0)
     grasp_fail_max: float = _f(0.3, "chance a grasp of quality 0 holds nothing", 0.0, 1.0)
-    grasp_fail_power: float = _f(1.0, "fail chance = min + (max - min) (1 - quality)^power",
-                                 0.01, 100.0)
-    abort_after: int = _f(3, "abort after this many consecutive grasps that hold nothing (§9.5)",
-                          1, 100)
+    grasp_fail_power: float = _f(
+        1.0, "fail chance = min + (max - min) (1 - quality)^power", 0.01, 100.0
+    )
+    abort_after: int = _f(
+        3, "abort after this many consecutive grasps that hold nothing (§9.5)", 1, 100
+    )
     max_picks: int = _f(15, "grasp attempts per trial before it counts as failed", 1, 1000)
-    moved_tol_m: float = _f(0.02, "a target whose tag moved more than this after a pick is "
-                            "re-localized (§5 'Recovering from errors') (m)", 0.0, 1.0)
-    resume: bool = _f(True, "reuse finished runs cached in eval.out_dir (run-*.npz) whose "
-                      "config and policy files match, so the suite can span several calls")
-    replot: bool = _f(False, "rebuild the report (tables, PNGs, REPORT.md) from eval.out_dir's "
-                      "results.npz and meta.json without running anything")
+    moved_tol_m: float = _f(
+        0.02,
+        "a target whose tag moved more than this after a pick is "
+        "re-localized (§5 'Recovering from errors') (m)",
+        0.0,
+        1.0,
+    )
+    resume: bool = _f(
+        True,
+        "reuse finished runs cached in eval.out_dir (run-*.npz) whose "
+        "config and policy files match, so the suite can span several calls",
+    )
+    replot: bool = _f(
+        False,
+        "rebuild the report (tables, PNGs, REPORT.md) from eval.out_dir's "
+        "results.npz and meta.json without running anything",
+    )
 
     def validate(self) -> None:
         known = ("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14", "table1", "table2")
@@ -445,8 +657,9 @@ class EvalConfig:
         if self.grasp_fail_min > self.grasp_fail_max:
             raise ConfigError("eval.grasp_fail_min must be ≤ eval.grasp_fail_max")
         if not self.stop_moves_cm or not self.stop_counts or not self.fig10_errors_cm:
-            raise ConfigError("eval.stop_moves_cm, eval.stop_counts and eval.fig10_errors_cm "
-                              "must not be empty")
+            raise ConfigError(
+                "eval.stop_moves_cm, eval.stop_counts and eval.fig10_errors_cm must not be empty"
+            )
 
 
 @dataclass(frozen=True)
@@ -493,8 +706,9 @@ def _check_len(name: str, v: Any, n: int, positive: bool = False) -> None:
 
 def _check_range_pair(name: str, v: Any, lo: float, hi: float) -> None:
     if len(v) != 2 or not (lo <= float(v[0]) <= float(v[1]) <= hi):
-        raise ConfigError(f"{name} must be a pair (low, high) with {lo} ≤ low ≤ high ≤ {hi}, "
-                          f"got {v}")
+        raise ConfigError(
+            f"{name} must be a pair (low, high) with {lo} ≤ low ≤ high ≤ {hi}, got {v}"
+        )
 
 
 def _type_of(cls: type, name: str) -> Any:
@@ -529,8 +743,9 @@ def _coerce(path: str, value: Any, typ: Any, f: dataclasses.Field) -> Any:
         if isinstance(default, tuple) and default:
             kind = type(default[0])
             for x in value:
-                if kind in (int, float) and (isinstance(x, bool) or
-                                             not isinstance(x, (int, float))):
+                if kind in (int, float) and (
+                    isinstance(x, bool) or not isinstance(x, (int, float))
+                ):
                     raise ConfigError(f"{path} must be a list of numbers, got {value!r}")
                 if kind is str and not isinstance(x, str):
                     raise ConfigError(f"{path} must be a list of strings, got {value!r}")
@@ -623,8 +838,9 @@ def load_yaml(path: str | Path) -> dict:
     return data
 
 
-def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (),
-                data: dict | None = None) -> Config:
+def load_config(
+    path: str | Path | None = None, overrides: typing.Sequence[str] = (), data: dict | None = None
+) -> Config:
     """Defaults ← YAML file (``base:`` key chains files) ← dict ← dotted overrides; validated."""
     merged: dict = {}
     if path is not None:
@@ -669,9 +885,23 @@ def describe(cls: type = Config, prefix: str = "") -> list[str]:
 
 
 __all__ = [
-    "SCHEMA_VERSION", "Config", "ConfigError", "WorldConfig", "ToolConfig", "CameraConfig",
-    "RFConfig", "FusionConfig", "EnvConfig", "TrainConfig", "EvalConfig", "load_config",
-    "load_yaml", "from_dict", "to_dict", "config_from_json", "describe",
+    "SCHEMA_VERSION",
+    "Config",
+    "ConfigError",
+    "WorldConfig",
+    "ToolConfig",
+    "CameraConfig",
+    "RFConfig",
+    "FusionConfig",
+    "EnvConfig",
+    "TrainConfig",
+    "EvalConfig",
+    "load_config",
+    "load_yaml",
+    "from_dict",
+    "to_dict",
+    "config_from_json",
+    "describe",
 ]
 
 _ = types  # keep import for annotations on older Pythons

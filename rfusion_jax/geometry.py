@@ -66,8 +66,9 @@ def intrinsics_of(cam_cfg: Any) -> tuple:
     return intrinsics(cam_cfg.width, cam_cfg.height, cam_cfg.fov_h_deg, cam_cfg.fov_v_deg)
 
 
-def pixel_rays(width: int, height: int, fov_h_deg: float, fov_v_deg: float,
-               normalize: bool = False) -> np.ndarray:
+def pixel_rays(
+    width: int, height: int, fov_h_deg: float, fov_v_deg: float, normalize: bool = False
+) -> np.ndarray:
     """Ray directions in the camera frame, (H, W, 3) float32, z component 1 (or unit length).
 
     With z = 1, a depth value z along the optical axis maps to the point ``depth * ray``.
@@ -83,8 +84,9 @@ def pixel_rays(width: int, height: int, fov_h_deg: float, fov_v_deg: float,
 
 
 def pixel_rays_of(cam_cfg: Any, normalize: bool = False) -> np.ndarray:
-    return pixel_rays(cam_cfg.width, cam_cfg.height, cam_cfg.fov_h_deg, cam_cfg.fov_v_deg,
-                      normalize)
+    return pixel_rays(
+        cam_cfg.width, cam_cfg.height, cam_cfg.fov_h_deg, cam_cfg.fov_v_deg, normalize
+    )
 
 
 def camera_pose(tool_pos_m: Any, yaw_rad: Any, tool_cfg: Any, xp: Any = None) -> tuple:
@@ -97,8 +99,10 @@ def camera_pose(tool_pos_m: Any, yaw_rad: Any, tool_cfg: Any, xp: Any = None) ->
 def antenna_positions(tool_pos_m: Any, yaw_rad: Any, tool_cfg: Any, xp: Any = None) -> tuple:
     """(tx, rx) world positions (..., 3) of the two wrist antennas."""
     xp = xp or xp_of(tool_pos_m, yaw_rad)
-    return (tool_point(tool_pos_m, yaw_rad, tool_cfg.tx_offset_m, xp),
-            tool_point(tool_pos_m, yaw_rad, tool_cfg.rx_offset_m, xp))
+    return (
+        tool_point(tool_pos_m, yaw_rad, tool_cfg.tx_offset_m, xp),
+        tool_point(tool_pos_m, yaw_rad, tool_cfg.rx_offset_m, xp),
+    )
 
 
 def workspace_bounds(world_cfg: Any) -> tuple:

@@ -22,9 +22,17 @@ enable_compilation_cache()
 
 import pytest  # noqa: E402
 
-SMALL_WORLD = ("world.n_slots=10", "world.n_objects=10", "world.settle_steps=1000",
-               "world.settle_check_every=50", "world.batch_size=16", "world.backend=mujoco_c",
-               "world.eval_distractors=[4, 8]", "world.nlos_views=[3, 4]", "world.seed=0")
+SMALL_WORLD = (
+    "world.n_slots=10",
+    "world.n_objects=10",
+    "world.settle_steps=1000",
+    "world.settle_check_every=50",
+    "world.batch_size=16",
+    "world.backend=mujoco_c",
+    "world.eval_distractors=[4, 8]",
+    "world.nlos_views=[3, 4]",
+    "world.seed=0",
+)
 
 
 @pytest.fixture(scope="session")

@@ -18,17 +18,20 @@ def test_dotted_overrides_and_types():
     assert c.world.n_objects == 20 and c.train.hidden == (64, 64) and c.camera.noise is False
 
 
-@pytest.mark.parametrize("override, words", [
-    ("world.nope=1", ["unknown key", "n_objects"]),
-    ("nope.x=1", ["unknown key", "world"]),
-    ("world.n_objects=100", ["world.n_objects", "[1, 64]"]),
-    ("world.n_objects=abc", ["world.n_objects", "integer"]),
-    ("camera.fov_h_deg=500", ["camera.fov_h_deg", "range"]),
-    ("camera.width=2", ["camera.width", "[4, 1280]"]),
-    ("rf.band_mhz=[5000, 7000]", ["rf.band_mhz", "radio"]),
-    ("world.backend=gpu", ["world.backend", "mjx"]),
-    ("world.n_slots=10", ["n_objects", "n_slots"]),
-])
+@pytest.mark.parametrize(
+    "override, words",
+    [
+        ("world.nope=1", ["unknown key", "n_objects"]),
+        ("nope.x=1", ["unknown key", "world"]),
+        ("world.n_objects=100", ["world.n_objects", "[1, 64]"]),
+        ("world.n_objects=abc", ["world.n_objects", "integer"]),
+        ("camera.fov_h_deg=500", ["camera.fov_h_deg", "range"]),
+        ("camera.width=2", ["camera.width", "[4, 1280]"]),
+        ("rf.band_mhz=[5000, 7000]", ["rf.band_mhz", "radio"]),
+        ("world.backend=gpu", ["world.backend", "mjx"]),
+        ("world.n_slots=10", ["n_objects", "n_slots"]),
+    ],
+)
 def test_bad_values_name_the_field(override, words):
     with pytest.raises(ConfigError) as e:
         load_config(overrides=[override])

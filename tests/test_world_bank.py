@@ -30,8 +30,10 @@ def test_generation_is_deterministic_by_seed_and_key(small_cfg, small_cell):
 def test_drops_do_not_overlap_and_stay_over_the_table(small_cfg, small_cell):
     init = training_scenes(small_cell, small_cfg, rng_from(1), 4)
     p = init.obj_pos
-    lo, hi = small_cell.table_center_xy_m - small_cell.table_half_xy_m, \
-        small_cell.table_center_xy_m + small_cell.table_half_xy_m
+    lo, hi = (
+        small_cell.table_center_xy_m - small_cell.table_half_xy_m,
+        small_cell.table_center_xy_m + small_cell.table_half_xy_m,
+    )
     assert ((p[..., :2] >= lo) & (p[..., :2] <= hi)).all()
     assert (p[..., 2] > small_cfg.world.table_height_m).all()
 
@@ -57,17 +59,20 @@ def test_every_scenario_type_has_its_visibility(small_cfg, small_cell, small_eva
     fields = scene_model_fields(small_cell, b.obj_scale, b.obj_density, b.active)
     from rfusion_jax.world.build import initial_qpos
 
-    vis = nlos.target_visibility(small_cell, small_cfg, fields,
-                                 initial_qpos(small_cell, b.obj_pos, b.obj_quat), b.target)
+    vis = nlos.target_visibility(
+        small_cell, small_cfg, fields, initial_qpos(small_cell, b.obj_pos, b.obj_quat), b.target
+    )
     for s in range(5):
         assert (vis[s] == 0) == (b.scenario[s] in NLOS_SCENARIOS), (s, vis[s])
 
 
 def test_eval_target_placement(small_cfg, small_cell):
-    init = eval_scenes(small_cell, small_cfg, rng_from(0), np.array([0, 2]),
-                       target_xy_m=np.array([0.5, 0.1]))
-    np.testing.assert_allclose(init.obj_pos[np.arange(2), init.target, :2], [[0.5, 0.1]] * 2,
-                               atol=0.02)
+    init = eval_scenes(
+        small_cell, small_cfg, rng_from(0), np.array([0, 2]), target_xy_m=np.array([0.5, 0.1])
+    )
+    np.testing.assert_allclose(
+        init.obj_pos[np.arange(2), init.target, :2], [[0.5, 0.1]] * 2, atol=0.02
+    )
 
 
 def test_save_load_round_trip(tmp_path, small_cfg, small_bank):

@@ -6,9 +6,15 @@ import pytest
 
 from rfusion_jax.config import load_config
 
-TINY = ("world.n_slots=3", "world.n_objects=3", "world.object_types=[stress_ball, chalk_box]",
-        "world.settle_steps=1500", "world.settle_check_every=50", "world.batch_size=4",
-        "world.eval_distractors=[1, 2]")
+TINY = (
+    "world.n_slots=3",
+    "world.n_objects=3",
+    "world.object_types=[stress_ball, chalk_box]",
+    "world.settle_steps=1500",
+    "world.settle_check_every=50",
+    "world.batch_size=4",
+    "world.eval_distractors=[1, 2]",
+)
 
 
 @pytest.fixture(scope="module")

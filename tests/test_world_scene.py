@@ -16,8 +16,9 @@ def test_library_uses_only_mjx_collidable_geoms():
     assert kinds <= {"sphere", "capsule", "box", "mesh"}
     cell = build_cell(load_config())
     m = cell.model
-    assert not np.isin(m.geom_type, [mujoco.mjtGeom.mjGEOM_CYLINDER,
-                                      mujoco.mjtGeom.mjGEOM_ELLIPSOID]).any()
+    assert not np.isin(
+        m.geom_type, [mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID]
+    ).any()
     assert (m.geom_matid >= 0).all(), "every geom needs a material (mjx.ray)"
     assert (m.mesh_vertnum <= 64).all()
     assert cell.n_slots == 35 and (cell.geom_slot >= -1).all()
@@ -27,8 +28,9 @@ def test_mass_properties_match_mujoco(small_cell):
     m = small_cell.model
     for i in range(small_cell.n_slots):
         b = small_cell.slot_body[i]
-        mass, com, inertia, _ = mass_properties(OBJECT_TYPES[small_cell.slot_type[i]],
-                                                np.ones(1), np.full(1, 1000.0))
+        mass, com, inertia, _ = mass_properties(
+            OBJECT_TYPES[small_cell.slot_type[i]], np.ones(1), np.full(1, 1000.0)
+        )
         assert mass[0] == pytest.approx(m.body_mass[b], rel=1e-5)
         np.testing.assert_allclose(com[0], m.body_ipos[b], atol=1e-6)
         np.testing.assert_allclose(np.sort(inertia[0]), np.sort(m.body_inertia[b]), rtol=1e-4)
@@ -37,15 +39,23 @@ def test_mass_properties_match_mujoco(small_cell):
 def test_geom_poses_match_mujoco(small_cell, small_bank):
     """geom_poses (Array API) reproduces MuJoCo's geom_xpos/xmat for a scene's sizes."""
     s = 3
-    fields = scene_model_fields(small_cell, small_bank.obj_scale[s:s + 1],
-                                small_bank.obj_density[s:s + 1], small_bank.active[s:s + 1])
+    fields = scene_model_fields(
+        small_cell,
+        small_bank.obj_scale[s : s + 1],
+        small_bank.obj_density[s : s + 1],
+        small_bank.active[s : s + 1],
+    )
     m = scene_mjmodel(small_cell, fields, 0)
     d = mujoco.MjData(m)
     for i, a in enumerate(small_cell.slot_qpos_adr):
-        d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = small_bank.obj_pos[s, i], small_bank.obj_quat[s, i]
+        d.qpos[a : a + 3], d.qpos[a + 3 : a + 7] = (
+            small_bank.obj_pos[s, i],
+            small_bank.obj_quat[s, i],
+        )
     mujoco.mj_kinematics(m, d)
-    xpos, xmat = geom_poses(small_cell, small_bank.obj_pos[s], small_bank.obj_quat[s],
-                            small_bank.geom_size[s])
+    xpos, xmat = geom_poses(
+        small_cell, small_bank.obj_pos[s], small_bank.obj_quat[s], small_bank.geom_size[s]
+    )
     np.testing.assert_allclose(xpos, d.geom_xpos, atol=2e-5)
     np.testing.assert_allclose(xmat.reshape(-1, 9), d.geom_xmat, atol=2e-5)
     np.testing.assert_allclose(small_bank.geom_size[s], m.geom_size, atol=1e-6)

@@ -78,9 +78,13 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
     out["height_mean_mm_c"] = zc.mean() * 1e3
     out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
     out["at_rest_frac_c"] = float(res_c.at_rest.mean())
-    out["valid"] = float(out["height_mean_diff_mm"] <= 2 and all(
-        out[f"height_p{p}_diff_mm"] <= 5 for p in (10, 50, 90)) and out["contacts_rel_diff"] <= 0.2
-        and out["penetration_max_mm_mjx"] <= 5 and out["off_table_mjx_not_c"] == 0)
+    out["valid"] = float(
+        out["height_mean_diff_mm"] <= 2
+        and all(out[f"height_p{p}_diff_mm"] <= 5 for p in (10, 50, 90))
+        and out["contacts_rel_diff"] <= 0.2
+        and out["penetration_max_mm_mjx"] <= 5
+        and out["off_table_mjx_not_c"] == 0
+    )
     return out
 
 
@@ -89,8 +93,16 @@ def _is_oom(e: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in t or "out of memory" in t.lower() or "OOM" in t
 
 
-def mjx_rate(cell: Any, fields: dict, qpos: np.ndarray, active: np.ndarray, scale: np.ndarray,
-             wcfg: Any, b: int, nstep: int) -> tuple[float, float]:
+def mjx_rate(
+    cell: Any,
+    fields: dict,
+    qpos: np.ndarray,
+    active: np.ndarray,
+    scale: np.ndarray,
+    wcfg: Any,
+    b: int,
+    nstep: int,
+) -> tuple[float, float]:
     """(world-steps/s, first-call seconds incl. compile) of MJX for ``b`` worlds, ``nstep``."""
     from rfusion_jax.world.piles import settle_mjx
 
@@ -112,18 +124,26 @@ def main(cfg: Any, args: Any) -> int:
     enable_compilation_cache()
     quick = bool(args.quick)
     if quick:
-        cfg = _cfg_with(cfg, n_slots=4, n_objects=4, settle_steps=200, settle_check_every=50,
-                        object_types=("stress_ball", "chalk_box", "marker_pen"))
+        cfg = _cfg_with(
+            cfg,
+            n_slots=4,
+            n_objects=4,
+            settle_steps=200,
+            settle_check_every=50,
+            object_types=("stress_ball", "chalk_box", "marker_pen"),
+        )
         batches, nstep, n_base = (8,), 50, 8
         levers: list[dict] = []
     else:
         batches, nstep, n_base = (1024, 4096, 16384), 200, 256
-        levers = [dict(max_geom_pairs=-1, max_contact_points=-1),
-                  dict(max_geom_pairs=32, max_contact_points=64),
-                  dict(max_geom_pairs=64, max_contact_points=128),
-                  dict(solver_iterations=2, ls_iterations=2),
-                  dict(solver_iterations=8, ls_iterations=8),
-                  dict(timestep_s=0.006)]
+        levers = [
+            dict(max_geom_pairs=-1, max_contact_points=-1),
+            dict(max_geom_pairs=32, max_contact_points=64),
+            dict(max_geom_pairs=64, max_contact_points=128),
+            dict(solver_iterations=2, ls_iterations=2),
+            dict(solver_iterations=8, ls_iterations=8),
+            dict(timestep_s=0.006),
+        ]
     # validity and the levers settle one batch of the smallest size: no extra compilations
     n_valid = batches[0]
     t_start = time.perf_counter()
@@ -141,8 +161,7 @@ def main(cfg: Any, args: Any) -> int:
     best = 0.0
     for b in batches:
         try:
-            rate, t_first = mjx_rate(cell, fields, piles, init.active, init.obj_scale, w, b,
-                                     nstep)
+            rate, t_first = mjx_rate(cell, fields, piles, init.active, init.obj_scale, w, b, nstep)
         except Exception as e:  # noqa: BLE001 - OOM is reported, anything else re-raised
             if not _is_oom(e):
                 raise
@@ -182,8 +201,9 @@ def main(cfg: Any, args: Any) -> int:
         try:
             c2, i2, f2, q2 = _scenes(cl, n_valid, seed=w.seed + 1)
             r2c = settle_c(c2, f2, q2, i2.active, i2.obj_scale, cl.world, nthread)
-            row["mjx_world_steps_per_s"] = mjx_rate(c2, f2, r2c.qpos, i2.active, i2.obj_scale,
-                                                    cl.world, b_lever, nstep)[0]
+            row["mjx_world_steps_per_s"] = mjx_rate(
+                c2, f2, r2c.qpos, i2.active, i2.obj_scale, cl.world, b_lever, nstep
+            )[0]
             r2m = settle_mjx(c2, f2, q2, i2.active, i2.obj_scale, cl.world)
             row.update(validity(c2, i2, r2m, r2c))
         except Exception as e:  # noqa: BLE001
@@ -192,17 +212,32 @@ def main(cfg: Any, args: Any) -> int:
             row["oom"] = True
         extra["levers"].append(row)
     ratios = {"mjx_vs_mujoco_c": best / max(figures["c_world_steps_per_s"], 1e-9)}
-    config = {"quick": quick, "n_objects": w.n_objects, "n_slots": w.n_slots,
-              "batches": list(batches), "nstep": nstep, "validity_scenes": n_valid,
-              "host_threads": nthread, "max_geom_pairs": w.max_geom_pairs,
-              "max_contact_points": w.max_contact_points, "solver_iterations":
-              w.solver_iterations, "ls_iterations": w.ls_iterations, "timestep_s": w.timestep_s,
-              "settle_steps": w.settle_steps}
+    config = {
+        "quick": quick,
+        "n_objects": w.n_objects,
+        "n_slots": w.n_slots,
+        "batches": list(batches),
+        "nstep": nstep,
+        "validity_scenes": n_valid,
+        "host_threads": nthread,
+        "max_geom_pairs": w.max_geom_pairs,
+        "max_contact_points": w.max_contact_points,
+        "solver_iterations": w.solver_iterations,
+        "ls_iterations": w.ls_iterations,
+        "timestep_s": w.timestep_s,
+        "settle_steps": w.settle_steps,
+    }
     path = write_bench("world", figures, ratios, config, out_dir=args.out, extra=extra)
-    rows = [(k, float(v)) for k, v in figures.items()] + [("ratio mjx_vs_mujoco_c",
-                                                            ratios["mjx_vs_mujoco_c"])]
+    rows = [(k, float(v)) for k, v in figures.items()] + [
+        ("ratio mjx_vs_mujoco_c", ratios["mjx_vs_mujoco_c"])
+    ]
     for r in extra["levers"]:
-        rows.append((f"lever {r['setting']}", f"{r.get('mjx_world_steps_per_s', 0):.4g} st/s, "
-                     f"valid={r.get('valid')} dmean={r.get('height_mean_diff_mm', 0):.2f}mm"))
+        rows.append(
+            (
+                f"lever {r['setting']}",
+                f"{r.get('mjx_world_steps_per_s', 0):.4g} st/s, "
+                f"valid={r.get('valid')} dmean={r.get('height_mean_diff_mm', 0):.2f}mm",
+            )
+        )
     print_table(f"bench world on {device_name()} -> {path}", rows)
     return 0

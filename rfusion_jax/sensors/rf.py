@@ -223,8 +223,10 @@ def snr_db(
     # polarization: the antenna's field at the tag is its axis projected normal to the line of
     # sight (a linear antenna radiates no field along its propagation direction); each leg
     # carries half of the loss, so straight below the antenna this is cos^2(psi) (Table 1)
-    pol_db = 0.5 * (polarization_db(tag_axis, field_axis(ant_axis, tx_m, tag_m))
-                    + polarization_db(tag_axis, field_axis(ant_axis, rx_m, tag_m)))
+    pol_db = 0.5 * (
+        polarization_db(tag_axis, field_axis(ant_axis, tx_m, tag_m))
+        + polarization_db(tag_axis, field_axis(ant_axis, rx_m, tag_m))
+    )
     return float(rf_cfg.snr_ref_db) - path_db + pol_db - occ_db
 
 

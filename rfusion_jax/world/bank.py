@@ -79,15 +79,24 @@ class PileBank:
 
 # name -> (dtype, shape pattern); S, N, G are checked across keys
 _SCHEMA: dict[str, tuple[str, tuple]] = {
-    "obj_pos": ("float32", ("S", "N", 3)), "obj_quat": ("float32", ("S", "N", 4)),
-    "obj_type": ("int32", ("N",)), "obj_scale": ("float32", ("S", "N")),
-    "obj_density": ("float32", ("S", "N")), "active": ("bool", ("S", "N")),
-    "geom_size": ("float32", ("S", "G", 3)), "tag_pos_local": ("float32", ("S", "N", 3)),
-    "tag_axis_local": ("float32", ("S", "N", 3)), "tag_width_local": ("float32", ("S", "N", 3)),
-    "target": ("int32", ("S",)), "scenario": ("int32", ("S",)),
-    "tag_angle_deg": ("float32", ("S",)), "settle_steps": ("int32", ("S",)),
-    "at_rest": ("bool", ("S",)), "max_speed_m_s": ("float32", ("S",)),
-    "max_penetration_m": ("float32", ("S",)), "contacts_per_object": ("float32", ("S",)),
+    "obj_pos": ("float32", ("S", "N", 3)),
+    "obj_quat": ("float32", ("S", "N", 4)),
+    "obj_type": ("int32", ("N",)),
+    "obj_scale": ("float32", ("S", "N")),
+    "obj_density": ("float32", ("S", "N")),
+    "active": ("bool", ("S", "N")),
+    "geom_size": ("float32", ("S", "G", 3)),
+    "tag_pos_local": ("float32", ("S", "N", 3)),
+    "tag_axis_local": ("float32", ("S", "N", 3)),
+    "tag_width_local": ("float32", ("S", "N", 3)),
+    "target": ("int32", ("S",)),
+    "scenario": ("int32", ("S",)),
+    "tag_angle_deg": ("float32", ("S",)),
+    "settle_steps": ("int32", ("S",)),
+    "at_rest": ("bool", ("S",)),
+    "max_speed_m_s": ("float32", ("S",)),
+    "max_penetration_m": ("float32", ("S",)),
+    "contacts_per_object": ("float32", ("S",)),
 }
 
 
@@ -134,8 +143,16 @@ def save_bank(path: str | Path, bank: PileBank, cfg: Any, **extra: Any) -> Path:
     buf = io.BytesIO()
     np.savez_compressed(buf, **{k: getattr(bank, k) for k in _SCHEMA})
     dims = _check_shapes({k: getattr(bank, k) for k in _SCHEMA}, "bank")
-    meta = artifact_meta(cfg, kind="pile_bank", bank_schema=BANK_SCHEMA, n_scenes=dims["S"],
-                         n_slots=dims["N"], n_geoms=dims["G"], keys=sorted(_SCHEMA), **extra)
+    meta = artifact_meta(
+        cfg,
+        kind="pile_bank",
+        bank_schema=BANK_SCHEMA,
+        n_scenes=dims["S"],
+        n_slots=dims["N"],
+        n_geoms=dims["G"],
+        keys=sorted(_SCHEMA),
+        **extra,
+    )
     atomic_write(npz, buf.getvalue())
     atomic_write(man, json.dumps(meta, indent=1) + "\n")
     return npz
@@ -159,14 +176,18 @@ def load_bank(path: str | Path, cfg: Any = None) -> tuple[PileBank, dict]:
     if meta.get("kind") != "pile_bank":
         raise BankError(f"{man} is not a pile-bank manifest (kind={meta.get('kind')!r})")
     if meta.get("bank_schema") != BANK_SCHEMA:
-        raise BankError(f"{npz} has bank schema {meta.get('bank_schema')}, this code reads "
-                        f"{BANK_SCHEMA}; rebuild it with `rfusion scenes`")
+        raise BankError(
+            f"{npz} has bank schema {meta.get('bank_schema')}, this code reads "
+            f"{BANK_SCHEMA}; rebuild it with `rfusion scenes`"
+        )
     try:
         with np.load(npz, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
-        raise BankError(f"pile bank {npz} is corrupted or truncated ({type(e).__name__}: "
-                        f"{e}); rebuild it with `rfusion scenes`") from None
+        raise BankError(
+            f"pile bank {npz} is corrupted or truncated ({type(e).__name__}: "
+            f"{e}); rebuild it with `rfusion scenes`"
+        ) from None
     missing = sorted(set(_SCHEMA) - set(arrays))
     if missing:
         raise BankError(f"pile bank {npz} lacks arrays {missing}; rebuild it")
@@ -175,11 +196,15 @@ def load_bank(path: str | Path, cfg: Any = None) -> tuple[PileBank, dict]:
             raise BankError(f"pile bank {npz}: {k} has dtype {arrays[k].dtype}, expected {dt}")
     dims = _check_shapes(arrays, f"pile bank {npz}")
     if dims["S"] != meta.get("n_scenes"):
-        raise BankError(f"pile bank {npz} holds {dims['S']} scenes, its manifest says "
-                        f"{meta.get('n_scenes')}: the files do not belong together")
+        raise BankError(
+            f"pile bank {npz} holds {dims['S']} scenes, its manifest says "
+            f"{meta.get('n_scenes')}: the files do not belong together"
+        )
     if cfg is not None and dims["N"] != cfg.world.n_slots:
-        raise BankError(f"pile bank {npz} has {dims['N']} slots but world.n_slots="
-                        f"{cfg.world.n_slots}; rebuild it or use the bank's config")
+        raise BankError(
+            f"pile bank {npz} has {dims['N']} slots but world.n_slots="
+            f"{cfg.world.n_slots}; rebuild it or use the bank's config"
+        )
     return PileBank(**{k: arrays[k] for k in _SCHEMA}), meta
 
 
@@ -188,8 +213,9 @@ def load_bank(path: str | Path, cfg: Any = None) -> tuple[PileBank, dict]:
 # ------------------------------------------------------------------------------------------
 
 
-def world_tag_pose(obj_pos: Any, obj_quat: Any, tag_pos_local: Any, tag_axis_local: Any,
-                   tag_width_local: Any) -> tuple:
+def world_tag_pose(
+    obj_pos: Any, obj_quat: Any, tag_pos_local: Any, tag_axis_local: Any, tag_width_local: Any
+) -> tuple:
     """World tag center (..., 3) m, dipole axis (..., 3) and width axis (..., 3) from body
     poses (..., 3)/(..., 4) and body-frame tag vectors (..., 3). NumPy or JAX."""
     xp = xp_of(obj_pos, obj_quat, tag_pos_local)
@@ -200,13 +226,23 @@ def world_tag_pose(obj_pos: Any, obj_quat: Any, tag_pos_local: Any, tag_axis_loc
 
 def bank_tag_pose(bank: PileBank, i: Any, slot: Any) -> tuple:
     """World tag pose of ``slot`` in scene(s) ``i`` (NumPy)."""
-    return world_tag_pose(bank.obj_pos[i, slot], bank.obj_quat[i, slot],
-                          bank.tag_pos_local[i, slot], bank.tag_axis_local[i, slot],
-                          bank.tag_width_local[i, slot])
+    return world_tag_pose(
+        bank.obj_pos[i, slot],
+        bank.obj_quat[i, slot],
+        bank.tag_pos_local[i, slot],
+        bank.tag_axis_local[i, slot],
+        bank.tag_width_local[i, slot],
+    )
 
 
-def tag_distance(point_m: Any, tag_center_m: Any, tag_axis: Any, tag_width_axis: Any,
-                 length_m: float = 0.09, width_m: float = 0.025) -> Any:
+def tag_distance(
+    point_m: Any,
+    tag_center_m: Any,
+    tag_axis: Any,
+    tag_width_axis: Any,
+    length_m: float = 0.09,
+    width_m: float = 0.025,
+) -> Any:
     """Distance (...,) m from points (..., 3) to the closest point of the tag rectangle
     (DESIGN: localization error is measured to the closest point of the tag). NumPy or JAX."""
     xp = xp_of(point_m, tag_center_m)
@@ -219,8 +255,15 @@ def tag_distance(point_m: Any, tag_center_m: Any, tag_axis: Any, tag_width_axis:
     return xp.sqrt(xp.sum((point_m - closest) ** 2, -1))
 
 
-def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any = None,
-               eval: bool = False, progress: bool = True, **kw: Any) -> PileBank:
+def build_bank(
+    cfg: Any,
+    n: int | None = None,
+    seed: int | None = None,
+    key: Any = None,
+    eval: bool = False,
+    progress: bool = True,
+    **kw: Any,
+) -> PileBank:
     """Build a bank of settled scenes; see :func:`rfusion_jax.world.build.build_bank`."""
     from rfusion_jax.world.build import build_bank as _build
 

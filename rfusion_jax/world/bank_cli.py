@@ -39,12 +39,14 @@ def _hull(p: np.ndarray) -> np.ndarray:
     return np.array(lo[:-1] + hi[:-1])
 
 
-def geom_outline_xy(cell: Cell, g: int, xpos: np.ndarray, xmat: np.ndarray,
-                    size: np.ndarray) -> np.ndarray:
+def geom_outline_xy(
+    cell: Cell, g: int, xpos: np.ndarray, xmat: np.ndarray, size: np.ndarray
+) -> np.ndarray:
     """Top-down silhouette (k, 2) of geom ``g`` at pose (xpos (3,), xmat (3, 3))."""
     t = cell.geom_type[g]
-    circ = np.stack([np.cos(np.linspace(0, 2 * np.pi, 16)),
-                     np.sin(np.linspace(0, 2 * np.pi, 16))], -1)
+    circ = np.stack(
+        [np.cos(np.linspace(0, 2 * np.pi, 16)), np.sin(np.linspace(0, 2 * np.pi, 16))], -1
+    )
     if t == 2:  # sphere
         return xpos[:2] + size[0] * circ
     if t == 3:  # capsule
@@ -70,8 +72,9 @@ def plot_bank(cell: Cell, bank: PileBank, path: str | Path, n_show: int = 4) -> 
     n_show = min(n_show, bank.n_scenes)
     fig, axes = plt.subplots(1, n_show + 1, figsize=(3.2 * (n_show + 1), 3.6))
     axes = np.atleast_1d(axes)
-    xpos, xmat = geom_poses(cell, bank.obj_pos[:n_show], bank.obj_quat[:n_show],
-                            bank.geom_size[:n_show])
+    xpos, xmat = geom_poses(
+        cell, bank.obj_pos[:n_show], bank.obj_quat[:n_show], bank.geom_size[:n_show]
+    )
     c, h = cell.table_center_xy_m, cell.table_half_xy_m - 0.15
     for s in range(n_show):
         ax = axes[s]
@@ -83,9 +86,15 @@ def plot_bank(cell: Cell, bank: PileBank, path: str | Path, n_show: int = 4) -> 
                 continue
             rgba = OBJECT_TYPES[cell.slot_type[slot]].rgba
             tgt = slot == bank.target[s]
-            ax.add_patch(Polygon(geom_outline_xy(cell, g, xpos[s, g], xmat[s, g],
-                                                 bank.geom_size[s, g]), closed=True,
-                                 fc=rgba[:3], ec="red" if tgt else "k", lw=2 if tgt else 0.4))
+            ax.add_patch(
+                Polygon(
+                    geom_outline_xy(cell, g, xpos[s, g], xmat[s, g], bank.geom_size[s, g]),
+                    closed=True,
+                    fc=rgba[:3],
+                    ec="red" if tgt else "k",
+                    lw=2 if tgt else 0.4,
+                )
+            )
         ax.set_xlim(c[0] - h[0] - 0.1, c[0] + h[0] + 0.1)
         ax.set_ylim(c[1] - h[1] - 0.1, c[1] + h[1] + 0.1)
         ax.set_aspect("equal")
@@ -105,16 +114,22 @@ def plot_bank(cell: Cell, bank: PileBank, path: str | Path, n_show: int = 4) -> 
 def summary_rows(cell: Cell, bank: PileBank, wall_s: float) -> list[tuple]:
     z = (bank.obj_pos[..., 2] - cell.table_height_m)[bank.active]
     off = np.abs(bank.obj_pos[..., :2] - cell.table_center_xy_m) > cell.table_half_xy_m
-    rows = [("scenes", bank.n_scenes), ("active objects / scene", float(bank.active.sum(1).mean())),
-            ("at rest", f"{int(bank.at_rest.sum())}/{bank.n_scenes}"),
-            ("settle steps (mean)", float(bank.settle_steps.mean())),
-            ("height mean (cm)", float(z.mean() * 100)),
-            ("height p10/p50/p90 (cm)", "/".join(f"{v * 100:.1f}" for v in
-                                                 np.percentile(z, [10, 50, 90]))),
-            ("max penetration (mm)", float(bank.max_penetration_m.max() * 1000)),
-            ("contacts / object", float(bank.contacts_per_object.mean())),
-            ("objects off the table", int((off.any(-1) & bank.active).sum())),
-            ("wall time (s)", wall_s), ("scenes / s", bank.n_scenes / max(wall_s, 1e-9))]
+    rows = [
+        ("scenes", bank.n_scenes),
+        ("active objects / scene", float(bank.active.sum(1).mean())),
+        ("at rest", f"{int(bank.at_rest.sum())}/{bank.n_scenes}"),
+        ("settle steps (mean)", float(bank.settle_steps.mean())),
+        ("height mean (cm)", float(z.mean() * 100)),
+        (
+            "height p10/p50/p90 (cm)",
+            "/".join(f"{v * 100:.1f}" for v in np.percentile(z, [10, 50, 90])),
+        ),
+        ("max penetration (mm)", float(bank.max_penetration_m.max() * 1000)),
+        ("contacts / object", float(bank.contacts_per_object.mean())),
+        ("objects off the table", int((off.any(-1) & bank.active).sum())),
+        ("wall time (s)", wall_s),
+        ("scenes / s", bank.n_scenes / max(wall_s, 1e-9)),
+    ]
     if (bank.scenario >= 0).any():
         for i, name in enumerate(SCENARIOS):
             rows.append((f"scenario {name}", int((bank.scenario == i).sum())))

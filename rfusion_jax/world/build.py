@@ -48,8 +48,11 @@ def rng_from(seed: int | None = None, key: Any = None) -> np.random.Generator:
     if key is not None:
         import jax
 
-        data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype,
-                                                                   jax.dtypes.prng_key) else key
+        data = (
+            jax.random.key_data(key)
+            if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+            else key
+        )
         return np.random.default_rng(np.asarray(data, np.uint32).ravel().tolist())
     return np.random.default_rng(0 if seed is None else seed)
 
@@ -59,8 +62,8 @@ def initial_qpos(cell: Cell, obj_pos: np.ndarray, obj_quat: np.ndarray) -> np.nd
     S = obj_pos.shape[0]
     q = np.tile(np.asarray(cell.model.qpos0, np.float64), (S, 1))
     for i, a in enumerate(cell.slot_qpos_adr):
-        q[:, a:a + 3] = obj_pos[:, i]
-        q[:, a + 3:a + 7] = obj_quat[:, i]
+        q[:, a : a + 3] = obj_pos[:, i]
+        q[:, a + 3 : a + 7] = obj_quat[:, i]
     return q
 
 
@@ -72,8 +75,14 @@ def poses_from_qpos(cell: Cell, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return x[..., :3], q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def settle(cell: Cell, init: InitialScenes, cfg: Any, backend: str | None = None,
-           fields: dict | None = None, qpos0: np.ndarray | None = None) -> SettleResult:
+def settle(
+    cell: Cell,
+    init: InitialScenes,
+    cfg: Any,
+    backend: str | None = None,
+    fields: dict | None = None,
+    qpos0: np.ndarray | None = None,
+) -> SettleResult:
     """Drop-and-settle the scenes of ``init`` on ``backend`` (default: ``resolve_backend``)."""
     backend = backend or resolve_backend(cfg.world)
     if fields is None:
@@ -92,30 +101,52 @@ def _bank_arrays(cell: Cell, init: InitialScenes, res: SettleResult) -> dict:
     park = ~init.active
     pos = np.where(park[..., None], cell.parked_pos, pos)
     quat = np.where(park[..., None], cell.parked_quat, quat)
-    return dict(obj_pos=pos, obj_quat=quat, obj_type=cell.slot_type, obj_scale=init.obj_scale,
-                obj_density=init.obj_density, active=init.active,
-                geom_size=scene_geom_size(cell, init.obj_scale),
-                tag_pos_local=init.tag_pos_local, tag_axis_local=init.tag_axis_local,
-                tag_width_local=init.tag_width_local, target=init.target,
-                scenario=init.scenario, tag_angle_deg=np.full(len(init.target), np.nan),
-                settle_steps=res.steps, at_rest=res.at_rest, max_speed_m_s=res.max_speed_m_s,
-                max_penetration_m=res.max_penetration_m,
-                contacts_per_object=res.contacts_per_object)
+    return dict(
+        obj_pos=pos,
+        obj_quat=quat,
+        obj_type=cell.slot_type,
+        obj_scale=init.obj_scale,
+        obj_density=init.obj_density,
+        active=init.active,
+        geom_size=scene_geom_size(cell, init.obj_scale),
+        tag_pos_local=init.tag_pos_local,
+        tag_axis_local=init.tag_axis_local,
+        tag_width_local=init.tag_width_local,
+        target=init.target,
+        scenario=init.scenario,
+        tag_angle_deg=np.full(len(init.target), np.nan),
+        settle_steps=res.steps,
+        at_rest=res.at_rest,
+        max_speed_m_s=res.max_speed_m_s,
+        max_penetration_m=res.max_penetration_m,
+        contacts_per_object=res.contacts_per_object,
+    )
 
 
 def _concat(parts: list[dict]) -> dict:
-    return {k: (parts[0][k] if k == "obj_type" else np.concatenate([p[k] for p in parts]))
-            for k in parts[0]}
+    return {
+        k: (parts[0][k] if k == "obj_type" else np.concatenate([p[k] for p in parts]))
+        for k in parts[0]
+    }
 
 
 def _take(a: dict, idx: np.ndarray) -> dict:
     return {k: (v if k == "obj_type" else v[idx]) for k, v in a.items()}
 
 
-def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any = None,
-               eval: bool = False, progress: bool = True, backend: str | None = None,
-               scenarios: Any = None, target_xy_m: Any = None, tag_angle_deg: Any = None,
-               cell: Cell | None = None) -> PileBank:
+def build_bank(
+    cfg: Any,
+    n: int | None = None,
+    seed: int | None = None,
+    key: Any = None,
+    eval: bool = False,
+    progress: bool = True,
+    backend: str | None = None,
+    scenarios: Any = None,
+    target_xy_m: Any = None,
+    tag_angle_deg: Any = None,
+    cell: Cell | None = None,
+) -> PileBank:
     """A bank of ``n`` settled scenes (default ``world.n_scenes``), batched by
     ``world.batch_size``.
 
@@ -133,23 +164,36 @@ def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any
     rng = rng_from(w.seed if seed is None else seed, key)
     backend = backend or resolve_backend(w)
     if eval:
-        sc = (np.arange(n) % len(SCENARIOS) if scenarios is None
-              else np.broadcast_to(np.asarray(scenarios, np.int32), (n,)))
+        sc = (
+            np.arange(n) % len(SCENARIOS)
+            if scenarios is None
+            else np.broadcast_to(np.asarray(scenarios, np.int32), (n,))
+        )
     parts = []
     # MJX wants big batches; MuJoCo C only needs a few scenes per thread, so its batches are
     # small enough for the progress bar to move
     step = w.batch_size if backend == "mjx" else min(w.batch_size, max(16, 4 * _threads()))
     starts = range(0, n, step)
-    for b0 in bar(starts, total=len(starts), desc=f"settle ({backend})", disable=not progress
-                  or None):
+    for b0 in bar(
+        starts, total=len(starts), desc=f"settle ({backend})", disable=not progress or None
+    ):
         m = min(step, n - b0)
         if not eval:
             init = training_scenes(cell, cfg, rng, m)
             parts.append(_bank_arrays(cell, init, settle(cell, init, cfg, backend)))
             continue
-        parts.append(_eval_batch(cell, cfg, rng, sc[b0:b0 + m], backend,
-                                 None if target_xy_m is None else
-                                 np.broadcast_to(np.asarray(target_xy_m), (n, 2))[b0:b0 + m]))
+        parts.append(
+            _eval_batch(
+                cell,
+                cfg,
+                rng,
+                sc[b0 : b0 + m],
+                backend,
+                None
+                if target_xy_m is None
+                else np.broadcast_to(np.asarray(target_xy_m), (n, 2))[b0 : b0 + m],
+            )
+        )
     a = _concat(parts)
     if tag_angle_deg is not None:
         ang = np.broadcast_to(np.asarray(tag_angle_deg, np.float64), (n,))
@@ -158,24 +202,33 @@ def build_bank(cfg: Any, n: int | None = None, seed: int | None = None, key: Any
         for i in range(n):
             if tgt[i] < 0:
                 continue
-            _, ax, wd = fix_tag_orientation(a["obj_quat"][i, tgt[i]], a["tag_pos_local"][i, tgt[i]],
-                                            a["tag_axis_local"][i, tgt[i]],
-                                            a["tag_width_local"][i, tgt[i]], np.radians(ang[i]))
+            _, ax, wd = fix_tag_orientation(
+                a["obj_quat"][i, tgt[i]],
+                a["tag_pos_local"][i, tgt[i]],
+                a["tag_axis_local"][i, tgt[i]],
+                a["tag_width_local"][i, tgt[i]],
+                np.radians(ang[i]),
+            )
             a["tag_axis_local"][i, tgt[i]], a["tag_width_local"][i, tgt[i]] = ax, wd
         a["tag_angle_deg"] = ang[s]
     return make_bank(**a)
 
 
-def _eval_batch(cell: Cell, cfg: Any, rng: np.random.Generator, sc: np.ndarray, backend: str,
-                target_xy: np.ndarray | None) -> dict:
+def _eval_batch(
+    cell: Cell,
+    cfg: Any,
+    rng: np.random.Generator,
+    sc: np.ndarray,
+    backend: str,
+    target_xy: np.ndarray | None,
+) -> dict:
     """Settle evaluation scenes; resample those whose LOS/NLOS property fails."""
     from rfusion_jax.world.nlos import target_visibility
 
     out: dict | None = None
     todo = np.arange(len(sc))
     for _ in range(cfg.world.nlos_retries + 1):
-        init = eval_scenes(cell, cfg, rng, sc[todo],
-                           None if target_xy is None else target_xy[todo])
+        init = eval_scenes(cell, cfg, rng, sc[todo], None if target_xy is None else target_xy[todo])
         fields = scene_model_fields(cell, init.obj_scale, init.obj_density, init.active)
         res = settle(cell, init, cfg, backend, fields=fields)
         a = _bank_arrays(cell, init, res)
@@ -183,22 +236,32 @@ def _eval_batch(cell: Cell, cfg: Any, rng: np.random.Generator, sc: np.ndarray, 
         want_hidden = np.isin(sc[todo], NLOS_SCENARIOS)
         ok = np.where(want_hidden, vis == 0, vis > 0)
         if out is None:
-            out = {k: (v if k == "obj_type" else np.zeros((len(sc),) + v.shape[1:], v.dtype))
-                   for k, v in a.items()}
+            out = {
+                k: (v if k == "obj_type" else np.zeros((len(sc),) + v.shape[1:], v.dtype))
+                for k, v in a.items()
+            }
         for k, v in a.items():
             if k != "obj_type":
                 out[k][todo[ok]] = v[ok]
         todo = todo[~ok]
         if todo.size == 0:
             return out
-    raise RuntimeError(f"{todo.size} evaluation scene(s) of types "
-                       f"{sorted({SCENARIOS[i] for i in sc[todo]})} failed their LOS/NLOS check "
-                       f"after {cfg.world.nlos_retries} resampling rounds; raise "
-                       "world.nlos_retries or use more distractors (world.eval_distractors)")
+    raise RuntimeError(
+        f"{todo.size} evaluation scene(s) of types "
+        f"{sorted({SCENARIOS[i] for i in sc[todo]})} failed their LOS/NLOS check "
+        f"after {cfg.world.nlos_retries} resampling rounds; raise "
+        "world.nlos_retries or use more distractors (world.eval_distractors)"
+    )
 
 
-def declutter(cfg: Any, bank: PileBank, scene: Any, slot: Any, cell: Cell | None = None,
-              backend: str | None = None) -> PileBank:
+def declutter(
+    cfg: Any,
+    bank: PileBank,
+    scene: Any,
+    slot: Any,
+    cell: Cell | None = None,
+    backend: str | None = None,
+) -> PileBank:
     """Pick ``slot`` (B,) out of scenes ``scene`` (B,) of ``bank`` and re-settle the rest.
 
     The picked object is parked (inactive); the others start from their settled poses at rest
@@ -217,9 +280,18 @@ def declutter(cfg: Any, bank: PileBank, scene: Any, slot: Any, cell: Cell | None
     active[rows, slot] = False
     pos, quat = sub.obj_pos.copy(), sub.obj_quat.copy()
     pos[rows, slot], quat[rows, slot] = cell.parked_pos[slot], cell.parked_quat[slot]
-    init = InitialScenes(pos.astype(np.float64), quat.astype(np.float64), sub.obj_scale,
-                         sub.obj_density, active, sub.tag_pos_local, sub.tag_axis_local,
-                         sub.tag_width_local, sub.target, sub.scenario)
+    init = InitialScenes(
+        pos.astype(np.float64),
+        quat.astype(np.float64),
+        sub.obj_scale,
+        sub.obj_density,
+        active,
+        sub.tag_pos_local,
+        sub.tag_axis_local,
+        sub.tag_width_local,
+        sub.target,
+        sub.scenario,
+    )
     res = settle(cell, init, cfg, backend)
     a = _bank_arrays(cell, init, res)
     a["tag_angle_deg"] = sub.tag_angle_deg

@@ -29,8 +29,9 @@ def view_grid(cfg: Any) -> np.ndarray:
     return np.array([(x, y, z) for z in zs for x in xs for y in ys])
 
 
-def visible_slots(model: Any, data: Any, cell: Cell, cfg: Any,
-                  views: np.ndarray | None = None) -> np.ndarray:
+def visible_slots(
+    model: Any, data: Any, cell: Cell, cfg: Any, views: np.ndarray | None = None
+) -> np.ndarray:
     """Pixels (N,) int in which each slot is the first hit, summed over the views, for a
     forwarded ``data``."""
     views = view_grid(cfg) if views is None else views
@@ -44,8 +45,20 @@ def visible_slots(model: Any, data: Any, cell: Cell, cfg: Any,
     for v in views:
         origin, R = camera_pose(v, 0.0, cfg.tool)
         vec = (rays @ np.asarray(R).T).ravel()
-        mujoco.mj_multiRay(model, data, np.asarray(origin, np.float64), vec, group, 1, -1,
-                           geomid, dist, None, n, cfg.camera.max_range_m)
+        mujoco.mj_multiRay(
+            model,
+            data,
+            np.asarray(origin, np.float64),
+            vec,
+            group,
+            1,
+            -1,
+            geomid,
+            dist,
+            None,
+            n,
+            cfg.camera.max_range_m,
+        )
         hit = geomid >= 0
         slot = cell.geom_slot[geomid[hit]]
         slot = slot[slot >= 0]
@@ -53,8 +66,9 @@ def visible_slots(model: Any, data: Any, cell: Cell, cfg: Any,
     return counts
 
 
-def target_visibility(cell: Cell, cfg: Any, fields: dict, qpos: np.ndarray,
-                      target: np.ndarray) -> np.ndarray:
+def target_visibility(
+    cell: Cell, cfg: Any, fields: dict, qpos: np.ndarray, target: np.ndarray
+) -> np.ndarray:
     """Visible pixels (S,) of each scene's target over the view grid (0 ⇒ NLOS)."""
     out = np.zeros(len(target), np.int64)
     for s in range(len(target)):

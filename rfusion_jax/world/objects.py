@@ -89,51 +89,106 @@ _NX, _NY, _NZ = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
 
 def _box_sites(hx: float, hy: float, hz: float) -> tuple:
     """Tag sites on the ±z and ±y faces of a box centered at the origin (long axis x)."""
-    return (((0, 0, hz), _Z, _X), ((0, 0, -hz), _NZ, _X),
-            ((0, hy, 0), _Y, _X), ((0, -hy, 0), _NY, _X))
+    return (
+        ((0, 0, hz), _Z, _X),
+        ((0, 0, -hz), _NZ, _X),
+        ((0, hy, 0), _Y, _X),
+        ((0, -hy, 0), _NY, _X),
+    )
 
 
 OBJECT_TYPES: tuple[ObjectType, ...] = (
-    ObjectType("glove", (
-        GeomSpec("box", (0.075, 0.045, 0.012)),                               # palm + fingers
-        GeomSpec("capsule", (0.014, 0.025), (0.005, 0.055, 0.0), _QX90),  # thumb along y
-        GeomSpec("capsule", (0.025, 0.030), (-0.105, 0.0, 0.0), _qy(math.pi / 2)),  # cuff
-    ), _box_sites(0.075, 0.045, 0.012)[:2], (0.9, 0.8, 0.2, 1)),
-    ObjectType("plastic_bottle", (
-        GeomSpec("capsule", (0.032, 0.070), (0, 0, 0), _qy(math.pi / 2)),
-        GeomSpec("capsule", (0.014, 0.020), (0.115, 0, 0), _qy(math.pi / 2)),  # neck
-    ), (((0, 0, 0.032), _Z, _X), ((0, 0.032, 0), _Y, _X), ((0, -0.032, 0), _NY, _X)),
-        (0.6, 0.8, 1.0, 1)),
-    ObjectType("toy_duck", (
-        GeomSpec("sphere", (0.040,)),
-        GeomSpec("sphere", (0.024,), (0.030, 0, 0.040)),
-        GeomSpec("box", (0.014, 0.010, 0.005), (0.058, 0, 0.040)),  # beak
-    ), (((0, 0, -0.040), _NZ, _X), ((0, 0.040, 0), _Y, _X), ((-0.040, 0, 0), _NX, _Y)),
-        (1.0, 0.85, 0.1, 1)),
-    ObjectType("tape_roll", (GeomSpec("mesh", (0.0,), mesh="tape_roll"),),
-               (((0, 0, 0.024), _Z, _X), ((0, 0, -0.024), _NZ, _X),
-                ((0.046, 0, 0), _X, _Y)), (0.7, 0.5, 0.3, 1), scalable=False),
-    ObjectType("stress_ball", (GeomSpec("sphere", (0.034,)),),
-               (((0, 0, 0.034), _Z, _X), ((0, 0, -0.034), _NZ, _X)), (0.9, 0.2, 0.2, 1)),
-    ObjectType("chalk_box", (GeomSpec("box", (0.060, 0.040, 0.024)),),
-               _box_sites(0.060, 0.040, 0.024), (0.95, 0.95, 0.9, 1)),
-    ObjectType("thread_skein", (
-        GeomSpec("capsule", (0.022, 0.050), (0, 0.012, 0), _qy(math.pi / 2)),
-        GeomSpec("capsule", (0.022, 0.050), (0, -0.012, 0), _qy(math.pi / 2)),
-    ), (((0, 0, 0.022), _Z, _X), ((0, 0, -0.022), _NZ, _X)), (0.5, 0.2, 0.7, 1)),
-    ObjectType("plastic_cup", (GeomSpec("mesh", (0.0,), mesh="plastic_cup"),),
-               (((0.034, 0, 0.0), _X, _Z), ((-0.034, 0, 0.0), _NX, _Z),
-                ((0, 0.034, 0.0), _Y, _Z)), (0.3, 0.7, 0.4, 1), scalable=False),
-    ObjectType("sock", (
-        GeomSpec("capsule", (0.020, 0.060), (0, 0, 0), _qy(math.pi / 2)),
-        GeomSpec("capsule", (0.020, 0.030), (0.075, 0.030, 0), _QX90),
-    ), (((0, 0, 0.020), _Z, _X), ((0, 0, -0.020), _NZ, _X)), (0.3, 0.3, 0.35, 1)),
-    ObjectType("notebook", (GeomSpec("box", (0.105, 0.075, 0.008)),),
-               _box_sites(0.105, 0.075, 0.008)[:2], (0.2, 0.4, 0.8, 1)),
-    ObjectType("marker_pen", (GeomSpec("capsule", (0.010, 0.060), (0, 0, 0), _qy(math.pi / 2)),),
-               (((0, 0, 0.010), _Z, _X), ((0, 0, -0.010), _NZ, _X)), (0.1, 0.1, 0.1, 1)),
-    ObjectType("sponge", (GeomSpec("box", (0.050, 0.035, 0.020)),),
-               _box_sites(0.050, 0.035, 0.020), (0.95, 0.9, 0.3, 1)),
+    ObjectType(
+        "glove",
+        (
+            GeomSpec("box", (0.075, 0.045, 0.012)),  # palm + fingers
+            GeomSpec("capsule", (0.014, 0.025), (0.005, 0.055, 0.0), _QX90),  # thumb along y
+            GeomSpec("capsule", (0.025, 0.030), (-0.105, 0.0, 0.0), _qy(math.pi / 2)),  # cuff
+        ),
+        _box_sites(0.075, 0.045, 0.012)[:2],
+        (0.9, 0.8, 0.2, 1),
+    ),
+    ObjectType(
+        "plastic_bottle",
+        (
+            GeomSpec("capsule", (0.032, 0.070), (0, 0, 0), _qy(math.pi / 2)),
+            GeomSpec("capsule", (0.014, 0.020), (0.115, 0, 0), _qy(math.pi / 2)),  # neck
+        ),
+        (((0, 0, 0.032), _Z, _X), ((0, 0.032, 0), _Y, _X), ((0, -0.032, 0), _NY, _X)),
+        (0.6, 0.8, 1.0, 1),
+    ),
+    ObjectType(
+        "toy_duck",
+        (
+            GeomSpec("sphere", (0.040,)),
+            GeomSpec("sphere", (0.024,), (0.030, 0, 0.040)),
+            GeomSpec("box", (0.014, 0.010, 0.005), (0.058, 0, 0.040)),  # beak
+        ),
+        (((0, 0, -0.040), _NZ, _X), ((0, 0.040, 0), _Y, _X), ((-0.040, 0, 0), _NX, _Y)),
+        (1.0, 0.85, 0.1, 1),
+    ),
+    ObjectType(
+        "tape_roll",
+        (GeomSpec("mesh", (0.0,), mesh="tape_roll"),),
+        (((0, 0, 0.024), _Z, _X), ((0, 0, -0.024), _NZ, _X), ((0.046, 0, 0), _X, _Y)),
+        (0.7, 0.5, 0.3, 1),
+        scalable=False,
+    ),
+    ObjectType(
+        "stress_ball",
+        (GeomSpec("sphere", (0.034,)),),
+        (((0, 0, 0.034), _Z, _X), ((0, 0, -0.034), _NZ, _X)),
+        (0.9, 0.2, 0.2, 1),
+    ),
+    ObjectType(
+        "chalk_box",
+        (GeomSpec("box", (0.060, 0.040, 0.024)),),
+        _box_sites(0.060, 0.040, 0.024),
+        (0.95, 0.95, 0.9, 1),
+    ),
+    ObjectType(
+        "thread_skein",
+        (
+            GeomSpec("capsule", (0.022, 0.050), (0, 0.012, 0), _qy(math.pi / 2)),
+            GeomSpec("capsule", (0.022, 0.050), (0, -0.012, 0), _qy(math.pi / 2)),
+        ),
+        (((0, 0, 0.022), _Z, _X), ((0, 0, -0.022), _NZ, _X)),
+        (0.5, 0.2, 0.7, 1),
+    ),
+    ObjectType(
+        "plastic_cup",
+        (GeomSpec("mesh", (0.0,), mesh="plastic_cup"),),
+        (((0.034, 0, 0.0), _X, _Z), ((-0.034, 0, 0.0), _NX, _Z), ((0, 0.034, 0.0), _Y, _Z)),
+        (0.3, 0.7, 0.4, 1),
+        scalable=False,
+    ),
+    ObjectType(
+        "sock",
+        (
+            GeomSpec("capsule", (0.020, 0.060), (0, 0, 0), _qy(math.pi / 2)),
+            GeomSpec("capsule", (0.020, 0.030), (0.075, 0.030, 0), _QX90),
+        ),
+        (((0, 0, 0.020), _Z, _X), ((0, 0, -0.020), _NZ, _X)),
+        (0.3, 0.3, 0.35, 1),
+    ),
+    ObjectType(
+        "notebook",
+        (GeomSpec("box", (0.105, 0.075, 0.008)),),
+        _box_sites(0.105, 0.075, 0.008)[:2],
+        (0.2, 0.4, 0.8, 1),
+    ),
+    ObjectType(
+        "marker_pen",
+        (GeomSpec("capsule", (0.010, 0.060), (0, 0, 0), _qy(math.pi / 2)),),
+        (((0, 0, 0.010), _Z, _X), ((0, 0, -0.010), _NZ, _X)),
+        (0.1, 0.1, 0.1, 1),
+    ),
+    ObjectType(
+        "sponge",
+        (GeomSpec("box", (0.050, 0.035, 0.020)),),
+        _box_sites(0.050, 0.035, 0.020),
+        (0.95, 0.9, 0.3, 1),
+    ),
 )
 
 N_TYPES = len(OBJECT_TYPES)
@@ -178,23 +233,29 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def mat_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternions (..., 4) wxyz from proper rotation matrices (..., 3, 3) (NumPy)."""
     R = np.asarray(R, np.float64)
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    q = np.stack([
-        np.sqrt(np.maximum(0, 1 + m00 + m11 + m22)) / 2,
-        np.sqrt(np.maximum(0, 1 + m00 - m11 - m22)) / 2,
-        np.sqrt(np.maximum(0, 1 - m00 + m11 - m22)) / 2,
-        np.sqrt(np.maximum(0, 1 - m00 - m11 + m22)) / 2,
-    ], -1)
+    q = np.stack(
+        [
+            np.sqrt(np.maximum(0, 1 + m00 + m11 + m22)) / 2,
+            np.sqrt(np.maximum(0, 1 + m00 - m11 - m22)) / 2,
+            np.sqrt(np.maximum(0, 1 - m00 + m11 - m22)) / 2,
+            np.sqrt(np.maximum(0, 1 - m00 - m11 + m22)) / 2,
+        ],
+        -1,
+    )
     q[..., 1] = np.copysign(q[..., 1], R[..., 2, 1] - R[..., 1, 2])
     q[..., 2] = np.copysign(q[..., 2], R[..., 0, 2] - R[..., 2, 0])
     q[..., 3] = np.copysign(q[..., 3], R[..., 1, 0] - R[..., 0, 1])
@@ -285,8 +346,9 @@ def object_radius(obj: ObjectType) -> float:
 # ------------------------------------------------------------------------------------------
 
 
-def sample_tags(obj_type: np.ndarray, scale: np.ndarray, site_u: np.ndarray,
-                angle_rad: np.ndarray) -> tuple:
+def sample_tags(
+    obj_type: np.ndarray, scale: np.ndarray, site_u: np.ndarray, angle_rad: np.ndarray
+) -> tuple:
     """Tag center, dipole axis and width axis in the body frame for each object.
 
     obj_type (...,) int type ids; scale (...,); site_u (...,) uniform [0, 1) picks a tag site;

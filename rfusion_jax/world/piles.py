@@ -39,8 +39,11 @@ def mjx_model(cell: Cell) -> Any:
 
 def batched_model(mx: Any, fields: dict) -> tuple[Any, Any]:
     """(model with (S, ...) scene fields, matching ``in_axes`` pytree for ``jax.vmap``)."""
-    rep = {k: jnp.asarray(fields[k], jnp.float32).reshape((-1,) + getattr(mx, k).shape)
-           for k in SCENE_FIELDS if k in fields and hasattr(mx, k)}
+    rep = {
+        k: jnp.asarray(fields[k], jnp.float32).reshape((-1,) + getattr(mx, k).shape)
+        for k in SCENE_FIELDS
+        if k in fields and hasattr(mx, k)
+    }
     return mx.tree_replace(rep), scene_in_axes(mx, tuple(rep))
 
 
@@ -72,8 +75,14 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
 
     in_axes = scene_in_axes(mx)
 
-    def run(mb: Any, qpos0: jax.Array, active: jax.Array, radius: jax.Array, limit: jax.Array,
-            rest_speed: jax.Array):
+    def run(
+        mb: Any,
+        qpos0: jax.Array,
+        active: jax.Array,
+        radius: jax.Array,
+        limit: jax.Array,
+        rest_speed: jax.Array,
+    ):
         d0 = mjx.make_data(mx)
 
         def n_steps(m, d):
@@ -81,7 +90,8 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
 
         step_b = jax.vmap(n_steps, in_axes=(in_axes, 0))
         d = jax.vmap(lambda m, q: mjx.forward(m, d0.replace(qpos=q)), in_axes=(in_axes, 0))(
-            mb, qpos0)
+            mb, qpos0
+        )
         S = qpos0.shape[0]
 
         def cond(c):
@@ -95,7 +105,9 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
             go = ~rest & (steps < limit)
             d = jax.tree_util.tree_map(
                 lambda new, old: jnp.where(go.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-                nd, d)
+                nd,
+                d,
+            )
             steps = steps + go * chunk
             sp = chunk_speeds(cell, q_before, d.qpos, radius, chunk * mx.opt.timestep)
             sp = jnp.where(active, sp, 0.0).max(-1)
@@ -111,9 +123,16 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
     return jax.jit(run)
 
 
-def settle_mjx(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray,
-               obj_scale: np.ndarray, world_cfg: Any, max_steps: int | None = None,
-               rest_speed_m_s: float | None = None) -> SettleResult:
+def settle_mjx(
+    cell: Cell,
+    fields: dict,
+    qpos0: np.ndarray,
+    active: np.ndarray,
+    obj_scale: np.ndarray,
+    world_cfg: Any,
+    max_steps: int | None = None,
+    rest_speed_m_s: float | None = None,
+) -> SettleResult:
     """MJX drop-and-settle of S scenes (arguments as ``settle_c.settle_c``). With
     ``rest_speed_m_s`` < 0 no scene ever rests: it steps exactly ``max_steps`` (timing)."""
     limit = world_cfg.settle_steps if max_steps is None else max_steps
@@ -121,8 +140,13 @@ def settle_mjx(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray,
     rest_speed = world_cfg.rest_speed_m_s if rest_speed_m_s is None else rest_speed_m_s
     fn = _settle_fn(id(cell), cell, chunk)
     mb, _ = batched_model(mjx_model(cell), fields)
-    out = fn(mb, jnp.asarray(qpos0, jnp.float32), jnp.asarray(active),
-             jnp.asarray(slot_radius(cell, obj_scale), jnp.float32), jnp.int32(limit),
-             jnp.float32(rest_speed))
+    out = fn(
+        mb,
+        jnp.asarray(qpos0, jnp.float32),
+        jnp.asarray(active),
+        jnp.asarray(slot_radius(cell, obj_scale), jnp.float32),
+        jnp.int32(limit),
+        jnp.float32(rest_speed),
+    )
     q, steps, rest, speed, pen, cpo = (np.asarray(x) for x in jax.device_get(out))
     return SettleResult(q.astype(np.float64), steps.astype(np.int64), rest, speed, pen, cpo)

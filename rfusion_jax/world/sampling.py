@@ -22,8 +22,9 @@ _BOX = [object_box(t) for t in OBJECT_TYPES]
 _BOX_C, _BOX_H = np.array([b[0] for b in _BOX]), np.array([b[1] for b in _BOX])
 # Types that hide others well (large and flat; best first) and types small enough to be hidden.
 _NAMES = tuple(t.name for t in OBJECT_TYPES)
-OCCLUDER_TYPES = tuple(_NAMES.index(n) for n in ("notebook", "glove", "chalk_box", "sponge",
-                                                  "plastic_bottle"))
+OCCLUDER_TYPES = tuple(
+    _NAMES.index(n) for n in ("notebook", "glove", "chalk_box", "sponge", "plastic_bottle")
+)
 HIDEABLE_TYPES = tuple(_NAMES.index(n) for n in ("thread_skein", "marker_pen", "sponge"))
 
 
@@ -57,8 +58,9 @@ def _inset_bounds(cfg: Any, margin_m: float = 0.08) -> tuple[np.ndarray, np.ndar
     return c - h, c + h
 
 
-def obb_overlap(c: np.ndarray, R: np.ndarray, h: np.ndarray, cs: np.ndarray, Rs: np.ndarray,
-                hs: np.ndarray) -> np.ndarray:
+def obb_overlap(
+    c: np.ndarray, R: np.ndarray, h: np.ndarray, cs: np.ndarray, Rs: np.ndarray, hs: np.ndarray
+) -> np.ndarray:
     """Whether oriented box (c (3,), R (3, 3) columns = axes, h (3,) half-extents) overlaps each
     of the boxes (cs (n, 3), Rs (n, 3, 3), hs (n, 3)): separating-axis test, (n,) bool."""
     n = cs.shape[0]
@@ -79,10 +81,20 @@ def obb_overlap(c: np.ndarray, R: np.ndarray, h: np.ndarray, cs: np.ndarray, Rs:
     return ~sep
 
 
-def place_drops(rng: np.random.Generator, xy: np.ndarray, quat: np.ndarray,
-                box_center: np.ndarray, box_half: np.ndarray, z_floor: float, z_lo: float,
-                z_hi: float, jitter_m: float = 0.0, tries: int = 6, gap_m: float = 3e-3,
-                fixed_z: np.ndarray | None = None) -> tuple:
+def place_drops(
+    rng: np.random.Generator,
+    xy: np.ndarray,
+    quat: np.ndarray,
+    box_center: np.ndarray,
+    box_half: np.ndarray,
+    z_floor: float,
+    z_lo: float,
+    z_hi: float,
+    jitter_m: float = 0.0,
+    tries: int = 6,
+    gap_m: float = 3e-3,
+    fixed_z: np.ndarray | None = None,
+) -> tuple:
     """Drop positions for objects around ``xy`` (n, 2), in order, with orientations ``quat``
     (n, 4) and body-frame boxes (``box_center``, ``box_half`` (n, 3), scaled): a random height
     in [z_lo, z_hi], above the table ``z_floor``, raised until the object's oriented box clears
@@ -100,8 +112,7 @@ def place_drops(rng: np.random.Generator, xy: np.ndarray, quat: np.ndarray,
     for i in range(n_fixed, n):
         z_min = z_floor + half_z[i] - off[i, 2] + 1e-3
         z_start = max(rng.uniform(z_lo, z_hi), z_min)
-        cands = xy[i] + np.concatenate([np.zeros((1, 2)),
-                                        rng.normal(0, jitter_m, (tries - 1, 2))])
+        cands = xy[i] + np.concatenate([np.zeros((1, 2)), rng.normal(0, jitter_m, (tries - 1, 2))])
         best = (np.inf, xy[i])
         cs = np.concatenate([out_xy[:i], z[:i, None]], 1) + off[:i]
         for p in cands if jitter_m > 0 else cands[:1]:
@@ -126,15 +137,34 @@ def _scene_arrays(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> dic
     density = rng.uniform(*w.density_kg_m3, size=(n, N))
     pos = np.broadcast_to(cell.parked_pos, (n, N, 3)).astype(np.float64).copy()
     quat = np.broadcast_to(cell.parked_quat, (n, N, 4)).astype(np.float64).copy()
-    tp, ta, tw = sample_tags(np.broadcast_to(cell.slot_type, (n, N)), scale,
-                             rng.uniform(size=(n, N)), rng.uniform(0, 2 * np.pi, size=(n, N)))
-    return dict(obj_pos=pos, obj_quat=quat, obj_scale=scale, obj_density=density,
-                active=np.zeros((n, N), bool), tag_pos_local=tp, tag_axis_local=ta,
-                tag_width_local=tw)
+    tp, ta, tw = sample_tags(
+        np.broadcast_to(cell.slot_type, (n, N)),
+        scale,
+        rng.uniform(size=(n, N)),
+        rng.uniform(0, 2 * np.pi, size=(n, N)),
+    )
+    return dict(
+        obj_pos=pos,
+        obj_quat=quat,
+        obj_scale=scale,
+        obj_density=density,
+        active=np.zeros((n, N), bool),
+        tag_pos_local=tp,
+        tag_axis_local=ta,
+        tag_width_local=tw,
+    )
 
 
-def _drop(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots: np.ndarray,
-          xy: np.ndarray, jitter_m: float = 0.0) -> None:
+def _drop(
+    cell: Cell,
+    cfg: Any,
+    rng: np.random.Generator,
+    a: dict,
+    s: int,
+    slots: np.ndarray,
+    xy: np.ndarray,
+    jitter_m: float = 0.0,
+) -> None:
     """Drop ``slots`` (in this order) at ``xy`` into scene ``s`` of arrays ``a``."""
     lo, hi = _inset_bounds(cfg)
     xy = np.clip(xy, lo, hi)
@@ -151,10 +181,18 @@ def _drop(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots
         q_all = np.concatenate([a["obj_quat"][s, prev], quat])
     else:
         t_all, sc_all, xy_all, q_all = t, sc, xy, quat
-    xy_all, z_all = place_drops(rng, xy_all, q_all, _BOX_C[t_all] * sc_all,
-                                _BOX_H[t_all] * sc_all, z0, z0 + cfg.world.drop_height_m[0],
-                                z0 + cfg.world.drop_height_m[1], jitter_m=jitter_m,
-                                fixed_z=a["obj_pos"][s, prev, 2])
+    xy_all, z_all = place_drops(
+        rng,
+        xy_all,
+        q_all,
+        _BOX_C[t_all] * sc_all,
+        _BOX_H[t_all] * sc_all,
+        z0,
+        z0 + cfg.world.drop_height_m[0],
+        z0 + cfg.world.drop_height_m[1],
+        jitter_m=jitter_m,
+        fixed_z=a["obj_pos"][s, prev, 2],
+    )
     k = prev.size
     xy = np.clip(xy_all[k:], lo, hi)
     a["obj_pos"][s, slots] = np.concatenate([xy, z_all[k:, None]], 1)
@@ -166,8 +204,9 @@ def _yaw_quat(yaw_rad: float) -> np.ndarray:
     return np.array([np.cos(yaw_rad / 2), 0.0, 0.0, np.sin(yaw_rad / 2)])
 
 
-def _stack_flat(cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int,
-                slots: list) -> None:
+def _stack_flat(
+    cell: Cell, cfg: Any, rng: np.random.Generator, a: dict, s: int, slots: list
+) -> None:
     """Lay ``slots`` flat (random yaw) in a stack at the first one's xy: the NLOS target on the
     table, its occluders just above it, so they come to rest covering it."""
     z = cfg.world.table_height_m
@@ -187,7 +226,7 @@ def training_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> I
     a = _scene_arrays(cell, cfg, rng, n)
     lo, hi = _inset_bounds(cfg)
     for s in range(n):
-        slots = rng.permutation(cell.n_slots)[:w.n_objects]
+        slots = rng.permutation(cell.n_slots)[: w.n_objects]
         n_piles = int(rng.integers(w.min_piles, w.max_piles + 1))
         if n_piles == 0:
             xy = rng.uniform(lo, hi, size=(len(slots), 2))
@@ -199,8 +238,13 @@ def training_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> I
     return InitialScenes(**a, target=-np.ones(n, np.int32), scenario=-np.ones(n, np.int32))
 
 
-def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.ndarray,
-                target_xy_m: np.ndarray | None = None) -> InitialScenes:
+def eval_scenes(
+    cell: Cell,
+    cfg: Any,
+    rng: np.random.Generator,
+    scenario: np.ndarray,
+    target_xy_m: np.ndarray | None = None,
+) -> InitialScenes:
     """§7: one target and 5-15 distractors (``world.eval_distractors``) per scene.
 
     scenario (S,) ids into :data:`SCENARIOS`. NLOS scenes drop the target first at a pile center
@@ -218,19 +262,24 @@ def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.nda
     for s in range(n):
         sc = int(scenario[s])
         nlos = sc in NLOS_SCENARIOS
-        pool = [t for t in (HIDEABLE_TYPES if nlos else range(len(OBJECT_TYPES)))
-                if len(by_type[t])] or [t for t in range(len(OBJECT_TYPES)) if len(by_type[t])]
+        pool = [
+            t for t in (HIDEABLE_TYPES if nlos else range(len(OBJECT_TYPES))) if len(by_type[t])
+        ] or [t for t in range(len(OBJECT_TYPES)) if len(by_type[t])]
         tgt = int(rng.choice(by_type[int(rng.choice(pool))]))
         rest = rng.permutation(np.setdiff1d(np.arange(cell.n_slots), [tgt]))
         k = min(int(rng.integers(d_lo, d_hi + 1)), cell.n_slots - 1)  # as many as the cell has
-        occ = sorted([i for i in rest if cell.slot_type[i] in OCCLUDER_TYPES],
-                     key=lambda i: OCCLUDER_TYPES.index(cell.slot_type[i]))[:2 if nlos else 0]
-        others = [i for i in rest if i not in occ][:max(k - len(occ), 0)]
-        t_xy = (rng.uniform(lo, hi) if target_xy_m is None
-                else np.broadcast_to(np.asarray(target_xy_m, np.float64), (n, 2))[s])
+        occ = sorted(
+            [i for i in rest if cell.slot_type[i] in OCCLUDER_TYPES],
+            key=lambda i: OCCLUDER_TYPES.index(cell.slot_type[i]),
+        )[: 2 if nlos else 0]
+        others = [i for i in rest if i not in occ][: max(k - len(occ), 0)]
+        t_xy = (
+            rng.uniform(lo, hi)
+            if target_xy_m is None
+            else np.broadcast_to(np.asarray(target_xy_m, np.float64), (n, 2))[s]
+        )
         n_piles = {0: 0, 1: 1, 2: 1, 3: 2, 4: 2}[sc]
-        centers = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(max(n_piles - 1, 0),
-                                                                         2))])
+        centers = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(max(n_piles - 1, 0), 2))])
         sigma = cfg.world.pile_radius_m
         if n_piles == 0:
             slots = np.array([tgt] + others)
@@ -257,8 +306,13 @@ def eval_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, scenario: np.nda
     return InitialScenes(**a, target=target, scenario=scenario)
 
 
-def fix_tag_orientation(obj_quat: np.ndarray, tag_pos: np.ndarray, tag_axis: np.ndarray,
-                        tag_width: np.ndarray, angle_rad: float) -> tuple:
+def fix_tag_orientation(
+    obj_quat: np.ndarray,
+    tag_pos: np.ndarray,
+    tag_axis: np.ndarray,
+    tag_width: np.ndarray,
+    angle_rad: float,
+) -> tuple:
     """Turn a tag (in its object's frame) so its dipole lies horizontal at ``angle_rad`` from the
     world x axis (Table 1: 0-150°) for the object's current pose ``obj_quat`` (..., 4).
 

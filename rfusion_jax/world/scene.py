@@ -107,9 +107,14 @@ def parked_poses(n_slots: int, world_cfg: Any) -> tuple[np.ndarray, np.ndarray]:
     """Parked pose of each slot: (N, 3) positions on a grid beyond the workspace, (N, 4) quats."""
     cx, cy = world_cfg.workspace_center_xy_m
     i = np.arange(n_slots)
-    pos = np.stack([cx + world_cfg.workspace_m[0] / 2 + PARK_OFFSET_X_M + (i % 8) * PARK_SPACING_M,
-                    cy + (i // 8 - 4) * PARK_SPACING_M,
-                    np.full(n_slots, world_cfg.table_height_m + PARK_HEIGHT_M)], -1)
+    pos = np.stack(
+        [
+            cx + world_cfg.workspace_m[0] / 2 + PARK_OFFSET_X_M + (i % 8) * PARK_SPACING_M,
+            cy + (i // 8 - 4) * PARK_SPACING_M,
+            np.full(n_slots, world_cfg.table_height_m + PARK_HEIGHT_M),
+        ],
+        -1,
+    )
     quat = np.tile(np.array([1.0, 0, 0, 0]), (n_slots, 1))
     return pos.astype(np.float64), quat
 
@@ -141,9 +146,11 @@ def cell_xml(cfg: Any) -> str:
         custom.append(f'<numeric name="max_geom_pairs" data="{w.max_geom_pairs}"/>')
     if w.max_contact_points >= 0:
         custom.append(f'<numeric name="max_contact_points" data="{w.max_contact_points}"/>')
-    mats = ['<material name="table" rgba="0.55 0.45 0.35 1"/>',
-            '<material name="robot" rgba="0.7 0.7 0.75 1"/>',
-            '<material name="tool" rgba="0.2 0.2 0.2 1"/>']
+    mats = [
+        '<material name="table" rgba="0.55 0.45 0.35 1"/>',
+        '<material name="robot" rgba="0.7 0.7 0.75 1"/>',
+        '<material name="tool" rgba="0.2 0.2 0.2 1"/>',
+    ]
     mats += [f'<material name="m_{t.name}" rgba="{_fmt(t.rgba)}"/>' for t in OBJECT_TYPES]
     used = {g.mesh for i in slot_types(w) for g in OBJECT_TYPES[i].geoms if g.kind == "mesh"}
     meshes = [f'<mesh name="{k}" vertex="{_fmt(v)}"/>' for k, v in MESHES.items() if k in used]
@@ -154,13 +161,20 @@ def cell_xml(cfg: Any) -> str:
         t = OBJECT_TYPES[types[i]]
         geoms = []
         for j, g in enumerate(t.geoms):
-            shape = (f'type="mesh" mesh="{g.mesh}"' if g.kind == "mesh"
-                     else f'type="{g.kind}" size="{_fmt(g.size)}"')
-            geoms.append(f'<geom name="s{i}_g{j}" {shape} pos="{_fmt(g.pos)}" '
-                         f'quat="{_fmt(g.quat)}" material="m_{t.name}" '
-                         f'group="{GEOM_GROUP_OBJECTS}"/>')
-        bodies.append(f'<body name="slot{i}" pos="{_fmt(park_pos[i])}" gravcomp="1" simple="false">'
-                      f'<freejoint name="slot{i}_free"/>{"".join(geoms)}</body>')
+            shape = (
+                f'type="mesh" mesh="{g.mesh}"'
+                if g.kind == "mesh"
+                else f'type="{g.kind}" size="{_fmt(g.size)}"'
+            )
+            geoms.append(
+                f'<geom name="s{i}_g{j}" {shape} pos="{_fmt(g.pos)}" '
+                f'quat="{_fmt(g.quat)}" material="m_{t.name}" '
+                f'group="{GEOM_GROUP_OBJECTS}"/>'
+            )
+        bodies.append(
+            f'<body name="slot{i}" pos="{_fmt(park_pos[i])}" gravcomp="1" simple="false">'
+            f'<freejoint name="slot{i}_free"/>{"".join(geoms)}</body>'
+        )
     base = ur5e.base_position(cfg)
     arm = ur5e.visual_geoms_mjcf(base, GEOM_GROUP_ROBOT)
     cam_fovy = cfg.camera.fov_v_deg
@@ -219,51 +233,73 @@ def build_cell(cfg: Any) -> Cell:
     mujoco.mj_forward(model, data)
     n = cfg.world.n_slots
     G = model.ngeom
-    slot_body = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"slot{i}")
-                          for i in range(n)], np.int32)
+    slot_body = np.array(
+        [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"slot{i}") for i in range(n)], np.int32
+    )
     body_slot = -np.ones(model.nbody, np.int32)
     body_slot[slot_body] = np.arange(n)
     geom_slot = body_slot[model.geom_bodyid].astype(np.int32)
     jnt = np.array([model.body_jntadr[b] for b in slot_body])
-    planes = [_hull_planes(model.mesh_vert[model.mesh_vertadr[m]:model.mesh_vertadr[m] +
-                                           model.mesh_vertnum[m]]) for m in range(model.nmesh)]
+    planes = [
+        _hull_planes(
+            model.mesh_vert[model.mesh_vertadr[m] : model.mesh_vertadr[m] + model.mesh_vertnum[m]]
+        )
+        for m in range(model.nmesh)
+    ]
     F = max([len(p) for p in planes], default=1)
     mesh_planes = np.tile(np.array([0, 0, 0, 1.0]), (max(model.nmesh, 1), F, 1))
     for m, p in enumerate(planes):
-        mesh_planes[m, :len(p)] = p
-    mesh_vert = tuple(np.array(model.mesh_vert[model.mesh_vertadr[m]:model.mesh_vertadr[m] +
-                                               model.mesh_vertnum[m]], np.float32)
-                      for m in range(model.nmesh))
+        mesh_planes[m, : len(p)] = p
+    mesh_vert = tuple(
+        np.array(
+            model.mesh_vert[model.mesh_vertadr[m] : model.mesh_vertadr[m] + model.mesh_vertnum[m]],
+            np.float32,
+        )
+        for m in range(model.nmesh)
+    )
     w = cfg.world
     ppos, pquat = parked_poses(n, w)
-    sid = {k: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, k)
-           for k in ("tool", "camera", "tx", "rx")}
+    sid = {
+        k: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, k)
+        for k in ("tool", "camera", "tx", "rx")
+    }
     tool_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tool")
     return Cell(
-        model=model, xml=xml, n_slots=n,
-        slot_type=slot_types(w), slot_body=slot_body,
+        model=model,
+        xml=xml,
+        n_slots=n,
+        slot_type=slot_types(w),
+        slot_body=slot_body,
         slot_qpos_adr=model.jnt_qposadr[jnt].astype(np.int32),
         slot_dof_adr=model.jnt_dofadr[jnt].astype(np.int32),
-        geom_slot=geom_slot, geom_type=model.geom_type.astype(np.int32),
+        geom_slot=geom_slot,
+        geom_type=model.geom_type.astype(np.int32),
         geom_size0=model.geom_size.astype(np.float32).copy(),
         geom_pos0=model.geom_pos.astype(np.float32).copy(),
         geom_quat0=model.geom_quat.astype(np.float32).copy(),
         geom_rbound0=model.geom_rbound.astype(np.float32).copy(),
         geom_aabb0=model.geom_aabb.astype(np.float32).copy(),
-        geom_mesh=np.where(model.geom_type == mujoco.mjtGeom.mjGEOM_MESH, model.geom_dataid,
-                           -1).astype(np.int32),
+        geom_mesh=np.where(
+            model.geom_type == mujoco.mjtGeom.mjGEOM_MESH, model.geom_dataid, -1
+        ).astype(np.int32),
         geom_collides=((model.geom_contype | model.geom_conaffinity) > 0),
         static_xpos=data.geom_xpos.astype(np.float32).copy(),
         static_xmat=data.geom_xmat.reshape(G, 3, 3).astype(np.float32).copy(),
-        parked_pos=ppos.astype(np.float32), parked_quat=pquat.astype(np.float32),
-        mesh_vert=mesh_vert, mesh_planes=mesh_planes.astype(np.float32),
+        parked_pos=ppos.astype(np.float32),
+        parked_quat=pquat.astype(np.float32),
+        mesh_vert=mesh_vert,
+        mesh_planes=mesh_planes.astype(np.float32),
         table_height_m=float(w.table_height_m),
         table_center_xy_m=np.array(w.workspace_center_xy_m, np.float32),
-        table_half_xy_m=np.array([w.workspace_m[0] / 2 + TABLE_MARGIN_M,
-                                  w.workspace_m[1] / 2 + TABLE_MARGIN_M], np.float32),
-        tool_body=tool_body, tool_mocap=int(model.body_mocapid[tool_body]),
+        table_half_xy_m=np.array(
+            [w.workspace_m[0] / 2 + TABLE_MARGIN_M, w.workspace_m[1] / 2 + TABLE_MARGIN_M],
+            np.float32,
+        ),
+        tool_body=tool_body,
+        tool_mocap=int(model.body_mocapid[tool_body]),
         camera_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "wrist"),
-        site_ids=sid, robot_base_m=ur5e.base_position(cfg),
+        site_ids=sid,
+        robot_base_m=ur5e.base_position(cfg),
         damping_tau_s=(float(w.damping_tau_lin_s), float(w.damping_tau_ang_s)),
     )
 
@@ -278,11 +314,14 @@ def quat_to_mat_xp(q: Any) -> Any:
     xp = xp_of(q)
     q = q / xp.sqrt(xp.sum(q * q, axis=-1, keepdims=True))
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return xp.stack([
-        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return xp.stack(
+        [
+            xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def geom_poses(cell: Cell, obj_pos: Any, obj_quat: Any, geom_size: Any) -> tuple:
@@ -329,8 +368,9 @@ def _geom_scale(cell: Cell, obj_scale: np.ndarray) -> np.ndarray:
     return np.where(cell.geom_slot >= 0, obj_scale[..., idx], 1.0)
 
 
-def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarray,
-                       active: np.ndarray) -> dict:
+def scene_model_fields(
+    cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarray, active: np.ndarray
+) -> dict:
     """The model fields that vary per scene, each (S, ...) float64 (see the module docstring).
 
     obj_scale, obj_density (kg/m^3), active: (S, N).
@@ -369,14 +409,15 @@ def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarra
         ipos[:, b] = m.body_ipos[b][None] * s_i[:, None]
         inertia[:, b] = ii
         grav[:, b] = 1.0 - np.asarray(active)[:, i].astype(np.float64)
-    f.update(body_mass=mass, body_ipos=ipos, body_iquat=iquat, body_inertia=inertia,
-             body_gravcomp=grav)
+    f.update(
+        body_mass=mass, body_ipos=ipos, body_iquat=iquat, body_inertia=inertia, body_gravcomp=grav
+    )
     damp = np.broadcast_to(m.dof_damping, (S, m.nv)).copy()
     w = cfg_world_damping(cell)
     for i in range(cell.n_slots):
         b, a = cell.slot_body[i], cell.slot_dof_adr[i]
-        damp[:, a:a + 3] = mass[:, b, None] / w[0]
-        damp[:, a + 3:a + 6] = inertia[:, b].mean(-1, keepdims=True) / w[1]
+        damp[:, a : a + 3] = mass[:, b, None] / w[0]
+        damp[:, a + 3 : a + 6] = inertia[:, b].mean(-1, keepdims=True) / w[1]
     f["dof_damping"] = damp
     # MuJoCo C's mid-phase culls geom pairs with each body's bounding-volume tree (body frame):
     # it scales with the object, or contacts of grown objects are missed.
@@ -384,7 +425,7 @@ def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarra
     for i in range(cell.n_slots):
         b = cell.slot_body[i]
         a, n = m.body_bvhadr[b], m.body_bvhnum[b]
-        bvh[:, a:a + n] *= obj_scale[:, i, None, None]
+        bvh[:, a : a + n] *= obj_scale[:, i, None, None]
     f["bvh_aabb"] = bvh
     biw = np.zeros((S, nb, 2))
     diw = np.zeros((S, m.nv))
@@ -398,9 +439,21 @@ def scene_model_fields(cell: Cell, obj_scale: np.ndarray, obj_density: np.ndarra
     return f
 
 
-SCENE_FIELDS = ("geom_size", "geom_pos", "geom_rbound", "geom_aabb", "body_mass", "body_ipos",
-                "body_iquat", "body_inertia", "body_gravcomp", "body_invweight0",
-                "dof_invweight0", "dof_damping", "bvh_aabb")  # bvh_aabb: MuJoCo C only
+SCENE_FIELDS = (
+    "geom_size",
+    "geom_pos",
+    "geom_rbound",
+    "geom_aabb",
+    "body_mass",
+    "body_ipos",
+    "body_iquat",
+    "body_inertia",
+    "body_gravcomp",
+    "body_invweight0",
+    "dof_invweight0",
+    "dof_damping",
+    "bvh_aabb",
+)  # bvh_aabb: MuJoCo C only
 
 
 def cfg_world_damping(cell: Cell) -> tuple[float, float]:

@@ -45,8 +45,9 @@ def slot_radius(cell: Cell, obj_scale: np.ndarray) -> np.ndarray:
     return r * np.asarray(obj_scale)
 
 
-def chunk_speeds(cell: Cell, qpos_a: np.ndarray, qpos_b: np.ndarray, radius_m: np.ndarray,
-                 dt_s: float) -> np.ndarray:
+def chunk_speeds(
+    cell: Cell, qpos_a: np.ndarray, qpos_b: np.ndarray, radius_m: np.ndarray, dt_s: float
+) -> np.ndarray:
     """Mean speed bound (..., N) m/s of each slot over a check interval of ``dt_s`` seconds:
     (|displacement| + rotation angle * radius) / dt. Averaging over the interval ignores the
     contact solver's high-frequency chatter; only real motion (creep, rolling) counts.
@@ -69,7 +70,7 @@ def object_speeds(cell: Cell, qvel: np.ndarray, radius_m: np.ndarray) -> np.ndar
     adr = cell.slot_dof_adr
     idx = adr[:, None] + np.arange(6)
     v = qvel[..., idx]
-    return (np.linalg.norm(v[..., :3], axis=-1) + np.linalg.norm(v[..., 3:], axis=-1) * radius_m)
+    return np.linalg.norm(v[..., :3], axis=-1) + np.linalg.norm(v[..., 3:], axis=-1) * radius_m
 
 
 def _offsets(model: Any) -> tuple[int, int, int]:
@@ -81,8 +82,8 @@ def contact_stats(model: Any, data: Any, cell: Cell, active: np.ndarray) -> tupl
     """(max penetration m, contacts per active object) of a forwarded MjData."""
     if data.ncon == 0:
         return 0.0, 0.0
-    dist = data.contact.dist[:data.ncon]
-    geom = data.contact.geom[:data.ncon]
+    dist = data.contact.dist[: data.ncon]
+    geom = data.contact.geom[: data.ncon]
     slot = cell.geom_slot[geom]  # (ncon, 2)
     act = np.where(slot >= 0, active[np.maximum(slot, 0)], False)
     pen = dist < 0
@@ -92,9 +93,16 @@ def contact_stats(model: Any, data: Any, cell: Cell, active: np.ndarray) -> tupl
     return depth, count
 
 
-def settle_c(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray, obj_scale:
-             np.ndarray, world_cfg: Any, nthread: int | None = None,
-             max_steps: int | None = None) -> SettleResult:
+def settle_c(
+    cell: Cell,
+    fields: dict,
+    qpos0: np.ndarray,
+    active: np.ndarray,
+    obj_scale: np.ndarray,
+    world_cfg: Any,
+    nthread: int | None = None,
+    max_steps: int | None = None,
+) -> SettleResult:
     """Drop-and-settle S scenes from ``qpos0`` (S, nq) with per-scene ``fields``
     (``scene.scene_model_fields``); ``active`` and ``obj_scale`` (S, N)."""
     S = qpos0.shape[0]
@@ -122,17 +130,18 @@ def settle_c(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray, ob
             if todo.size == 0:
                 break
             n = chunk
-            out, _ = runner.rollout([models[s] for s in todo], datas, state[todo], nstep=n,
-                                    initial_warmstart=warm[todo])
-            q_before = state[todo, t_off:t_off + base.nq].copy()
+            out, _ = runner.rollout(
+                [models[s] for s in todo], datas, state[todo], nstep=n, initial_warmstart=warm[todo]
+            )
+            q_before = state[todo, t_off : t_off + base.nq].copy()
             state[todo] = out[:, -1]
             steps[todo] += n
-            q_after = state[todo, t_off:t_off + base.nq]
+            q_after = state[todo, t_off : t_off + base.nq]
             sp = chunk_speeds(cell, q_before, q_after, radius[todo], n * base.opt.timestep)
             sp = np.where(active[todo], sp, 0.0).max(-1)
             speed[todo] = sp
             rest[todo] = sp < world_cfg.rest_speed_m_s
-    qpos = state[:, t_off:t_off + base.nq].copy()
+    qpos = state[:, t_off : t_off + base.nq].copy()
     pen = np.zeros(S)
     cpo = np.zeros(S)
     for s in range(S):
@@ -142,8 +151,9 @@ def settle_c(cell: Cell, fields: dict, qpos0: np.ndarray, active: np.ndarray, ob
     return SettleResult(qpos, steps, rest, speed, pen, cpo)
 
 
-def step_rate_c(cell: Cell, fields: dict, qpos0: np.ndarray, nstep: int,
-                nthread: int | None = None) -> float:
+def step_rate_c(
+    cell: Cell, fields: dict, qpos0: np.ndarray, nstep: int, nthread: int | None = None
+) -> float:
     """World-steps/s of MuJoCo C with ``nthread`` threads on these scenes (no rest checks)."""
     import time
 

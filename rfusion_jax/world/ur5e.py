@@ -58,14 +58,22 @@ def _pose_error(T: np.ndarray, pos: np.ndarray, R: np.ndarray) -> np.ndarray:
     return np.concatenate([dp, dr])
 
 
-_SEEDS = np.array([[0.0, -1.2, 1.6, -1.97, -1.57, 0.0],
-                   [0.0, -2.0, 2.2, -1.77, -1.57, 0.0],
-                   [0.0, -0.7, 0.6, -1.47, -1.57, 0.0]])
+_SEEDS = np.array(
+    [
+        [0.0, -1.2, 1.6, -1.97, -1.57, 0.0],
+        [0.0, -2.0, 2.2, -1.77, -1.57, 0.0],
+        [0.0, -0.7, 0.6, -1.47, -1.57, 0.0],
+    ]
+)
 
 
-def inverse_kinematics(pos_m: np.ndarray, yaw_rad: float = 0.0,
-                       base_m: np.ndarray | None = None, iters: int = 100,
-                       tol_m: float = 1e-4) -> tuple[np.ndarray, bool]:
+def inverse_kinematics(
+    pos_m: np.ndarray,
+    yaw_rad: float = 0.0,
+    base_m: np.ndarray | None = None,
+    iters: int = 100,
+    tol_m: float = 1e-4,
+) -> tuple[np.ndarray, bool]:
     """Joint angles (6,) reaching a downward tool pose, and whether IK converged (≤ tol_m).
 
     Damped least squares from a few elbow-up seeds pointed at the target; joint limits ±2π.
@@ -98,8 +106,12 @@ def inverse_kinematics(pos_m: np.ndarray, yaw_rad: float = 0.0,
     return best, bool(best_err < tol_m)
 
 
-def reachable(pos_m: np.ndarray, yaw_rad: float = 0.0, base_m: np.ndarray | None = None,
-              min_radius_m: float = 0.15) -> bool:
+def reachable(
+    pos_m: np.ndarray,
+    yaw_rad: float = 0.0,
+    base_m: np.ndarray | None = None,
+    min_radius_m: float = 0.15,
+) -> bool:
     """Whether a downward tool pose is reachable (IK converges, clear of the base column)."""
     pos = np.asarray(pos_m, np.float64)
     base = np.zeros(3) if base_m is None else np.asarray(base_m, np.float64)
@@ -125,6 +137,8 @@ def reachable_fraction(cfg: Any, n_xy: int = 5, heights: int = 2) -> tuple[float
 def visual_geoms_mjcf(base_m: np.ndarray, group: int) -> str:
     """Non-colliding visual geometry of the arm's base column (capsules only)."""
     b = np.asarray(base_m)
-    return (f'<geom name="ur5e_base" type="capsule" size="0.075 0.06" '
-            f'pos="{b[0]:.6g} {b[1]:.6g} {b[2] + 0.08:.6g}" contype="0" conaffinity="0" '
-            f'group="{group}" material="robot"/>')
+    return (
+        f'<geom name="ur5e_base" type="capsule" size="0.075 0.06" '
+        f'pos="{b[0]:.6g} {b[1]:.6g} {b[2] + 0.08:.6g}" contype="0" conaffinity="0" '
+        f'group="{group}" material="robot"/>'
+    )
