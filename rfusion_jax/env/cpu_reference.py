@@ -224,7 +224,7 @@ class CpuReferenceEnv:
 
         idx = int(rng.integers(self.n_scenes))
         fixed = int(self.tables["target"][idx])
-        active = np.flatnonzero(self.tables["active"][idx])
+        active = np.flatnonzero(self.tables["targetable"][idx])
         target = fixed if fixed >= 0 else int(rng.choice(active))
         scene = pick_scene(self.tables, idx, target, np)
         lo, hi = tool_box(self.cfg)

@@ -36,6 +36,7 @@ from rfusion_jax.env.actions import (
     tool_box,
 )
 from rfusion_jax.env.core import EnvData, Scene, empty_data, scene_tops, visit
+from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.sensors.camera import geoms_from_cell, make_camera
 from rfusion_jax.sensors.rf import draw_noise
 from rfusion_jax.world.bank import world_tag_pose
@@ -80,7 +81,21 @@ def bank_tables(cfg: Any, bank: Any, cell: Any) -> dict:
         "target": bank.target.astype(np.int32),
         "scenario": bank.scenario.astype(np.int32),
         "pile_top_m": scene_tops(cell, bank.obj_pos, bank.obj_quat, bank.geom_size, bank.active),
+        "targetable": targetable(cfg, bank),
     }
+
+
+def targetable(cfg: Any, bank: Any) -> np.ndarray:
+    """(S, N) bool: active objects whose tag lies over the workspace footprint (an object that
+    rolled off the workspace in settling cannot be localized by fusion, whose grid spans the
+    workspace). A scene with none keeps all active objects."""
+    lo, hi = workspace_bounds(cfg.world)
+    tag, _, _ = world_tag_pose(
+        bank.obj_pos, bank.obj_quat, bank.tag_pos_local, bank.tag_axis_local, bank.tag_width_local
+    )
+    inside = np.all((tag[..., :2] >= lo[:2]) & (tag[..., :2] <= hi[:2]), axis=-1)
+    ok = bank.active.astype(bool) & inside
+    return np.where(ok.any(axis=1, keepdims=True), ok, bank.active.astype(bool))
 
 
 def visit_draws(cfg: Any, key: jax.Array) -> tuple:
@@ -188,10 +203,10 @@ class RetrievalEnv:
     # ---------------------------------------------------------------- API
     def draw_scene(self, key: jax.Array) -> Scene:
         """A random bank scene and target: the bank's target if set, else a random active
-        object."""
+        object over the workspace (see :func:`targetable`)."""
         k_idx, k_tgt = jax.random.split(key)
         idx = jax.random.randint(k_idx, (), 0, self.n_scenes)
-        act = self.tables["active"][idx]
+        act = self.tables["targetable"][idx]
         rand_t = jax.random.categorical(k_tgt, jnp.where(act, 0.0, -jnp.inf))
         fixed = self.tables["target"][idx]
         target = jnp.where(fixed >= 0, fixed, rand_t).astype(jnp.int32)
