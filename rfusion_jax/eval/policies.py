@@ -210,50 +210,18 @@ def act(
 # Scenes and the shared localization rollout
 # ------------------------------------------------------------------------------------------
 
-SCENE_KEYS = (
-    "obj_pos",
-    "obj_quat",
-    "active",
-    "obj_radius_m",
-    "geom_size",
-    "pile_top_m",
-    "scenario",
-)
-
 
 def gather_scenes(tables: dict, idx: np.ndarray, target: np.ndarray) -> Any:
     """A batch (B,) of env ``Scene``s (NumPy leaves) of bank-table rows ``idx`` with tagged
-    slots ``target`` (B,) (``env.retrieval.bank_tables`` of any bank)."""
-    from rfusion_jax.env.core import Scene
-    from rfusion_jax.world.bank import world_tag_pose
+    slots ``target`` (B,) (``env.retrieval.bank_tables`` of any bank): the env's own
+    :func:`~rfusion_jax.env.retrieval.pick_scene`, row by row, stacked."""
+    from rfusion_jax.env.retrieval import pick_scene
 
-    idx = np.asarray(idx, np.int64)
-    tgt = np.asarray(target, np.int64)
-    rows = np.arange(idx.size)
-    g = {
-        k: tables[k][idx]
-        for k in list(SCENE_KEYS) + ["tag_pos_local", "tag_axis_local", "tag_width_local"]
-    }
-    tp, ta, tw = world_tag_pose(
-        g["obj_pos"][rows, tgt].astype(np.float32),
-        g["obj_quat"][rows, tgt].astype(np.float32),
-        g["tag_pos_local"][rows, tgt],
-        g["tag_axis_local"][rows, tgt],
-        g["tag_width_local"][rows, tgt],
-    )
-    return Scene(
-        obj_pos=g["obj_pos"],
-        obj_quat=g["obj_quat"],
-        active=g["active"],
-        obj_radius_m=g["obj_radius_m"],
-        geom_size=g["geom_size"],
-        target=tgt.astype(np.int32),
-        tag_pos_m=tp.astype(np.float32),
-        tag_axis=ta.astype(np.float32),
-        tag_width_axis=tw.astype(np.float32),
-        scenario=g["scenario"],
-        pile_top_m=g["pile_top_m"],
-    )
+    rows = [
+        pick_scene(tables, int(i), int(t), np)
+        for i, t in zip(np.asarray(idx).ravel(), np.asarray(target).ravel(), strict=True)
+    ]
+    return jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(a) for a in x]), *rows)
 
 
 SAVED = (

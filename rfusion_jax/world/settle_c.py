@@ -93,6 +93,22 @@ def contact_stats(model: Any, data: Any, cell: Cell, active: np.ndarray) -> tupl
     return depth, count
 
 
+def _initial_states(cell: Cell, fields: dict, qpos0: np.ndarray, nthread: int | None) -> tuple:
+    """Per-scene models, one MjData per thread (at most one per scene) and the rollout initial
+    states (S, nstate) of scenes starting at ``qpos0`` (S, nq) at rest."""
+    S = qpos0.shape[0]
+    nthread = nthread or os.cpu_count() or 1
+    models = [scene_mjmodel(cell, fields, s) for s in range(S)]
+    datas = [mujoco.MjData(cell.model) for _ in range(min(nthread, max(S, 1)))]
+    state = np.zeros((S, _offsets(cell.model)[2]))
+    d = datas[0]
+    for s in range(S):
+        mujoco.mj_resetData(models[s], d)
+        d.qpos[:] = qpos0[s]
+        mujoco.mj_getState(models[s], d, state[s], _SPEC)
+    return models, datas, state
+
+
 def settle_c(
     cell: Cell,
     fields: dict,
@@ -106,17 +122,10 @@ def settle_c(
     """Drop-and-settle S scenes from ``qpos0`` (S, nq) with per-scene ``fields``
     (``scene.scene_model_fields``); ``active`` and ``obj_scale`` (S, N)."""
     S = qpos0.shape[0]
-    nthread = nthread or os.cpu_count() or 1
-    models = [scene_mjmodel(cell, fields, s) for s in range(S)]
     base = cell.model
-    t_off, v_off, nstate = _offsets(base)
-    datas = [mujoco.MjData(base) for _ in range(min(nthread, max(S, 1)))]
-    state = np.zeros((S, nstate))
+    t_off, _, _ = _offsets(base)
+    models, datas, state = _initial_states(cell, fields, qpos0, nthread)
     d = datas[0]
-    for s in range(S):
-        mujoco.mj_resetData(models[s], d)
-        d.qpos[:] = qpos0[s]
-        mujoco.mj_getState(models[s], d, state[s], _SPEC)
     radius = slot_radius(cell, obj_scale)
     steps = np.zeros(S, np.int64)
     rest = np.zeros(S, bool)
@@ -158,17 +167,8 @@ def step_rate_c(
     import time
 
     S = qpos0.shape[0]
-    nthread = nthread or os.cpu_count() or 1
-    models = [scene_mjmodel(cell, fields, s) for s in range(S)]
-    datas = [mujoco.MjData(cell.model) for _ in range(nthread)]
-    _, _, nstate = _offsets(cell.model)
-    state = np.zeros((S, nstate))
-    d = datas[0]
-    for s in range(S):
-        mujoco.mj_resetData(models[s], d)
-        d.qpos[:] = qpos0[s]
-        mujoco.mj_getState(models[s], d, state[s], _SPEC)
-    with rollout.Rollout(nthread=nthread) as runner:
+    models, datas, state = _initial_states(cell, fields, qpos0, nthread)
+    with rollout.Rollout(nthread=len(datas)) as runner:
         runner.rollout(models, datas, state, nstep=2)  # warm the pool
         t0 = time.perf_counter()
         runner.rollout(models, datas, state, nstep=nstep)
