@@ -186,6 +186,7 @@ def run_group(
     from rfusion_jax.agents import checkpoint as ckpt
     from rfusion_jax.agents import dqn
     from rfusion_jax.agents.plots import plot_curves, read_metrics
+    from rfusion_jax.agents.train_cli import chunk_record
     from rfusion_jax.common import enable_compilation_cache
     from rfusion_jax.export import export_policy
 
@@ -219,15 +220,14 @@ def run_group(
             if not s.pop("finite"):  # this variant diverged; the others go on
                 alive[i], status[i] = False, f"diverged at chunk {c}"
                 continue
-            rec = {
-                "chunk": c,
-                "env_steps": (c + 1) * sizes.env_steps_per_chunk,
-                "wall_s": time.perf_counter() - t_run,
-                "chunk_s": dt,
-                "env_steps_per_s": sizes.env_steps_per_chunk / dt,
-                "group_env_steps_per_s": n * sizes.env_steps_per_chunk / dt,
-                **s,
-            }
+            rec = chunk_record(
+                c,
+                sizes,
+                time.perf_counter() - t_run,
+                dt,
+                s,
+                group_env_steps_per_s=n * sizes.env_steps_per_chunk / dt,
+            )
             records[i].append(rec)
             with open(out / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(rec) + "\n")

@@ -69,6 +69,22 @@ def _bar(total: int, initial: int, desc: str):
     )
 
 
+def chunk_record(
+    c: int, sizes: Any, wall_s: float, chunk_s: float, summary: dict, **extra: Any
+) -> dict:
+    """One metrics.jsonl line: chunk index, env steps so far, wall and chunk time, throughput
+    (per agent), then ``extra`` and the chunk's summary (``dqn.summarize_chunk``)."""
+    return {
+        "chunk": c,
+        "env_steps": (c + 1) * sizes.env_steps_per_chunk,
+        "wall_s": wall_s,
+        "chunk_s": chunk_s,
+        "env_steps_per_s": sizes.env_steps_per_chunk / chunk_s,
+        **extra,
+        **summary,
+    }
+
+
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     """Dotted keys whose values differ between two config dicts (``train.out_dir`` ignored)."""
     out = []
@@ -165,14 +181,7 @@ def run_training(
                     "check the env's observations for non-finite values, then rerun "
                     "(--resume continues from that checkpoint)."
                 )
-            rec = {
-                "chunk": c,
-                "env_steps": (c + 1) * sizes.env_steps_per_chunk,
-                "wall_s": time.perf_counter() - t_run,
-                "chunk_s": dt,
-                "env_steps_per_s": sizes.env_steps_per_chunk / dt,
-                **s,
-            }
+            rec = chunk_record(c, sizes, time.perf_counter() - t_run, dt, s)
             records.append(rec)
             with open(metrics_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
