@@ -412,6 +412,13 @@ class FusionConfig:
     voxel_m: float = _f(0.02, "candidate grid resolution over the workspace (m)", 0.002, 0.2)
     n_clusters: int = _f(4, "k of k-means (footnote 2)", 1, 64)
     kmeans_iters: int = _f(8, "fixed k-means iterations", 1, 200)
+    kmeans_points: int = _f(
+        1024,
+        "k-means runs on at most this many of the subsampled candidates, evenly spaced in grid "
+        "order (0: all); bounds its cost on accelerators",
+        0,
+        1 << 20,
+    )
     irls_iters: int = _f(10, "robust least-squares iterations", 1, 200)
     huber_m: float = _f(0.02, "robust loss scale (m)", 1e-4, 1.0)
     outlier_m: float = _f(

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Run benchmarks on a GPU machine in one call: install the carried wheels (see
 # shared/gpu/fetch-wheels.sh), then `rfusion bench NAME` for each NAME given, each under its own
-# time limit (NAME:SECONDS), writing JSON and logs to $OUT (or bench/results).
+# time limit (NAME:SECONDS, or NAME:SECONDS:key=value,key=value with config overrides), writing
+# JSON and logs to $OUT (or bench/results).
 set -u
 out=${OUT:-bench/results}
 if [ -d .whl ]; then
@@ -11,8 +12,8 @@ fi
 export PYTHONUNBUFFERED=1 RFUSION_NO_PROGRESS=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
 for spec in "$@"; do
-  name=${spec%%:*}; secs=${spec#*:}; [ "$secs" = "$spec" ] && secs=300
-  echo "=== bench $name (limit ${secs}s) $(date -u +%T)"
-  timeout "$secs" python3 -m rfusion_jax.cli bench "$name" --out "$out" > "$out/$name.log" 2>&1
+  IFS=: read -r name secs ovr <<< "$spec"; secs=${secs:-300}
+  echo "=== bench $name (limit ${secs}s) ${ovr} $(date -u +%T)"
+  timeout "$secs" python3 -m rfusion_jax.cli bench "$name" --out "$out" ${ovr//,/ } > "$out/$name.log" 2>&1
   echo "rc=$? $(date -u +%T)"; grep -v -i warning "$out/$name.log" | tail -25
 done

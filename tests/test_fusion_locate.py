@@ -173,3 +173,28 @@ def test_feature_layout_and_rf_dop():
     assert ok_w and ok_n and np.all(s_w[:2] < s_n[:2])
     s2, ok2 = F.rf_dop(wide, d_w, np.array([1, 1, 0, 0], bool), x_u, 30.0)
     assert not ok2 and np.all(s2 == 30.0)
+
+
+@pytest.mark.parametrize("n_masked", [0, 5, 300, 1000])
+def test_cap_points_even_and_same_in_jax(n_masked):
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion.clusters import cap_points
+
+    rng = np.random.default_rng(n_masked)
+    pts = rng.random((1000, 3)).astype(np.float32)
+    mask = np.zeros(1000, bool)
+    mask[rng.choice(1000, n_masked, replace=False)] = True
+    p, m = cap_points(pts, mask, 64)
+    assert p.shape == (64, 3) and int(m.sum()) == min(n_masked, 64)
+    kept = p[m]
+    assert all(mask[np.nonzero((pts == q).all(-1))[0][0]] for q in kept)  # only masked points
+    if n_masked > 64:  # evenly spread: every 1/64 of the masked rank range gives one point
+        ranks = np.cumsum(mask) - 1
+        r = np.array([ranks[np.nonzero((pts == q).all(-1))[0][0]] for q in kept])
+        assert np.all(np.diff(r) > 0) and np.all(np.diff(r) <= -(-n_masked // 64))
+    pj, mj = cap_points(jnp.asarray(pts), jnp.asarray(mask), 64)
+    np.testing.assert_array_equal(np.asarray(mj), m)
+    np.testing.assert_array_equal(np.asarray(pj)[m], kept)
+    same = cap_points(pts, mask, 2000)  # a cap above the point count changes nothing
+    assert same[0] is pts and same[1] is mask

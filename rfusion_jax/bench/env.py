@@ -260,8 +260,8 @@ def main(cfg: Any, args: Any) -> int:
 
     # the CPU reference first: MuJoCo C + NumPy over all host threads, random actions
     ref = CpuReferenceEnv(cfg, bank, env.cell)
-    n_ref_envs = 2 * ref.n_threads if quick else 4 * ref.n_threads
-    cpu = ref.steps_per_s(n_ref_envs, 3 if quick else 12)
+    n_ref_envs = 2 * ref.n_threads
+    cpu = ref.steps_per_s(n_ref_envs, 3 if quick else 6)
     figures["cpu_reference_steps_per_s"] = cpu["steps_per_s"]
     figures["cpu_reference_threads"] = cpu["threads"]
     config["cpu_reference_envs"] = n_ref_envs

@@ -132,6 +132,14 @@ def main(cfg: Any, args: Any) -> int:
     fig["max_param_diff_vs_alone"] = diff
     fig["max_param_diff_over_lr_vs_alone"] = diff_lr
     del s1, s16
+    ratios = {"sixteen_vs_one_wall": fig[f"wall_s_{N_VARIANTS}"] / fig["wall_s_1"]}
+    steps = chunks * sizes.env_steps_per_chunk
+    fig["env_steps_per_s_1"] = steps / fig["wall_s_1"]
+    fig[f"env_steps_per_s_{N_VARIANTS}"] = N_VARIANTS * steps / fig[f"wall_s_{N_VARIANTS}"]
+    extra = {"quick": quick, "variants": [v.point | {"seed": v.seed} for v in variants]}
+    # the program comparison first, so a run cut short during the end-to-end part keeps it
+    write_bench("sweep", fig, ratios, config=cfg.to_dict(), out_dir=args.out, extra=extra)
+    print(f"bench sweep: 16 vs 1 program wall {ratios['sixteen_vs_one_wall']:.3f}", flush=True)
 
     for n in (1, N_VARIANTS):
         group = _variants(cfg, out / f"run_group_{n}")[:n]
@@ -139,21 +147,10 @@ def main(cfg: Any, args: Any) -> int:
         t0 = time.perf_counter()
         run_group(group, out, default_envs)
         fig[f"run_group_s_{n}"] = time.perf_counter() - t0
-    ratios = {
-        "sixteen_vs_one_wall": fig[f"wall_s_{N_VARIANTS}"] / fig["wall_s_1"],
-        "sixteen_vs_one_wall_end_to_end": fig[f"run_group_s_{N_VARIANTS}"] / fig["run_group_s_1"],
-    }
-    steps = chunks * sizes.env_steps_per_chunk
-    fig["env_steps_per_s_1"] = steps / fig["wall_s_1"]
-    fig[f"env_steps_per_s_{N_VARIANTS}"] = N_VARIANTS * steps / fig[f"wall_s_{N_VARIANTS}"]
-    path = write_bench(
-        "sweep",
-        fig,
-        ratios,
-        config=cfg.to_dict(),
-        out_dir=args.out,
-        extra={"quick": quick, "variants": [v.point | {"seed": v.seed} for v in variants]},
+    ratios["sixteen_vs_one_wall_end_to_end"] = (
+        fig[f"run_group_s_{N_VARIANTS}"] / fig["run_group_s_1"]
     )
+    path = write_bench("sweep", fig, ratios, config=cfg.to_dict(), out_dir=args.out, extra=extra)
     print_table(
         "bench sweep", [(k, float(v)) for k, v in {**fig, **ratios}.items()] + [("json", str(path))]
     )

@@ -182,6 +182,14 @@ def main(cfg: Any, args: Any) -> int:
         if out_of_time:
             break  # train.max_wall_s: report the last evaluated policy
     _, ratio, err_cm = _meets(ev, array)
+    # the evaluated policy, for the evaluation suite (`rfusion eval eval.policy=...`)
+    from rfusion_jax.common import device_slug
+    from rfusion_jax.export import export_policy
+
+    params = jax.tree.map(lambda x: x[0], state.params)
+    policy_path = Path(args.out or "bench/results") / f"train-policy-{device_slug()}.npz"
+    export_policy(policy_path, params, cfg, env, obs_mask=tr.obs_mask)
+    print(f"bench train: policy -> {policy_path}", flush=True)
     seeds = _seeds_wall(cfg, env, n_chunks=1 if quick else 2, tr1=tr)
     figures = {
         "wall_s_to_target": wall_to_target,

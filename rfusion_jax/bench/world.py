@@ -107,8 +107,8 @@ def mjx_rate(
     from rfusion_jax.world.piles import settle_mjx
 
     f, q, a, s = _tile_fields(fields, b), _tile(qpos, b), _tile(active, b), _tile(scale, b)
-    t0 = time.perf_counter()
-    settle_mjx(cell, f, q, a, s, wcfg, max_steps=nstep, rest_speed_m_s=-1.0)
+    t0 = time.perf_counter()  # compile + one check interval (the step limit is a traced value)
+    settle_mjx(cell, f, q, a, s, wcfg, max_steps=wcfg.settle_check_every, rest_speed_m_s=-1.0)
     t_first = time.perf_counter() - t0
     t0 = time.perf_counter()
     settle_mjx(cell, f, q, a, s, wcfg, max_steps=nstep, rest_speed_m_s=-1.0)
@@ -135,14 +135,14 @@ def main(cfg: Any, args: Any) -> int:
         batches, nstep, n_base = (8,), 50, 8
         levers: list[dict] = []
     else:
-        batches, nstep, n_base = (1024, 4096, 16384), 200, 256
+        batches, nstep, n_base = (1024, 4096, 16384), 100, 256
         levers = [
-            dict(max_geom_pairs=-1, max_contact_points=-1),
             dict(max_geom_pairs=32, max_contact_points=64),
-            dict(max_geom_pairs=64, max_contact_points=128),
             dict(solver_iterations=2, ls_iterations=2),
-            dict(solver_iterations=8, ls_iterations=8),
             dict(timestep_s=0.006),
+            dict(max_geom_pairs=64, max_contact_points=128),
+            dict(solver_iterations=8, ls_iterations=8),
+            dict(max_geom_pairs=-1, max_contact_points=-1),  # last: slow and memory-hungry
         ]
     # validity and the levers settle one batch of the smallest size: no extra compilations
     n_valid = batches[0]
@@ -151,6 +151,31 @@ def main(cfg: Any, args: Any) -> int:
     nthread = os.cpu_count() or 1
     figures: dict = {}
     extra: dict = {"levers": []}
+    ratios: dict = {}
+    config = {
+        "quick": quick,
+        "n_objects": w.n_objects,
+        "n_slots": w.n_slots,
+        "batches": list(batches),
+        "nstep": nstep,
+        "validity_scenes": n_valid,
+        "host_threads": nthread,
+        "max_geom_pairs": w.max_geom_pairs,
+        "max_contact_points": w.max_contact_points,
+        "solver_iterations": w.solver_iterations,
+        "ls_iterations": w.ls_iterations,
+        "timestep_s": w.timestep_s,
+        "settle_steps": w.settle_steps,
+    }
+
+    def save(stage: str) -> Any:  # after every part: a run cut short keeps what it measured
+        best = figures.get("mjx_world_steps_per_s_best", 0.0)
+        if best and figures.get("c_world_steps_per_s"):
+            ratios["mjx_vs_mujoco_c"] = best / figures["c_world_steps_per_s"]
+        extra["last_stage"] = stage
+        print(f"bench world: {stage} at {time.perf_counter() - t_start:.0f} s", flush=True)
+        return write_bench("world", figures, ratios, config, out_dir=args.out, extra=extra)
+
     # settled piles (contact-rich) as the timing state, from MuJoCo C
     cell, init, fields, qpos0 = _scenes(cfg, n_base, seed=w.seed)
     t0 = time.perf_counter()
@@ -158,6 +183,7 @@ def main(cfg: Any, args: Any) -> int:
     figures["c_settle_scenes_per_s"] = n_base / (time.perf_counter() - t0)
     piles = res_c.qpos
     figures["c_world_steps_per_s"] = step_rate_c(cell, fields, piles, nstep, nthread)
+    save(f"mujoco_c: {figures['c_world_steps_per_s']:.4g} world-steps/s")
     best = 0.0
     for b in batches:
         try:
@@ -167,28 +193,24 @@ def main(cfg: Any, args: Any) -> int:
                 raise
             figures[f"mjx_world_steps_per_s_b{b}"] = 0.0
             extra.setdefault("oom_batches", []).append(b)
+            save(f"mjx b{b}: out of memory")
             continue
         figures[f"mjx_world_steps_per_s_b{b}"] = rate
         figures[f"mjx_first_call_s_b{b}"] = t_first
-        if rate > best:
-            best, best_b = rate, b
-    figures["mjx_world_steps_per_s_best"] = best
-    # full drop-and-settle throughput at the best batch (scenes tiled from the base set)
-    if best > 0:
-        bb = best_b
-        f, q = _tile_fields(fields, bb), _tile(qpos0, bb)
-        a, s = _tile(init.active, bb), _tile(init.obj_scale, bb)
-        t0 = time.perf_counter()
-        settle_mjx(cell, f, q, a, s, w)
-        figures["settle_scenes_per_s"] = bb / (time.perf_counter() - t0)
-    else:
-        figures["settle_scenes_per_s"] = figures["c_settle_scenes_per_s"]
-    # validity: MJX vs C from the same initial states
+        best = max(best, rate)
+        figures["mjx_world_steps_per_s_best"] = best
+        save(f"mjx b{b}: {rate:.4g} world-steps/s")
+    # validity: MJX vs C from the same initial states, a full drop-and-settle in both at the
+    # first batch size (its program is compiled already); it also gives the settle throughput
     cell_v, init_v, fields_v, q_v = _scenes(cfg, n_valid, seed=w.seed + 1)
     rc = settle_c(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w, nthread)
+    t0 = time.perf_counter()
     rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w)
+    figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
+    figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
     val = validity(cell_v, init_v, rm, rc)
     figures.update({f"validity_{k}": v for k, v in val.items()})
+    save("validity")
     # levers: each setting's MJX rate and validity at the smallest batch (one compile each)
     b_lever = batches[0]
     for lev in levers:
@@ -211,25 +233,10 @@ def main(cfg: Any, args: Any) -> int:
                 raise
             row["oom"] = True
         extra["levers"].append(row)
-    ratios = {"mjx_vs_mujoco_c": best / max(figures["c_world_steps_per_s"], 1e-9)}
-    config = {
-        "quick": quick,
-        "n_objects": w.n_objects,
-        "n_slots": w.n_slots,
-        "batches": list(batches),
-        "nstep": nstep,
-        "validity_scenes": n_valid,
-        "host_threads": nthread,
-        "max_geom_pairs": w.max_geom_pairs,
-        "max_contact_points": w.max_contact_points,
-        "solver_iterations": w.solver_iterations,
-        "ls_iterations": w.ls_iterations,
-        "timestep_s": w.timestep_s,
-        "settle_steps": w.settle_steps,
-    }
-    path = write_bench("world", figures, ratios, config, out_dir=args.out, extra=extra)
+        save(f"lever {lev}")
+    path = save("all")
     rows = [(k, float(v)) for k, v in figures.items()] + [
-        ("ratio mjx_vs_mujoco_c", ratios["mjx_vs_mujoco_c"])
+        ("ratio mjx_vs_mujoco_c", ratios.get("mjx_vs_mujoco_c", 0.0))
     ]
     for r in extra["levers"]:
         rows.append(

@@ -84,6 +84,29 @@ def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any =
     return Clusters(centers_m=c, mask=cmask, counts=xp.astype(counts, xp.int32), ok=ok)
 
 
+def cap_points(points_m: Any, mask: Any, m: int) -> tuple[Any, Any]:
+    """At most ``m`` of the masked points, evenly spaced in index order: ((m, 3), (m,) mask).
+
+    With n masked points, the r-th (0-based) is kept when ⌊(r+1)·m/n⌋ > ⌊r·m/n⌋ (all of them
+    when n ≤ m): exactly min(n, m) points, spread over the whole set. Integer arithmetic and a
+    searchsorted gather, so NumPy and JAX keep the same points. ``m`` ≤ 0 or ≥ P: unchanged.
+    """
+    xp = xp_of(points_m, mask)
+    n_pts = int(mask.shape[0])
+    if m <= 0 or m >= n_pts:
+        return points_m, mask
+    mi = xp.astype(xp.asarray(mask, dtype=xp.bool), xp.int32)
+    rank = xp.cumsum(mi) - mi  # 0-based rank among the masked points
+    n = xp.sum(mi)
+    nn = xp.maximum(n, 1)
+    keep = (mi > 0) & (((rank + 1) * m) // nn > (rank * m) // nn)
+    keep = keep | ((mi > 0) & (n <= m))
+    ck = xp.cumsum(xp.astype(keep, xp.int32))
+    slots = xp.arange(m, dtype=ck.dtype)
+    idx = xp.clip(xp.searchsorted(ck, slots, side="right"), 0, n_pts - 1)
+    return xp.take(points_m, idx, axis=0), slots < ck[-1]
+
+
 def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
     """k-means over the candidates of ``state``, on the static ``keep_frac`` thinning.
 
@@ -97,9 +120,10 @@ def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
     lo, hi = workspace_bounds(cfg.world)
     fb = f32(xp, (lo + hi) / 2.0)
     thin = xp.asarray(s.thin_idx)
-    cl = kmeans(
-        xp.take(pts, thin, axis=0), xp.take(mask, thin, axis=0), draws, cfg.fusion.kmeans_iters, fb
+    kp, km = cap_points(
+        xp.take(pts, thin, axis=0), xp.take(mask, thin, axis=0), int(cfg.fusion.kmeans_points)
     )
+    cl = kmeans(kp, km, draws, cfg.fusion.kmeans_iters, fb)
     mf = xp.astype(mask, xp.float32)
     n_all = xp.sum(mf)
     mean_all = xp.sum(pts * mf[:, None], axis=0) / xp.maximum(n_all, 1.0)
@@ -114,4 +138,4 @@ def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
     )
 
 
-__all__ = ["Clusters", "kmeans", "cluster_candidates"]
+__all__ = ["Clusters", "kmeans", "cap_points", "cluster_candidates"]
