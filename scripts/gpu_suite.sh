@@ -14,6 +14,6 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
 for spec in "$@"; do
   IFS=: read -r name secs ovr <<< "$spec"; secs=${secs:-300}
   echo "=== bench $name (limit ${secs}s) ${ovr} $(date -u +%T)"
-  timeout "$secs" python3 -m rfusion_jax.cli bench "$name" --out "$out" ${ovr//,/ } > "$out/$name.log" 2>&1
+  timeout "$secs" python3 -m rfusion_jax.cli bench "$name" ${ovr//,/ } --out "$out" > "$out/$name.log" 2>&1
   echo "rc=$? $(date -u +%T)"; grep -v -i warning "$out/$name.log" | tail -25
 done

@@ -190,7 +190,7 @@ def main(cfg: Any, args: Any) -> int:
     policy_path = Path(args.out or "bench/results") / f"train-policy-{device_slug()}.npz"
     export_policy(policy_path, params, cfg, env, obs_mask=tr.obs_mask)
     print(f"bench train: policy -> {policy_path}", flush=True)
-    seeds = _seeds_wall(cfg, env, n_chunks=1 if quick else 2, tr1=tr)
+    seeds = _seeds_wall(cfg, env, n_chunks=1, tr1=tr)
     figures = {
         "wall_s_to_target": wall_to_target,
         "target_reached": float(reached),
