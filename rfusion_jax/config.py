@@ -467,6 +467,11 @@ class EnvConfig:
     pregrasp_height_m: float = _f(0.15, "grasp point: estimate raised by this (m)", 0.0, 1.0)
     rotation_step_deg: float = _f(30.0, "orientation module rotation step (deg)", 1.0, 180.0)
     max_rotations: int = _f(6, "rotations per vantage point before moving on", 0, 36)
+    rf_only: bool = _f(
+        False,
+        "localize from RF alone (trilateration over the workspace, no vision candidates): "
+        "the RL-no-vision ablation (§9.2b); train it with train.feature_mask=rf_only",
+    )
 
     def validate(self) -> None:
         _check_len("env.action_extent_m", self.action_extent_m, 3)

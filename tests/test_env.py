@@ -216,3 +216,45 @@ def test_batched_auto_reset_equals_vmapped_auto_reset():
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert np.asarray(a[1]).sum() > 16  # episodes ended, several at once
+
+
+def test_rf_only_env_localizes_without_vision(env_cfg, small_bank, small_cell):
+    """``env.rf_only`` (RL-no-vision): each estimate is plain trilateration from the previous
+    estimate and the workspace starts, blind to the fusion candidates; the RF-visual env on the
+    same scene, poses and draws measures the same ranges but localizes otherwise."""
+    import dataclasses
+
+    from rfusion_jax import fusion
+    from rfusion_jax.env.cpu_reference import CpuReferenceEnv
+
+    cfg_rf = env_cfg.replace(env=dataclasses.replace(env_cfg.env, rf_only=True))
+    ref = CpuReferenceEnv(env_cfg, small_bank, small_cell, n_threads=1)
+    ref_rf = CpuReferenceEnv(cfg_rf, small_bank, small_cell, n_threads=1)
+    ws = fusion.workspace_starts(cfg_rf)
+    checked, differs = 0, 0
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        d, *_ = ref.reset(np.random.default_rng(seed))
+        d_rf, *_ = ref_rf.reset(np.random.default_rng(seed))
+        for _ in range(5):
+            prev, prev_ok = d_rf.estimate_m, d_rf.estimate_ok
+            a, draws = int(rng.integers(75)), ref.draws(rng)
+            d, _, _, done, _ = ref.move(d, a, draws)
+            d_rf, _, _, done_rf, _ = ref_rf.move(d_rf, a, draws)
+            np.testing.assert_array_equal(d.hist_range_m, d_rf.hist_range_m)
+            want = fusion.locate(
+                d_rf.hist_tx_m,
+                d_rf.hist_rx_m,
+                d_rf.hist_range_m,
+                d_rf.hist_valid,
+                np.concatenate([np.asarray(prev, np.float32)[None], ws]),
+                np.concatenate([[bool(prev_ok)], np.ones(len(ws), bool)]),
+                cfg_rf,
+            )
+            np.testing.assert_allclose(d_rf.estimate_m, want.pos_m, atol=1e-6)
+            assert np.isfinite(d_rf.estimate_m).all()
+            checked += 1
+            differs += int(np.abs(d.estimate_m - d_rf.estimate_m).max() > 1e-4)
+            if bool(done) or bool(done_rf):
+                break
+    assert checked >= 8 and differs >= 1
