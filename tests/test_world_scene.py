@@ -90,3 +90,30 @@ def test_bad_world_config_is_clear():
         build_cell(load_config(overrides=["world.object_types=[teapot]"]))
     with pytest.raises(ConfigError, match="world.drop_height_m"):
         load_config(overrides=["world.drop_height_m=[0.5, 0.1]"])
+
+
+def test_obb_overlap_matches_sampled_points():
+    """The vectorized separating-axis test: boxes sharing a sampled interior point overlap,
+    boxes it calls disjoint share none; parallel axes (degenerate cross products) included."""
+    from scipy.spatial.transform import Rotation
+
+    from rfusion_jax.world.sampling import obb_overlap
+
+    rng = np.random.default_rng(3)
+    for t in range(20):
+        n = 12
+        R = Rotation.random(random_state=t).as_matrix()
+        Rs = Rotation.random(n, random_state=100 + t).as_matrix()
+        Rs[:3] = R
+        c, cs = rng.uniform(-0.05, 0.05, 3), rng.uniform(-0.08, 0.08, (n, 3))
+        h, hs = rng.uniform(0.01, 0.04, 3), rng.uniform(0.01, 0.04, (n, 3))
+        got = obb_overlap(c, R, h, cs, Rs, hs)
+        p = c + (rng.uniform(-1, 1, (4000, 3)) * h) @ R.T  # points inside the first box
+        for j in range(n):
+            local = (p - cs[j]) @ Rs[j]
+            shared = np.all(np.abs(local) <= hs[j], axis=-1).any()
+            if shared:
+                assert got[j]
+            if not got[j]:
+                assert not shared
+    assert obb_overlap(c, R, h, cs[:0], Rs[:0], hs[:0]).shape == (0,)

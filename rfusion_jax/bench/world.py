@@ -116,7 +116,10 @@ def mjx_rate(
 
 
 def main(cfg: Any, args: Any) -> int:
-    """Run the world benchmark (``--quick``: a tiny cell on CPU) and write its JSON."""
+    """Run the world benchmark (``--quick``: a tiny cell) and write its JSON. On a CPU the
+    full cell runs at one batch of 256 worlds (≥ 200 validity scenes), no levers."""
+    import jax
+
     from rfusion_jax.common import device_name, enable_compilation_cache
     from rfusion_jax.world.piles import settle_mjx
     from rfusion_jax.world.settle_c import settle_c, step_rate_c
@@ -134,6 +137,9 @@ def main(cfg: Any, args: Any) -> int:
         )
         batches, nstep, n_base = (8,), 50, 8
         levers: list[dict] = []
+    elif jax.default_backend() == "cpu":  # the full 35-object cell, one CPU-sized batch
+        batches, nstep, n_base = (256,), 50, 256
+        levers = []
     else:
         batches, nstep, n_base = (1024, 4096, 16384), 100, 256
         levers = [

@@ -56,12 +56,17 @@ def _policy_path(cfg: Any) -> str:
 
 def _config_drift(cfg: Any, meta: dict) -> list[str]:
     """Sections whose values differ between the policy's training config and this one."""
+    from rfusion_jax.config import load_config
+
     tc = meta.get("config") or {}
     now = cfg.to_dict()
+    base = load_config().to_dict()  # a key newer than the policy file holds its default there
     out = []
     for sec in ("env", "fusion", "rf", "camera", "tool"):
-        if sec in tc and tc[sec] != now[sec]:
-            keys = sorted(k for k in now[sec] if tc[sec].get(k) != now[sec][k])
+        if sec not in tc:
+            continue
+        keys = sorted(k for k in now[sec] if tc[sec].get(k, base[sec].get(k)) != now[sec][k])
+        if keys:
             out.append(f"{sec}: {', '.join(keys)}")
     return out
 

@@ -66,19 +66,17 @@ def obb_overlap(
     n = cs.shape[0]
     if n == 0:
         return np.zeros(0, bool)
-    axes = [np.broadcast_to(R[:, i], (n, 3)) for i in range(3)]
-    axes += [Rs[:, :, j] for j in range(3)]
-    axes += [np.cross(R[:, i], Rs[:, :, j]) for i in range(3) for j in range(3)]
-    d = cs - c
-    sep = np.zeros(n, bool)
-    for a in axes:
-        norm = np.linalg.norm(a, axis=-1)
-        ok = norm > 1e-9
-        a = a / np.where(ok, norm, 1.0)[:, None]
-        ra = np.abs(a @ R) @ h
-        rb = np.sum(np.abs(np.einsum("ni,nij->nj", a, Rs)) * hs, -1)
-        sep |= ok & (np.abs(np.sum(d * a, -1)) > ra + rb)
-    return ~sep
+    A = np.broadcast_to(R.T, (n, 3, 3))  # rows: this box's axes
+    B = np.swapaxes(Rs, 1, 2)  # rows: the other boxes' axes
+    cross = np.cross(A[:, :, None, :], B[:, None, :, :]).reshape(n, 9, 3)
+    axes = np.concatenate([A, B, cross], axis=1)  # (n, 15, 3): the 15 candidate axes
+    norm = np.linalg.norm(axes, axis=-1)
+    ok = norm > 1e-9
+    axes = axes / np.where(ok, norm, 1.0)[..., None]
+    ra = np.abs(axes @ R) @ h  # (n, 15) projected half-extent of this box
+    rb = np.sum(np.abs(axes @ Rs) * hs[:, None, :], -1)  # ... and of each other box
+    dist = np.abs(np.einsum("nki,ni->nk", axes, cs - c))
+    return ~np.any(ok & (dist > ra + rb), axis=1)
 
 
 def place_drops(
