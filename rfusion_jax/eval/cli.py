@@ -270,6 +270,7 @@ def main(cfg: Any, args: Any) -> int:
         "wall_s_total": time.perf_counter() - t0,
         "wall_s": suite["wall_s"],
         "config_path": getattr(args, "config", None),
+        "overrides": list(getattr(args, "overrides", []) or []),
         "jax": jax.__version__,
         "n_scenes": int(bank.n_scenes),
     }

@@ -305,8 +305,9 @@ def render_markdown(
     L.append("## Differences from the paper, and why\n")
     L += [f"- {n}\n" for n in notes] or ["- none noted\n"]
     L.append("\n## How this was run\n")
+    cmd = ["rfusion eval --config", str(meta.get("config_path")), *meta.get("overrides", [])]
     L.append(
-        f"`rfusion eval --config {meta.get('config_path')}` · wall time per run: "
+        f"`{' '.join(cmd)}` · wall time per run: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in meta.get("wall_s", {}).items())
         + "\n"
     )
