@@ -8,13 +8,17 @@ back to back in the same run, after both programs are compiled:
   blocked on the results), 16 variants ÷ 1;
 * ``ratios.sixteen_vs_one_wall_end_to_end``: ``sweep_cli.run_group`` end to end (compile,
   per-variant metrics and checkpoints, export, held-out evaluation), 16 ÷ 1;
+* ``figures.max_abs_success_diff_vs_alone`` (beside ``success_diff_sampling_se``) and the
+  median error / travel differences: the same 4 pairs evaluated greedily on
+  ``train.eval_episodes`` held-out episodes (same keys): equal in distribution even where the
+  trajectories part ways;
 * ``figures.actions_equal_frac_vs_alone``: for 4 of the vmapped variants vs the same variant
   trained alone (same seed, same lr), the fraction of identical actions in the replay buffer
   (1.0: the same trajectories); ``max_param_diff_vs_alone`` (and ÷ lr) the largest |Δ| of
   their parameters: vmapped ops reorder float sums (≈1e-6), and Adam lifts that noise to up
   to ≈ lr per update where a gradient is ≈ 0, so compare it with lr × updates, not with 0.
 
-``--quick``: a small world, 4 envs, 3 chunks of 32 env steps and no held-out evaluation, for a
+``--quick``: a small world, 4 envs, 3 chunks of 32 env steps and 8 held-out episodes, for a
 CPU smoke run (compiling the real env dominates there).
 """
 
@@ -47,7 +51,7 @@ QUICK = [
     "train.min_buffer=16",
     "train.batch_size=16",
     "train.hidden=[64,64]",
-    "train.eval_episodes=0",
+    "train.eval_episodes=8",
     "train.n_devices=1",
     "train.out_dir=runs/bench-sweep-quick",
 ]
@@ -107,7 +111,7 @@ def main(cfg: Any, args: Any) -> int:
     cfg = load_config(data=cfg.to_dict(), overrides=[f"train.total_steps={total}"])
     out = Path(cfg.train.out_dir)
     t0 = time.perf_counter()
-    env, _ = default_envs(cfg, out / "banks" / env_key(cfg))  # where run_group looks
+    env, eval_env = default_envs(cfg, out / "banks" / env_key(cfg))  # where run_group looks
     bank_s = time.perf_counter() - t0
 
     variants = _variants(cfg, out / "program")
@@ -119,8 +123,37 @@ def main(cfg: Any, args: Any) -> int:
     fig.update(r1)
     fig.update(r16)
     diff, diff_lr, same = 0.0, 0.0, 1.0
+    # held-out greedy evaluation of each compared pair: where float reordering under vmap
+    # has made trajectories part ways (accelerators), the results must still agree in
+    # distribution: |Δ success| against its sampling noise, |Δ median error|, |Δ travel|
+    n_ev = int(cfg.train.eval_episodes)
+    roll = None
+    if eval_env is not None and n_ev > 0:
+        from rfusion_jax.agents.evaluate import (
+            greedy_policy,
+            make_rollout,
+            max_episode_steps,
+            summarize,
+        )
+
+        roll = make_rollout(
+            eval_env, greedy_policy(tr1.q_values), n_ev, max_episode_steps(eval_env, cfg)
+        )
+        key_ev = jax.random.PRNGKey(cfg.eval.seed)
+    dev: dict = {"success": 0.0, "error_cm_median": 0.0, "travel_m_median": 0.0, "se": 0.0}
     for i in (0, 5, 10, 15):  # each of 4 vmapped variants vs the same variant alone
         si = s1 if i == 0 else _program_wall(tr1, variants[i : i + 1], chunks)[1]
+        if roll is not None:
+            ev = [
+                summarize(roll(jax.tree.map(lambda x, j=j: x[j], st.params), key_ev))
+                for st, j in ((s16, i), (si, 0))
+            ]
+            p = 0.5 * (ev[0].get("success_mean", 0.0) + ev[1].get("success_mean", 0.0))
+            dev["se"] = max(dev["se"], float(np.sqrt(2 * p * (1 - p) / n_ev)))
+            for k, f in (("success", "success_mean"), ("travel_m_median", "travel_m_median")):
+                dev[k] = max(dev[k], abs(ev[0].get(f, 0.0) - ev[1].get(f, 0.0)))
+            d_err = 100 * abs(ev[0].get("error_m_median", 0.0) - ev[1].get("error_m_median", 0.0))
+            dev["error_cm_median"] = max(dev["error_cm_median"], d_err)
         for a, b in zip(jax.tree.leaves(s16.params), jax.tree.leaves(si.params), strict=True):
             d = float(np.max(np.abs(np.asarray(a[i]) - np.asarray(b[0]))))
             diff, diff_lr = max(diff, d), max(diff_lr, d / variants[i].cfg.train.lr)
@@ -131,6 +164,12 @@ def main(cfg: Any, args: Any) -> int:
     fig["actions_equal_frac_vs_alone"] = same
     fig["max_param_diff_vs_alone"] = diff
     fig["max_param_diff_over_lr_vs_alone"] = diff_lr
+    if roll is not None:
+        fig["eval_episodes_per_variant"] = float(n_ev)
+        fig["max_abs_success_diff_vs_alone"] = dev["success"]
+        fig["success_diff_sampling_se"] = dev["se"]  # SE of a difference of two such rates
+        fig["max_abs_median_error_cm_diff_vs_alone"] = dev["error_cm_median"]
+        fig["max_abs_median_travel_m_diff_vs_alone"] = dev["travel_m_median"]
     del s1, s16
     ratios = {"sixteen_vs_one_wall": fig[f"wall_s_{N_VARIANTS}"] / fig["wall_s_1"]}
     steps = chunks * sizes.env_steps_per_chunk
