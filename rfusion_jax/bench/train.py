@@ -148,7 +148,9 @@ def main(cfg: Any, args: Any) -> int:
     roll = make_rollout(
         eval_env, greedy_policy(tr.q_values), n_eval, max_episode_steps(eval_env, cfg)
     )
-    eval_every = max(1, tr.sizes.n_chunks // 8)
+    # evaluations bound the time-to-target's resolution: an accelerator evaluates 1000 episodes
+    # in about a second, a CPU in about half a minute
+    eval_every = max(1, tr.sizes.n_chunks // (8 if jax.default_backend() == "cpu" else 32))
     reached, wall_to_target, steps_to_target, ev, train_s = False, -1.0, -1, None, 0.0
     first_chunk_s = 0.0
     history = []
