@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Callable
 
@@ -95,8 +96,21 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+_OVERRIDE = re.compile(r"^[A-Za-z_]\w*(\.\w+)+=")
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse the command line; dotted overrides (``section.key=value``) may stand anywhere,
+    before or after the options (argparse alone takes them only right after the positionals)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    over = [t for t in argv if _OVERRIDE.match(t)]
+    args = build_parser().parse_args([t for t in argv if not _OVERRIDE.match(t)])
+    args.overrides = list(getattr(args, "overrides", None) or []) + over
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse(argv)
     try:
         cfg = load_config(args.config, args.overrides)
     except ConfigError as e:

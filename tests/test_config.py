@@ -63,3 +63,13 @@ def test_shipped_configs_load():
     assert files
     for p in files:
         load_config(p)
+
+
+def test_cli_overrides_stand_anywhere():
+    from rfusion_jax.cli import parse
+
+    a = parse(["bench", "sweep", "--config", "c.yaml", "world.n_scenes=8", "--out", "o", "x.y=1"])
+    assert (a.name, a.config, a.out) == ("sweep", "c.yaml", "o")
+    assert a.overrides == ["world.n_scenes=8", "x.y=1"]
+    b = parse(["eval", "eval.policy=runs/a=b", "--config", "p.yaml"])
+    assert b.overrides == ["eval.policy=runs/a=b"] and b.config == "p.yaml"
