@@ -73,3 +73,15 @@ def test_cli_overrides_stand_anywhere():
     assert a.overrides == ["world.n_scenes=8", "x.y=1"]
     b = parse(["eval", "eval.policy=runs/a=b", "--config", "p.yaml"])
     assert b.overrides == ["eval.policy=runs/a=b"] and b.config == "p.yaml"
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text().splitlines()
+    i = next(k for k, line in enumerate(readme) if line.startswith("# set up + tests"))
+    ci = [ln for ln in (root / ".ci" / "run").read_text().splitlines() if ln.startswith("python3")]
+    assert ci == [readme[i + 1]]
+    j = next(k for k, line in enumerate(readme) if line.startswith("# set up + main job"))
+    assert readme[j + 1].endswith("rfusion train --config configs/train/default.yaml")
