@@ -189,7 +189,7 @@ def main(cfg: Any, args: Any) -> int:
     from rfusion_jax.export import export_policy
 
     params = jax.tree.map(lambda x: x[0], state.params)
-    policy_path = Path(args.out or "bench/results") / f"train-policy-{device_slug()}.npz"
+    policy_path = Path(args.out) / f"train-policy-{device_slug()}.npz"
     export_policy(policy_path, params, cfg, env, obs_mask=tr.obs_mask)
     print(f"bench train: policy -> {policy_path}", flush=True)
     seeds = _seeds_wall(cfg, env, n_chunks=1, tr1=tr)

@@ -225,13 +225,10 @@ def visit(
     h_val = at_set(xp, data.hist_valid, i, valid) & taken
     n_distinct = fusion.count_distinct(h_tool, taken, float(cfg.fusion.stop_same_point_m))
     clusters = fusion.cluster_candidates(fstate, cfg, km_draws)
-    if ec.rf_only:  # RL-no-vision: trilateration alone, from the previous estimate + the grid
-        ws = xp.asarray(fusion.workspace_starts(cfg), dtype=f32)
-        starts = xp.concat([xp.asarray(data.estimate_m, dtype=f32)[None, :], ws], axis=0)
-        smask = xp.concat(
-            [xp.asarray(data.estimate_ok, dtype=bool)[None], xp.ones((ws.shape[0],), dtype=bool)]
+    if ec.rf_only:  # RL-no-vision: trilateration alone
+        est = fusion.locate_rf(
+            h_tx, h_rx, h_rng, h_val, cfg, prev_m=data.estimate_m, prev_ok=data.estimate_ok
         )
-        est = fusion.locate(h_tx, h_rx, h_rng, h_val, starts, smask, cfg)
     else:
         est = fusion.locate_fused(
             h_tx,

@@ -44,6 +44,7 @@ from rfusion_jax.fusion.locate import (
     count_distinct,
     locate,
     locate_fused,
+    locate_rf,
     stop_rule,
     workspace_starts,
 )
@@ -79,6 +80,7 @@ __all__ = [
     "layout_meta",
     "locate",
     "locate_fused",
+    "locate_rf",
     "observe",
     "outlier_tail_prob",
     "rf_dop",

@@ -99,8 +99,7 @@ def cap_points(points_m: Any, mask: Any, m: int) -> tuple[Any, Any]:
     rank = xp.cumsum(mi) - mi  # 0-based rank among the masked points
     n = xp.sum(mi)
     nn = xp.maximum(n, 1)
-    keep = (mi > 0) & (((rank + 1) * m) // nn > (rank * m) // nn)
-    keep = keep | ((mi > 0) & (n <= m))
+    keep = (mi > 0) & (((rank + 1) * m) // nn > (rank * m) // nn)  # every point when n ≤ m
     ck = xp.cumsum(xp.astype(keep, xp.int32))
     slots = xp.arange(m, dtype=ck.dtype)
     idx = xp.clip(xp.searchsorted(ck, slots, side="right"), 0, n_pts - 1)

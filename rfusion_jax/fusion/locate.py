@@ -13,6 +13,7 @@ always finite.
 ``locate_fused`` is the RF-visual version: starts at the cluster centers (and the previous
 estimate), box = the candidates' bounding box, then the height is limited to the candidate
 columns around the estimate (the tag lies between the table and the observed surface).
+``locate_rf`` is RF alone (the RL-no-vision ablation): the same starts without the clusters.
 """
 
 from __future__ import annotations
@@ -219,6 +220,37 @@ def column_height_range(pos_m: Any, mask: Any, cfg: Any, radius: int = 2) -> tup
     return zlo, zhi
 
 
+def _with_starts(xp: Any, starts: Any, smask: Any, prev_m: Any, prev_ok: Any, cfg: Any) -> tuple:
+    """``starts`` (S, 3) / ``smask`` (S,) followed by the previous estimate (when given) and
+    the workspace starts: the multi-start set of both localizers."""
+    starts, smask = f32(xp, starts), xp.asarray(smask, dtype=xp.bool)
+    if prev_m is not None:
+        pm = xp.asarray(True if prev_ok is None else prev_ok, dtype=xp.bool)
+        starts = xp.concat([starts, f32(xp, prev_m)[None, :]], axis=0)
+        smask = xp.concat([smask, pm[None]], axis=0)
+    ws = f32(xp, workspace_starts(cfg))
+    starts = xp.concat([starts, ws], axis=0)
+    smask = xp.concat([smask, xp.ones((ws.shape[0],), dtype=xp.bool)], axis=0)
+    return starts, smask
+
+
+def locate_rf(
+    tx_m: Any,
+    rx_m: Any,
+    range_m: Any,
+    valid: Any,
+    cfg: Any,
+    prev_m: Any = None,
+    prev_ok: Any = None,
+) -> Estimate:
+    """RF-only localization (the RL-no-vision ablation, ``env.rf_only``): trilateration over
+    the workspace from the previous estimate and the workspace starts, no vision candidates."""
+    xp = xp_of(tx_m, range_m)
+    none = xp.zeros((0, 3), dtype=xp.float32)
+    starts, smask = _with_starts(xp, none, xp.zeros((0,), dtype=xp.bool), prev_m, prev_ok, cfg)
+    return locate(tx_m, rx_m, range_m, valid, starts, smask, cfg)
+
+
 def locate_fused(
     tx_m: Any,
     rx_m: Any,
@@ -235,14 +267,7 @@ def locate_fused(
     one rejected range, then the height is limited to the nearby candidate columns."""
     xp = xp_of(tx_m, range_m, state.vis, clusters.centers_m)
     lo, hi, anyc = candidate_box(state, cfg)
-    starts, smask = f32(xp, clusters.centers_m), clusters.mask
-    if prev_m is not None:
-        pm = xp.asarray(True if prev_ok is None else prev_ok, dtype=xp.bool)
-        starts = xp.concat([starts, f32(xp, prev_m)[None, :]], axis=0)
-        smask = xp.concat([smask, pm[None]], axis=0)
-    ws = f32(xp, workspace_starts(cfg))
-    starts = xp.concat([starts, ws], axis=0)
-    smask = xp.concat([smask, xp.ones((ws.shape[0],), dtype=xp.bool)], axis=0)
+    starts, smask = _with_starts(xp, clusters.centers_m, clusters.mask, prev_m, prev_ok, cfg)
     _, mask = candidates(state, cfg)
     e1 = locate(tx_m, rx_m, range_m, valid, starts, smask, cfg, lo, hi, cand_mask=mask)
     zlo, zhi = column_height_range(e1.pos_m, mask, cfg)
