@@ -19,7 +19,10 @@ from rfusion_jax import __version__
 
 
 def git_commit(short: bool = False) -> str:
-    """The code version: git sha of the checkout (``unknown`` outside a git checkout)."""
+    """The code version: git sha of the checkout (``unknown`` outside a git checkout).
+    ``RFUSION_COMMIT`` overrides it (a copied tree whose .git is not the commit it holds)."""
+    if os.environ.get("RFUSION_COMMIT"):
+        return os.environ["RFUSION_COMMIT"]
     here = Path(__file__).resolve().parent
     try:
         out = subprocess.run(
