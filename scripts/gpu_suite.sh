@@ -1,16 +1,11 @@
 #!/usr/bin/env bash
-# Run benchmarks on a GPU machine in one call: install the carried wheels (see
-# shared/gpu/fetch-wheels.sh), then `rfusion bench NAME` for each NAME given, each under its own
-# time limit (NAME:SECONDS, or NAME:SECONDS:key=value,key=value with config overrides), writing
-# JSON and logs to $OUT (or bench/results).
+# Run benchmarks on a GPU machine in one call: install the carried wheels (gpu_setup.sh),
+# then `rfusion bench NAME` for each NAME given, each under its own time limit (NAME:SECONDS,
+# or NAME:SECONDS:key=value,key=value with config overrides), writing JSON and logs to $OUT
+# (or bench/results).
 set -u
 out=${OUT:-bench/results}
-if [ -d .whl ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-  export PYTHONPATH=$PWD:/tmp/site
-fi
-export PYTHONUNBUFFERED=1 RFUSION_NO_PROGRESS=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
+source "$(dirname "$0")/gpu_setup.sh" || exit 1
 for spec in "$@"; do
   IFS=: read -r name secs ovr <<< "$spec"; secs=${secs:-300}
   echo "=== bench $name (limit ${secs}s) ${ovr} $(date -u +%T)"

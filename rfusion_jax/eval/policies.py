@@ -231,6 +231,10 @@ SAVED = (
     "hist_tool_m",
     "hist_est_m",
     "hist_est_ok",
+    "hist_tx_m",
+    "hist_rx_m",
+    "hist_range_m",
+    "hist_valid",
     "n_vantage",
     "n_distinct",
 )
