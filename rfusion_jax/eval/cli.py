@@ -44,11 +44,11 @@ def load_or_build_eval_bank(cfg: Any, out: Path, cell: Any) -> Any:
 def _policy_path(cfg: Any) -> str:
     if cfg.eval.policy:
         return cfg.eval.policy
-    shipped = Path(__file__).resolve().parents[2] / "policies" / "h200" / "policy.npz"
+    shipped = Path(__file__).resolve().parents[2] / "policies" / "h100" / "policy.npz"
     if shipped.exists():  # the GPU-trained policy the committed report evaluates
         return str(shipped)
     raise FileNotFoundError(
-        "eval.policy is empty and no shipped policy (policies/h200/policy.npz) exists: train "
+        "eval.policy is empty and no shipped policy (policies/h100/policy.npz) exists: train "
         "a policy (`rfusion train --config configs/train/paper.yaml train.out_dir=runs/paper`) "
         "and pass eval.policy=runs/paper"
     )
