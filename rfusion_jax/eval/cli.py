@@ -10,7 +10,6 @@ The evaluation scenes come from ``eval.bank`` or are built once (``eval.n_scenes
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -183,7 +182,11 @@ def replot(cfg: Any, out: Path) -> int:
     doc = json.loads(mj.read_text())
     meta = {**doc["meta"], "replot": True}
     notes = [n for n in doc["notes"] if not n.startswith("No figures: matplotlib")]
-    suite = {"raw": load_raw(res), "wall_s": meta.get("wall_s", {})}
+    suite = {
+        "raw": load_raw(res),
+        "wall_s": meta.get("wall_s", {}),
+        "device": meta.get("run_device", {}),
+    }
     path = write_report(out, suite, cfg, meta, notes)
     print(f"rfusion eval: report rebuilt in {path}")
     return 0
@@ -259,16 +262,16 @@ def main(cfg: Any, args: Any) -> int:
     ch = checks(t)
     notes += explain(t, ch, suite, cfg)
     trials = int(ec.n_trials)
-    commit = git_commit()
-    if commit == "unknown":  # a copy of the tree without .git (e.g. a GPU machine)
-        commit = os.environ.get("RFUSION_COMMIT", "unknown")
+    runs_on = sorted(set(suite["device"].values()))
     meta = {
-        "device": device_name(),
-        "commit": commit,
+        "device": " + ".join(runs_on) if runs_on else device_name(),
+        "commit": git_commit(),
         "date": now_iso(),
         "trials_per_cell": trials,
-        "wall_s_total": time.perf_counter() - t0,
+        "wall_s_total": float(sum(suite["wall_s"].values())),  # the runs, wherever they ran
+        "wall_s_this_call": time.perf_counter() - t0,
         "wall_s": suite["wall_s"],
+        "run_device": suite["device"],
         "config_path": getattr(args, "config", None),
         "overrides": list(getattr(args, "overrides", []) or []),
         "jax": jax.__version__,

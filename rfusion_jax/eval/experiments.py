@@ -107,14 +107,16 @@ def localize(
     use_init: np.ndarray | None = None,
     desc: str = "",
     keep_hist: bool = False,
+    batch_size: int | None = None,
 ) -> dict:
     """Localize trials (scene rows ``idx`` of ``tables``, targets, keys) with one policy kind,
     in batches of ``eval.batch_size`` (the last one padded); returns (n, ...) arrays plus the
     scene's tag pose (``tag_pos_m``, ``tag_axis``, ``tag_width_axis``) and ``scenario``.
-    The per-vantage-point histories (``hist_*``, (n, T, ...)) only with ``keep_hist``."""
+    The per-vantage-point histories (``hist_*``, (n, T, ...)) only with ``keep_hist``.
+    ``batch_size``: rows per jitted call (default ``eval.batch_size``; one compile per size)."""
     fn = ctx.localize_fn(env_name)
     n = int(np.asarray(idx).size)
-    b = int(ctx.cfg.eval.batch_size)
+    b = int(ctx.cfg.eval.batch_size if batch_size is None else batch_size)
     parts = []
     starts = list(range(0, n, b))
     for s in progress(starts, total=len(starts), desc=desc or f"localize {kind}"):
@@ -306,6 +308,9 @@ def run_table1(ctx: Context) -> dict:
     return out
 
 
+RELOC_BATCH = 64  # re-localizations per jitted call: a pick moves few targets at a time
+
+
 def retrieval_trials(
     ctx: Context,
     idx: np.ndarray,
@@ -337,18 +342,22 @@ def retrieval_trials(
                 from rfusion_jax.eval.retrieval import target_tags
 
                 return target_tags(live, _tgt) + horizontal_error(rng, _tgt.size, inject_m)
+            rows = np.flatnonzero(need)  # only the moved targets, in small batches
             loc = localize(
                 ctx,
                 _tables(ctx, live),
-                np.arange(_tgt.size),
-                _tgt,
-                trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size),
+                rows,
+                _tgt[rows],
+                trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size)[jnp.asarray(rows)],
                 "rfusion",
-                init_pos_m=view_m.astype(np.float32),
-                use_init=need,
+                init_pos_m=view_m[rows].astype(np.float32),
+                use_init=np.ones(rows.size, bool),
                 desc="re-localize",
+                batch_size=min(b, RELOC_BATCH),
             )
-            return loc["estimate_m"]
+            est = np.zeros((_tgt.size, 3), np.float32)
+            est[rows] = loc["estimate_m"]
+            return est
 
         out = retrieve(
             cfg,
@@ -398,16 +407,18 @@ def run_suite(
 
     ``cache_dir``: each finished run is saved there as ``run-NAME.npz`` (+ ``.json`` with
     ``fingerprint`` and its wall time) and reused by a later call with the same fingerprint,
-    so a long suite can span several shorter calls (``eval.resume``)."""
+    so a long suite can span several shorter calls (``eval.resume``), also on other machines:
+    each run keeps the device it ran on (``device``: {run name: device})."""
     import json
     from pathlib import Path
 
-    from rfusion_jax.common import atomic_write
+    from rfusion_jax.common import atomic_write, device_name
     from rfusion_jax.eval.report import load_raw, save_raw
 
     exps = set(experiments)
     raw: dict = {}
     wall: dict = {}
+    where: dict = {}
 
     def timed(name, fn):
         if cache_dir is not None:
@@ -417,13 +428,16 @@ def run_suite(
                 if doc.get("fingerprint") == fingerprint:
                     raw[name] = load_raw(npz)[name]
                     wall[name] = float(doc.get("wall_s", 0.0))
+                    where[name] = str(doc.get("device", "unknown"))
                     return
         t0 = time.perf_counter()
         raw[name] = fn(ctx)
         wall[name] = time.perf_counter() - t0
+        where[name] = device_name()
         if cache_dir is not None:
             save_raw(npz, {"raw": {name: raw[name]}})
-            atomic_write(man, json.dumps({"fingerprint": fingerprint, "wall_s": wall[name]}))
+            doc = {"fingerprint": fingerprint, "wall_s": wall[name], "device": where[name]}
+            atomic_write(man, json.dumps(doc))
 
     if exps & {"fig11", "fig12", "fig13", "fig14", "table2"}:
         timed("main", run_main)
@@ -441,7 +455,7 @@ def run_suite(
             return retrieval_trials(c, m["scene_idx"], m["estimate_m"], 300, desc="table2")
 
         timed("retrieval", _ret)
-    return {"raw": raw, "wall_s": wall}
+    return {"raw": raw, "wall_s": wall, "device": where}
 
 
 __all__ = [
