@@ -123,6 +123,7 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
             f"the rest; mean vantage points {rf['vantage_points'].mean():.1f}). The tail comes "
             "from episodes that stop (or run out) with a wrong estimate, not from the noise "
             "core; the noise stays at its calibration (p90 round trip = δ)."
+            + _geometry_note(t, arr)
         )
     if rf is not None and any(k.startswith("median travel") for k in failed):
         notes.append(
@@ -141,13 +142,61 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
             "from an estimate more than 5 cm off (the mask then misses the target)."
         )
     if any(k.startswith("w/o rotation") for k in failed):
-        notes.append(
-            "Without rotation some 60-120° tags still localize: with the tag turned in "
-            "the horizontal plane, its dipole is not orthogonal to the antennas at "
-            "every vantage point (geometry changes the angle), and SNR margins set by "
-            "rf.snr_ref_db leave some links above 3 dB."
-        )
+        notes.append(rotation_note(cfg, suite))
     return notes
+
+
+def _geometry_note(t: dict, arr: dict | None) -> str:
+    """The same ranging with more, wider-spread vantage points: the array and 13 points."""
+    out = ""
+    if arr is not None:
+        e = np.asarray(arr["error_m"])
+        out += (
+            f" The 9-point array (55 × 40 cm) reaches a median of {np.median(e) * 100:.2f} cm "
+            f"from the same ranging, and ends more than 5 cm off in {np.mean(e > 0.05):.0%} "
+            "of trials (tags it cannot read at 3 or more points)."
+        )
+    f8 = t.get("fig8")
+    if f8 and f8.get("error_cm"):
+        last = f8["error_cm"][-1]
+        out += (
+            f" Made to take all {f8['n'][-1]} vantage points, RFusion's policy reaches a "
+            f"median of {last['median']:.2f} cm (p90 {last['p90']:.1f} cm): it stops after a "
+            "few close vantage points, and the reward (ζ for any estimate inside the 5 cm "
+            "mask) does not pay for more accuracy than that."
+        )
+    return out
+
+
+def rotation_note(cfg: Any, suite: dict) -> str:
+    """Why 60-120° tags still localize without rotation: the measured share of valid vantage
+    points per angle, and the typical antenna-tag range against the SNR calibration's."""
+    t1 = suite["raw"].get("table1", {}).get("without_rotation", {})
+    parts = []
+    for ang, r in sorted(t1.items(), key=lambda kv: float(kv[0])):
+        vp = np.maximum(np.asarray(r["vantage_points"], np.float64), 1.0)
+        share = float(np.mean(np.asarray(r["valid_measurements"]) / vp))
+        parts.append(f"{float(ang):g}°: {share:.0%} valid, {float(np.mean(vp)):.1f} points")
+    text = (
+        "Without rotation some 60-120° tags still localize: the policy keeps measuring until "
+        "it has enough valid ranges (" + "; ".join(parts) + ")."
+    )
+    f13 = suite["raw"].get("fixed13")
+    if cfg is not None and f13 is not None and "hist_tx_m" in f13:
+        d = np.linalg.norm(f13["hist_tx_m"] - f13["tag_pos_m"][:, None, :], axis=-1)
+        med = float(np.median(d))
+        rc = cfg.rf
+        gain = 2 * 10.0 * float(rc.path_loss_exp) * np.log10(float(rc.ref_range_m) / med)
+        text += (
+            f" The antennas are a median {med:.2f} m from the tag in these scenes, not "
+            f"rf.ref_range_m = {rc.ref_range_m:g} m: an aligned tag there has "
+            f"{rc.snr_ref_db + gain:.1f} dB SNR instead of {rc.snr_ref_db:g} dB, so a 60° tag "
+            f"(6 dB polarization loss) keeps {rc.snr_ref_db + gain - 6.0:.1f} dB, above the "
+            f"{rc.snr_threshold_db:g} dB threshold. rf.ref_range_m was set from the training "
+            "scenes' standoff (§6.2, taller piles); recalibrating it to the §7 scenes' "
+            "standoff changes the env, so it needs a retrained policy."
+        )
+    return text
 
 
 def fingerprint(cfg: Any, policy_paths: list) -> str:
