@@ -242,6 +242,31 @@ def test_vmapped_resumed_variant_equals_it_trained_alone(local, tmp_path):
         np.testing.assert_allclose([a["return"], a["loss"]], [b["return"], b["loss"]], rtol=1e-4)
 
 
+def test_vmapped_variant_ignores_its_batch_mates(local, tmp_path):
+    """No cross-talk between vmapped variants: the same variant trained in another lane, beside
+    other learning rates and seeds, ends with bit-identical parameters. (Against a variant
+    trained alone only float rounding differs: another program, see the test above.)"""
+    import dataclasses
+
+    v = local["groups"][1][3]  # lane 3 of the sweep's second job
+    mates = [(0.01, 5), (0.0003, 7), (0.003, 9)]
+    cfgs = [v.cfg] + [
+        v.cfg.replace(train=dataclasses.replace(v.cfg.train, lr=lr, seed=sd)) for lr, sd in mates
+    ]
+    env = make_toy_env()
+    tr = dqn.make_train(v.cfg, env, n_agents=len(cfgs))
+    keys = jax.numpy.concatenate([dqn.agent_keys(c.train.seed, 1) for c in cfgs])
+    hp = dqn.stack_hparams(cfgs, tr.total_vec_steps)
+    moved = run_training(v.cfg, env, tmp_path, trainer=tr, hparams=hp, keys=keys)
+    full = jax.eval_shape(lambda: moved.state)
+    one = jax.tree.map(lambda x: jax.ShapeDtypeStruct((1, *x.shape[1:]), x.dtype), full)
+    swept, _ = ckpt.restore(ckpt.latest(Path(v.cfg.train.out_dir) / "checkpoints"), one)
+    for x, y in zip(
+        jax.tree.leaves(swept.params), jax.tree.leaves(moved.state.params), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(x)[0], np.asarray(y)[0])
+
+
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray")
