@@ -151,10 +151,17 @@ def _geometry_note(t: dict, arr: dict | None) -> str:
     out = ""
     if arr is not None:
         e = np.asarray(arr["error_m"])
+        bad = e > 0.05
+        few = np.asarray(arr["valid_measurements"]) < 3
         out += (
             f" The 9-point array (55 × 40 cm) reaches a median of {np.median(e) * 100:.2f} cm "
-            f"from the same ranging, and ends more than 5 cm off in {np.mean(e > 0.05):.0%} "
-            "of trials (tags it cannot read at 3 or more points)."
+            f"from the same ranging, and ends more than 5 cm off in {bad.mean():.0%} of trials"
+            + (
+                f" ({few[bad].mean():.0%} of those read the tag at fewer than 3 points)"
+                if bad.any()
+                else ""
+            )
+            + "."
         )
     f8 = t.get("fig8")
     if f8 and f8.get("error_cm"):
@@ -199,20 +206,25 @@ def rotation_note(cfg: Any, suite: dict) -> str:
     return text
 
 
-def fingerprint(cfg: Any, policy_paths: list) -> str:
-    """Hash of everything a run's results depend on: the config (less report-only keys) and
-    the policy files' bytes."""
+def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
+    """Hash of everything a run's results depend on: the config (less report-only keys and
+    the bank's path), the policy files' bytes and the evaluation bank's arrays (so a bank
+    moved or rebuilt identically still matches its cached runs)."""
+    import dataclasses
     import hashlib
     import json
 
     from rfusion_jax.eval.policies import resolve_policy_file
 
     d = cfg.to_dict()
-    for k in ("out_dir", "experiments", "replot", "resume"):
+    for k in ("out_dir", "experiments", "replot", "resume", "bank"):
         d["eval"].pop(k, None)
     h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
     for p in policy_paths:
         h.update(resolve_policy_file(p).read_bytes())
+    if bank is not None:
+        for f in dataclasses.fields(bank):
+            h.update(np.ascontiguousarray(getattr(bank, f.name)).tobytes())
     return h.hexdigest()
 
 
@@ -235,6 +247,7 @@ def replot(cfg: Any, out: Path) -> int:
         "raw": load_raw(res),
         "wall_s": meta.get("wall_s", {}),
         "device": meta.get("run_device", {}),
+        "commit": meta.get("run_commit", {}),
     }
     path = write_report(out, suite, cfg, meta, notes)
     print(f"rfusion eval: report rebuilt in {path}")
@@ -305,7 +318,8 @@ def main(cfg: Any, args: Any) -> int:
         {"rfusion": True, "rl_no_vision": q_ro is not None},
         notes,
     )
-    fp = fingerprint(cfg, [policy_path] + ([ec.policy_rf_only] if ec.policy_rf_only else []))
+    paths = [policy_path] + ([ec.policy_rf_only] if ec.policy_rf_only else [])
+    fp = fingerprint(cfg, paths, bank)
     suite = run_suite(ctx, tuple(ec.experiments), out if ec.resume else None, fp)
     t = tables(suite, cfg)
     ch = checks(t)
@@ -321,6 +335,7 @@ def main(cfg: Any, args: Any) -> int:
         "wall_s_this_call": time.perf_counter() - t0,
         "wall_s": suite["wall_s"],
         "run_device": suite["device"],
+        "run_commit": suite["commit"],
         "config_path": getattr(args, "config", None),
         "overrides": list(getattr(args, "overrides", []) or []),
         "jax": jax.__version__,

@@ -408,17 +408,18 @@ def run_suite(
     ``cache_dir``: each finished run is saved there as ``run-NAME.npz`` (+ ``.json`` with
     ``fingerprint`` and its wall time) and reused by a later call with the same fingerprint,
     so a long suite can span several shorter calls (``eval.resume``), also on other machines:
-    each run keeps the device it ran on (``device``: {run name: device})."""
+    each run keeps the device and commit it ran on (``device``, ``commit``: {run name: ...})."""
     import json
     from pathlib import Path
 
-    from rfusion_jax.common import atomic_write, device_name
+    from rfusion_jax.common import atomic_write, device_name, git_commit
     from rfusion_jax.eval.report import load_raw, save_raw
 
     exps = set(experiments)
     raw: dict = {}
     wall: dict = {}
     where: dict = {}
+    made: dict = {}
 
     def timed(name, fn):
         if cache_dir is not None:
@@ -429,14 +430,20 @@ def run_suite(
                     raw[name] = load_raw(npz)[name]
                     wall[name] = float(doc.get("wall_s", 0.0))
                     where[name] = str(doc.get("device", "unknown"))
+                    made[name] = str(doc.get("commit", "unknown"))
                     return
         t0 = time.perf_counter()
         raw[name] = fn(ctx)
         wall[name] = time.perf_counter() - t0
-        where[name] = device_name()
+        where[name], made[name] = device_name(), git_commit()
         if cache_dir is not None:
             save_raw(npz, {"raw": {name: raw[name]}})
-            doc = {"fingerprint": fingerprint, "wall_s": wall[name], "device": where[name]}
+            doc = {
+                "fingerprint": fingerprint,
+                "wall_s": wall[name],
+                "device": where[name],
+                "commit": made[name],
+            }
             atomic_write(man, json.dumps(doc))
 
     if exps & {"fig11", "fig12", "fig13", "fig14", "table2"}:
@@ -455,7 +462,7 @@ def run_suite(
             return retrieval_trials(c, m["scene_idx"], m["estimate_m"], 300, desc="table2")
 
         timed("retrieval", _ret)
-    return {"raw": raw, "wall_s": wall, "device": where}
+    return {"raw": raw, "wall_s": wall, "device": where, "commit": made}
 
 
 __all__ = [

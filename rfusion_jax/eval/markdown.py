@@ -306,13 +306,16 @@ def render_markdown(
     L += [f"- {n}\n" for n in notes] or ["- none noted\n"]
     L.append("\n## How this was run\n")
     cmd = ["rfusion eval --config", str(meta.get("config_path")), *meta.get("overrides", [])]
-    where = meta.get("run_device", {})
+    where, made = meta.get("run_device", {}), meta.get("run_commit", {})
+
+    def run_note(k: str) -> str:
+        bits = [where[k]] if k in where else []
+        bits += [f"commit {made[k][:10]}"] if made.get(k, "unknown") != "unknown" else []
+        return f" ({', '.join(bits)})" if bits else ""
+
     L.append(
         f"`{' '.join(cmd)}` · wall time per run: "
-        + ", ".join(
-            f"{k} {v:.0f} s" + (f" ({where[k]})" if k in where else "")
-            for k, v in meta.get("wall_s", {}).items()
-        )
+        + ", ".join(f"{k} {v:.0f} s{run_note(k)}" for k, v in meta.get("wall_s", {}).items())
         + f"; {float(meta.get('wall_s_total', 0.0)):.0f} s in all\n"
     )
     return "\n".join(L)
