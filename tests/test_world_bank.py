@@ -38,6 +38,27 @@ def test_drops_do_not_overlap_and_stay_over_the_table(small_cfg, small_cell):
     assert (p[..., 2] > small_cfg.world.table_height_m).all()
 
 
+def test_drops_never_start_interpenetrating(small_cfg, small_cell):
+    """No two objects (nor an object and the table) overlap before the drop: in MuJoCo C the
+    initial states have no penetrating contact. Pile centers near the workspace bound used to
+    be clipped after their heights were found, pushing objects into their neighbours."""
+    import mujoco
+
+    from rfusion_jax.world.build import initial_qpos
+    from rfusion_jax.world.scene import scene_mjmodel, scene_model_fields
+
+    init = training_scenes(small_cell, small_cfg, rng_from(2), 16)
+    f = scene_model_fields(small_cell, init.obj_scale, init.obj_density, init.active)
+    q = initial_qpos(small_cell, init.obj_pos, init.obj_quat)
+    for s in range(q.shape[0]):
+        m = scene_mjmodel(small_cell, f, s)
+        d = mujoco.MjData(m)
+        d.qpos[:] = q[s]
+        mujoco.mj_forward(m, d)
+        dist = d.contact.dist[: d.ncon]
+        assert (dist >= 0).all(), (s, dist.min())
+
+
 def test_training_bank_is_settled(small_cfg, small_bank, small_cell):
     b = small_bank
     assert b.n_scenes == 8 and b.active.all() and (b.target == -1).all()

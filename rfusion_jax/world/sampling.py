@@ -92,13 +92,17 @@ def place_drops(
     tries: int = 6,
     gap_m: float = 3e-3,
     fixed_z: np.ndarray | None = None,
+    xy_bounds: tuple | None = None,
 ) -> tuple:
     """Drop positions for objects around ``xy`` (n, 2), in order, with orientations ``quat``
     (n, 4) and body-frame boxes (``box_center``, ``box_half`` (n, 3), scaled): a random height
     in [z_lo, z_hi], above the table ``z_floor``, raised until the object's oriented box clears
     every earlier one by ``gap_m``; of ``tries`` positions jittered by N(0, jitter_m) the lowest
     wins (piles stay low). The first ``len(fixed_z)`` objects stay where they are (obstacles
-    at heights ``fixed_z``). Returns xy (n, 2) and z (n,) of the body origins."""
+    at heights ``fixed_z``). ``xy_bounds`` (lo (2,), hi (2,)), optional: jittered positions are
+    clipped into it *before* the overlap test, so a drop never moves after its height is found
+    (clipping afterwards would push it into its neighbours). Returns xy (n, 2) and z (n,) of
+    the body origins."""
     n = xy.shape[0]
     R = quat_to_mat(quat)
     off = np.einsum("nij,nj->ni", R, box_center)  # box center relative to the body origin
@@ -111,6 +115,8 @@ def place_drops(
         z_min = z_floor + half_z[i] - off[i, 2] + 1e-3
         z_start = max(rng.uniform(z_lo, z_hi), z_min)
         cands = xy[i] + np.concatenate([np.zeros((1, 2)), rng.normal(0, jitter_m, (tries - 1, 2))])
+        if xy_bounds is not None:
+            cands = np.clip(cands, xy_bounds[0], xy_bounds[1])
         best = (np.inf, xy[i])
         cs = np.concatenate([out_xy[:i], z[:i, None]], 1) + off[:i]
         for p in cands if jitter_m > 0 else cands[:1]:
@@ -190,9 +196,10 @@ def _drop(
         z0 + cfg.world.drop_height_m[1],
         jitter_m=jitter_m,
         fixed_z=a["obj_pos"][s, prev, 2],
+        xy_bounds=(lo, hi),
     )
     k = prev.size
-    xy = np.clip(xy_all[k:], lo, hi)
+    xy = xy_all[k:]  # inside (lo, hi) already: place_drops clips before it finds the height
     a["obj_pos"][s, slots] = np.concatenate([xy, z_all[k:, None]], 1)
     a["obj_quat"][s, slots] = quat
     a["active"][s, slots] = True
