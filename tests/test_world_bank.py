@@ -59,6 +59,20 @@ def test_drops_never_start_interpenetrating(small_cfg, small_cell):
         assert (dist >= 0).all(), (s, dist.min())
 
 
+def test_pile_spread_is_truncated_not_clipped(small_cfg, small_cell):
+    """Drops around a pile center near the workspace bound stay inside it without piling up on
+    the bound line (clipping did: a wall of objects that collapsed off the table)."""
+    from rfusion_jax.world.sampling import _inset_bounds, spread_xy
+
+    lo, hi = _inset_bounds(small_cfg)
+    xy = spread_xy(rng_from(3), np.tile(lo + 0.01, (2000, 1)), 0.08, lo, hi)
+    assert ((xy >= lo) & (xy <= hi)).all()
+    assert np.isclose(xy, lo).sum() == 0
+    init = training_scenes(small_cell, small_cfg, rng_from(4), 16)
+    p = init.obj_pos[init.active][:, :2]
+    assert ((p >= lo) & (p <= hi)).all() and not (np.isclose(p, lo) | np.isclose(p, hi)).any()
+
+
 def test_training_bank_is_settled(small_cfg, small_bank, small_cell):
     b = small_bank
     assert b.n_scenes == 8 and b.active.all() and (b.target == -1).all()

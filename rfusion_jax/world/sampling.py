@@ -58,6 +58,28 @@ def _inset_bounds(cfg: Any, margin_m: float = 0.08) -> tuple[np.ndarray, np.ndar
     return c - h, c + h
 
 
+def spread_xy(
+    rng: np.random.Generator,
+    mean: np.ndarray,
+    sigma_m: float,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    rounds: int = 32,
+) -> np.ndarray:
+    """Positions (n, 2) around ``mean`` (n, 2): N(mean, sigma_m) truncated to the box [lo, hi]
+    (a draw outside is redrawn). Clipping instead would pile every outside draw onto the bound
+    line: a wall of objects 0.23 m from the table edge that collapses outwards (2/3 of the objects
+    that ended off the table had started on that line)."""
+    mean = np.clip(np.asarray(mean, np.float64), lo, hi)
+    xy = mean + rng.normal(0, sigma_m, size=mean.shape)
+    for _ in range(rounds):
+        bad = ~np.all((xy >= lo) & (xy <= hi), -1)
+        if not bad.any():
+            break
+        xy[bad] = mean[bad] + rng.normal(0, sigma_m, size=(int(bad.sum()), 2))
+    return np.clip(xy, lo, hi)  # after ``rounds`` (a mean on the bound, sigma huge): clip
+
+
 def obb_overlap(
     c: np.ndarray, R: np.ndarray, h: np.ndarray, cs: np.ndarray, Rs: np.ndarray, hs: np.ndarray
 ) -> np.ndarray:
@@ -99,9 +121,10 @@ def place_drops(
     in [z_lo, z_hi], above the table ``z_floor``, raised until the object's oriented box clears
     every earlier one by ``gap_m``; of ``tries`` positions jittered by N(0, jitter_m) the lowest
     wins (piles stay low). The first ``len(fixed_z)`` objects stay where they are (obstacles
-    at heights ``fixed_z``). ``xy_bounds`` (lo (2,), hi (2,)), optional: jittered positions are
-    clipped into it *before* the overlap test, so a drop never moves after its height is found
-    (clipping afterwards would push it into its neighbours). Returns xy (n, 2) and z (n,) of
+    at heights ``fixed_z``). ``xy_bounds`` (lo (2,), hi (2,)), optional: the given position is
+    clipped into it and jittered positions outside it are skipped, *before* the overlap test, so
+    a drop never moves after its height is found (clipping afterwards pushed it into its
+    neighbours). Returns xy (n, 2) and z (n,) of
     the body origins."""
     n = xy.shape[0]
     R = quat_to_mat(quat)
@@ -115,8 +138,9 @@ def place_drops(
         z_min = z_floor + half_z[i] - off[i, 2] + 1e-3
         z_start = max(rng.uniform(z_lo, z_hi), z_min)
         cands = xy[i] + np.concatenate([np.zeros((1, 2)), rng.normal(0, jitter_m, (tries - 1, 2))])
-        if xy_bounds is not None:
-            cands = np.clip(cands, xy_bounds[0], xy_bounds[1])
+        if xy_bounds is not None:  # the given position is clipped in, jittered ones must be in
+            cands[0] = np.clip(cands[0], xy_bounds[0], xy_bounds[1])
+            cands = cands[np.all((cands >= xy_bounds[0]) & (cands <= xy_bounds[1]), -1)]
         best = (np.inf, xy[i])
         cs = np.concatenate([out_xy[:i], z[:i, None]], 1) + off[:i]
         for p in cands if jitter_m > 0 else cands[:1]:
@@ -238,7 +262,7 @@ def training_scenes(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> I
         else:
             centers = rng.uniform(lo, hi, size=(n_piles, 2))
             which = rng.integers(0, n_piles, size=len(slots))
-            xy = centers[which] + rng.normal(0, w.pile_radius_m, size=(len(slots), 2))
+            xy = spread_xy(rng, centers[which], w.pile_radius_m, lo, hi)
         _drop(cell, cfg, rng, a, s, slots, xy, jitter_m=w.pile_radius_m / 2)
     return InitialScenes(**a, target=-np.ones(n, np.int32), scenario=-np.ones(n, np.int32))
 
@@ -298,14 +322,14 @@ def eval_scenes(
                 which[small if big_first else ~small] = 1
             else:
                 which = rng.integers(0, n_piles, size=len(others))
-            o_xy = centers[which] + rng.normal(0, sigma, size=(len(others), 2))
+            o_xy = spread_xy(rng, centers[which], sigma, lo, hi)
             if nlos:  # the target lies flat under its occluders; the rest drop around them
                 a["obj_pos"][s, tgt, :2] = np.clip(t_xy, lo, hi)
                 _stack_flat(cell, cfg, rng, a, s, [tgt] + occ)
                 slots, xy = np.array(others, int), o_xy
             else:
                 slots = np.array(others + [tgt], int)
-                xy = np.concatenate([o_xy, t_xy[None] + rng.normal(0, sigma / 2, (1, 2))])
+                xy = np.concatenate([o_xy, spread_xy(rng, t_xy[None], sigma / 2, lo, hi)])
         _drop(cell, cfg, rng, a, s, slots, xy, jitter_m=sigma / 2)
         target[s] = tgt
     return InitialScenes(**a, target=target, scenario=scenario)
