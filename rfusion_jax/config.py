@@ -68,6 +68,14 @@ class WorldConfig:
     size_scale: tuple = _f((0.8, 1.2), "per-object size scale range (uniform)")
     density_kg_m3: tuple = _f((150.0, 700.0), "per-object density range (kg/m^3)")
     timestep_s: float = _f(0.004, "physics timestep (s)", 1e-4, 0.02)
+    contact_timeconst_s: float = _f(
+        0.01,
+        "contact stiffness: solref time constant (s) of every geom; MuJoCo's "
+        "0.02 lets a fast small object tunnel into a thin one and a light one "
+        "sink 5-30 mm under a heavy load; MuJoCo raises it to ≥ 2 x timestep",
+        1e-3,
+        1.0,
+    )
     settle_steps: int = _f(
         800,
         "maximum physics steps of a drop-and-settle (rounded up to whole check intervals)",

@@ -117,3 +117,11 @@ def test_obb_overlap_matches_sampled_points():
             if not got[j]:
                 assert not shared
     assert obb_overlap(c, R, h, cs[:0], Rs[:0], hs[:0]).shape == (0,)
+
+
+def test_contacts_use_the_configured_stiffness(small_cfg, small_cell):
+    """Every geom takes ``world.contact_timeconst_s`` as its solref time constant (critically
+    damped): MuJoCo's softer 0.02 s let fast small objects tunnel into thin ones."""
+    m = small_cell.model
+    np.testing.assert_allclose(m.geom_solref[:, 0], small_cfg.world.contact_timeconst_s)
+    np.testing.assert_allclose(m.geom_solref[:, 1], 1.0)

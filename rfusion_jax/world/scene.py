@@ -183,6 +183,7 @@ def cell_xml(cfg: Any) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{w.timestep_s:.6g}" iterations="{w.solver_iterations}"
           ls_iterations="{w.ls_iterations}"/>
+  <default><geom solref="{w.contact_timeconst_s:.6g} 1"/></default>
   <custom>{"".join(custom)}</custom>
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset>{"".join(mats)}{"".join(meshes)}</asset>
