@@ -75,6 +75,12 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
     out["penetration_max_mm_mjx"] = float(res_mjx.max_penetration_m.max() * 1e3)
     out["penetration_max_mm_c"] = float(res_c.max_penetration_m.max() * 1e3)
     out["off_table_mjx_not_c"] = float((off[0] & ~off[1]).sum())
+    # diagnostics (not in ``valid``): per-engine off-table counts (which object rolls off is
+    # chaotic, the counts are comparable) and the per-scene penetration's p99
+    out["off_table_mjx"] = float(off[0].sum())
+    out["off_table_c"] = float(off[1].sum())
+    out["penetration_p99_mm_mjx"] = float(np.percentile(res_mjx.max_penetration_m, 99) * 1e3)
+    out["penetration_p99_mm_c"] = float(np.percentile(res_c.max_penetration_m, 99) * 1e3)
     out["height_mean_mm_c"] = zc.mean() * 1e3
     out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
     out["at_rest_frac_c"] = float(res_c.at_rest.mean())
