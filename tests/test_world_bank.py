@@ -38,6 +38,41 @@ def test_drops_do_not_overlap_and_stay_over_the_table(small_cfg, small_cell):
     assert (p[..., 2] > small_cfg.world.table_height_m).all()
 
 
+def test_drops_never_start_interpenetrating(small_cfg, small_cell):
+    """No two objects (nor an object and the table) overlap before the drop: in MuJoCo C the
+    initial states have no penetrating contact. Pile centers near the workspace bound used to
+    be clipped after their heights were found, pushing objects into their neighbours."""
+    import mujoco
+
+    from rfusion_jax.world.build import initial_qpos
+    from rfusion_jax.world.scene import scene_mjmodel, scene_model_fields
+
+    init = training_scenes(small_cell, small_cfg, rng_from(2), 16)
+    f = scene_model_fields(small_cell, init.obj_scale, init.obj_density, init.active)
+    q = initial_qpos(small_cell, init.obj_pos, init.obj_quat)
+    for s in range(q.shape[0]):
+        m = scene_mjmodel(small_cell, f, s)
+        d = mujoco.MjData(m)
+        d.qpos[:] = q[s]
+        mujoco.mj_forward(m, d)
+        dist = d.contact.dist[: d.ncon]
+        assert (dist >= 0).all(), (s, dist.min())
+
+
+def test_pile_spread_is_truncated_not_clipped(small_cfg, small_cell):
+    """Drops around a pile center near the workspace bound stay inside it without piling up on
+    the bound line (clipping did: a wall of objects that collapsed off the table)."""
+    from rfusion_jax.world.sampling import _inset_bounds, spread_xy
+
+    lo, hi = _inset_bounds(small_cfg)
+    xy = spread_xy(rng_from(3), np.tile(lo + 0.01, (2000, 1)), 0.08, lo, hi)
+    assert ((xy >= lo) & (xy <= hi)).all()
+    assert np.isclose(xy, lo).sum() == 0
+    init = training_scenes(small_cell, small_cfg, rng_from(4), 16)
+    p = init.obj_pos[init.active][:, :2]
+    assert ((p >= lo) & (p <= hi)).all() and not (np.isclose(p, lo) | np.isclose(p, hi)).any()
+
+
 def test_training_bank_is_settled(small_cfg, small_bank, small_cell):
     b = small_bank
     assert b.n_scenes == 8 and b.active.all() and (b.target == -1).all()
