@@ -24,6 +24,7 @@ import numpy as np
 
 from rfusion_jax.common import print_table, write_bench
 
+VALIDITY_STEPS = 2000  # validity compares settled piles: ~97 % of C scenes rest by then
 TIME_BUDGET_S = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))  # levers start only
 # while the run is younger than this (10-min runs)
 
@@ -84,13 +85,18 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
     out["height_mean_mm_c"] = zc.mean() * 1e3
     out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
     out["at_rest_frac_c"] = float(res_c.at_rest.mean())
-    out["valid"] = float(
+    agree = (
         out["height_mean_diff_mm"] <= 2
         and all(out[f"height_p{p}_diff_mm"] <= 5 for p in (10, 50, 90))
         and out["contacts_rel_diff"] <= 0.2
         and out["penetration_max_mm_mjx"] <= 5
-        and out["off_table_mjx_not_c"] == 0
     )
+    out["valid"] = float(agree and out["off_table_mjx_not_c"] == 0)
+    # the same test with off-table *counts* (which object rolls off is chaotic: in a 16-scene
+    # check only half of the objects off in either engine were the same ones): MJX loses no
+    # more objects than C plus three standard deviations of its count
+    n_c = out["off_table_c"]
+    out["valid_counts"] = float(agree and out["off_table_mjx"] <= n_c + 3.0 * np.sqrt(n_c))
     return out
 
 
@@ -214,10 +220,13 @@ def main(cfg: Any, args: Any) -> int:
         save(f"mjx b{b}: {rate:.4g} world-steps/s")
     # validity: MJX vs C from the same initial states, a full drop-and-settle in both at the
     # first batch size (its program is compiled already); it also gives the settle throughput
+    # (up to VALIDITY_STEPS: at 800 steps most piles still creep, in both engines)
     cell_v, init_v, fields_v, q_v = _scenes(cfg, n_valid, seed=w.seed + 1)
-    rc = settle_c(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w, nthread)
+    wv = w if quick else dataclasses.replace(w, settle_steps=max(w.settle_steps, VALIDITY_STEPS))
+    config["validity_settle_steps"] = wv.settle_steps
+    rc = settle_c(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv, nthread)
     t0 = time.perf_counter()
-    rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, w)
+    rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv)
     figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
     figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
     val = validity(cell_v, init_v, rm, rc)
