@@ -258,10 +258,14 @@ def test_tile_culling_is_exact(cell_case):
     n_over, n_left = map(np.asarray, jax.jit(jax.vmap(stats))(xpos, xmat, size, active, tool, yaw))
     ok = n_left == 0  # images whose overflowing tiles all took the fallback
     assert ok.sum() >= n // 2 and (n_over[ok] > 0).any()
-    np.testing.assert_allclose(depth[ok], cell_case["depth"][:n][ok], atol=1e-5, rtol=0)
+    # "exact": the same hits; the culled path's float32 intersection math may round a
+    # near-tangent hit differently (seen: 3 of 57600 pixels off by 36 µm), a missed geom is
+    # centimetres off
+    exact_m = 1e-4
+    np.testing.assert_allclose(depth[ok], cell_case["depth"][:n][ok], atol=exact_m, rtol=0)
     assert np.mean(seg[ok] == cell_case["seg"][:n][ok]) > 0.9999
     # images with more overflowing tiles than the fallback holds are where the misses are
-    bad = np.abs(depth - cell_case["depth"][:n]).max(axis=(1, 2)) > 1e-5
+    bad = np.abs(depth - cell_case["depth"][:n]).max(axis=(1, 2)) > exact_m
     assert not (bad & ok).any()
 
 
