@@ -199,9 +199,10 @@ def rotation_note(cfg: Any, suite: dict) -> str:
             f"rf.ref_range_m = {rc.ref_range_m:g} m: an aligned tag there has "
             f"{rc.snr_ref_db + gain:.1f} dB SNR instead of {rc.snr_ref_db:g} dB, so a 60° tag "
             f"(6 dB polarization loss) keeps {rc.snr_ref_db + gain - 6.0:.1f} dB, above the "
-            f"{rc.snr_threshold_db:g} dB threshold. rf.ref_range_m was set from the training "
-            "scenes' standoff (§6.2, taller piles); recalibrating it to the §7 scenes' "
-            "standoff changes the env, so it needs a retrained policy."
+            f"{rc.snr_threshold_db:g} dB threshold. The trained policy flies lower than the "
+            "standoff the link budget was set for, and the SNR grows as it descends (two-way "
+            "path loss): a recalibration has to use the trained policy's standoff and then "
+            "retrain, since every tag's readability changes with it."
         )
     return text
 
