@@ -205,6 +205,22 @@ def test_fail_probability_is_monotone(cfg):
     )
 
 
+def test_resume_fingerprint_keys_on_bank_contents_not_its_path(cfg, small_eval_bank, policy_file):
+    import dataclasses
+
+    from rfusion_jax.eval.cli import fingerprint
+
+    def fp(bank_path, bank):
+        c = cfg.replace(eval=dataclasses.replace(cfg.eval, bank=bank_path))
+        return fingerprint(c, [policy_file], bank)
+
+    assert fp("a/bank.npz", small_eval_bank) == fp("b/moved.npz", small_eval_bank)
+    pos = small_eval_bank.obj_pos.copy()
+    pos[0, 0, 0] += 1e-3
+    other = dataclasses.replace(small_eval_bank, obj_pos=pos)
+    assert fp("a/bank.npz", other) != fp("a/bank.npz", small_eval_bank)
+
+
 # ------------------------------------------------------------------------- end to end
 
 
