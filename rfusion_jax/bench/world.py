@@ -10,7 +10,12 @@ Figures (all on the same scenes, same run):
   and its validity against MuJoCo C settling the same initial states.
 * Validity (``validity_scenes``, ≥ 200 on a GPU): MJX vs MuJoCo C settled heights (mean,
   p10/p50/p90), contacts per object, interpenetration, objects off the table; DESIGN
-  tolerances: 2 mm, 5 mm, 20 %, 5 mm, none off unless in C too.
+  tolerances: 2 mm, 5 mm, 20 %, 5 mm, none off unless in C too (``valid``); ``valid_counts``
+  compares off-table counts instead (which object rolls off is chaotic).
+
+Environment: ``RFUSION_BENCH_BUDGET_S`` (levers start only before it, default 420 s);
+``RFUSION_WORLD_BATCHES`` ("256": these batch sizes, JSON ``world-b256-DEVICE.json``) and
+``RFUSION_WORLD_LEVERS`` ("0,1": these ``LEVERS``) split a lever study into calls of its own.
 """
 
 from __future__ import annotations
@@ -24,6 +29,14 @@ import numpy as np
 
 from rfusion_jax.common import print_table, write_bench
 
+LEVERS = [  # MJX's own levers, each measured for rate and validity at the first batch size
+    dict(max_geom_pairs=32, max_contact_points=64),
+    dict(solver_iterations=2, ls_iterations=2),
+    dict(timestep_s=0.006),
+    dict(max_geom_pairs=64, max_contact_points=128),
+    dict(solver_iterations=8, ls_iterations=8),
+    dict(max_geom_pairs=-1, max_contact_points=-1),  # last: slow and memory-hungry
+]
 VALIDITY_STEPS = 2000  # validity compares settled piles: ~97 % of C scenes rest by then
 TIME_BUDGET_S = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))  # levers start only
 # while the run is younger than this (10-min runs)
@@ -154,14 +167,13 @@ def main(cfg: Any, args: Any) -> int:
         levers = []
     else:
         batches, nstep, n_base = (1024, 4096, 16384), 100, 256
-        levers = [
-            dict(max_geom_pairs=32, max_contact_points=64),
-            dict(solver_iterations=2, ls_iterations=2),
-            dict(timestep_s=0.006),
-            dict(max_geom_pairs=64, max_contact_points=128),
-            dict(solver_iterations=8, ls_iterations=8),
-            dict(max_geom_pairs=-1, max_contact_points=-1),  # last: slow and memory-hungry
-        ]
+        levers = LEVERS
+    name = "world"
+    if os.environ.get("RFUSION_WORLD_BATCHES"):  # e.g. "256": one compile, then the levers
+        batches = tuple(int(b) for b in os.environ["RFUSION_WORLD_BATCHES"].split(","))
+        name = "world-b" + "-".join(str(b) for b in batches)
+    if os.environ.get("RFUSION_WORLD_LEVERS"):  # e.g. "0,1": a subset of LEVERS, in that order
+        levers = [LEVERS[int(i)] for i in os.environ["RFUSION_WORLD_LEVERS"].split(",")]
     # validity and the levers settle one batch of the smallest size: no extra compilations
     n_valid = batches[0]
     t_start = time.perf_counter()
@@ -192,7 +204,7 @@ def main(cfg: Any, args: Any) -> int:
             ratios["mjx_vs_mujoco_c"] = best / figures["c_world_steps_per_s"]
         extra["last_stage"] = stage
         print(f"bench world: {stage} at {time.perf_counter() - t_start:.0f} s", flush=True)
-        return write_bench("world", figures, ratios, config, out_dir=args.out, extra=extra)
+        return write_bench(name, figures, ratios, config, out_dir=args.out, extra=extra)
 
     # settled piles (contact-rich) as the timing state, from MuJoCo C
     cell, init, fields, qpos0 = _scenes(cfg, n_base, seed=w.seed)
