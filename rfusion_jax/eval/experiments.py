@@ -87,6 +87,13 @@ def trial_keys(seed: int, tag: int, n: int) -> jax.Array:
     return jax.random.split(jax.random.fold_in(jax.random.key(int(seed)), int(tag)), n)
 
 
+def take_keys(keys: jax.Array, rows: np.ndarray) -> jax.Array:
+    """``keys[rows]`` gathered on the host: a device gather would compile anew for every
+    number of rows (re-localizations vary from pick to pick)."""
+    data = np.asarray(jax.random.key_data(keys))[np.asarray(rows, np.int64)]
+    return jax.random.wrap_key_data(jnp.asarray(data), impl=jax.random.key_impl(keys))
+
+
 def _tables(ctx: Context, bank: PileBank) -> dict:
     from rfusion_jax.env.retrieval import bank_tables
 
@@ -348,7 +355,7 @@ def retrieval_trials(
                 _tables(ctx, live),
                 rows,
                 _tgt[rows],
-                trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size)[jnp.asarray(rows)],
+                take_keys(trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size), rows),
                 "rfusion",
                 init_pos_m=view_m[rows].astype(np.float32),
                 use_init=np.ones(rows.size, bool),
@@ -470,6 +477,7 @@ __all__ = [
     "has_rf_only_env",
     "Context",
     "trial_keys",
+    "take_keys",
     "localize",
     "main_trials",
     "run_main",
