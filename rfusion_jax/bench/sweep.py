@@ -12,6 +12,9 @@ back to back in the same run, after both programs are compiled:
   median error / travel differences: the same 4 pairs evaluated greedily on
   ``train.eval_episodes`` held-out episodes (same keys): equal in distribution even where the
   trajectories part ways;
+* ``figures.lane_reversed_bit_identical``: the 16 variants again in reversed lane order (same
+  program): 1.0 when every variant's parameters are bit-identical (no cross-talk between
+  lanes; ``max_param_diff_lane_reversed`` otherwise);
 * ``figures.actions_equal_frac_vs_alone``: for 4 of the vmapped variants vs the same variant
   trained alone (same seed, same lr), the fraction of identical actions in the replay buffer
   (1.0: the same trajectories); ``max_param_diff_vs_alone`` (and ÷ lr) the largest |Δ| of
@@ -122,6 +125,16 @@ def main(cfg: Any, args: Any) -> int:
     r16, s16 = _program_wall(tr16, variants, chunks)
     fig.update(r1)
     fig.update(r16)
+    # no cross-talk between lanes: the same 16 variants in reversed lane order (the same
+    # compiled program) must give every variant bit-identical parameters
+    sp = _program_wall(tr16, variants[::-1], chunks)[1]
+    worst = 0.0
+    for a, b in zip(jax.tree.leaves(s16.params), jax.tree.leaves(sp.params), strict=True):
+        a, b = np.asarray(a), np.asarray(b)[::-1]
+        worst = max(worst, float(np.max(np.abs(a - b))))
+    fig["max_param_diff_lane_reversed"] = worst
+    fig["lane_reversed_bit_identical"] = float(worst == 0.0)
+    del sp
     diff, diff_lr, same = 0.0, 0.0, 1.0
     # held-out greedy evaluation of each compared pair: where float reordering under vmap
     # has made trajectories part ways (accelerators), the results must still agree in
