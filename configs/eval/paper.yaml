@@ -8,7 +8,7 @@ eval:
   n_trials: 1000          # trials per cell: per scenario type (main runs, Table 2, Fig. 14),
                           # per tag angle and variant (Table 1), per injected error (Fig. 10)
   seed: 1                 # evaluation seed: scenes and trials never seen in training
-  policy: ""              # RFusion policy: run folder or policy.npz (required)
+  policy: ""              # RFusion policy: run folder or policy.npz; empty: policies/h100/policy.npz
   policy_rf_only: ""      # RL-no-vision policy (train.feature_mask=rf_only); empty: not run
   bank: ""                # §7 evaluation bank; empty: build n_scenes into out_dir once
   n_scenes: 500           # evaluation scenes (cycled over the 5 types: 100 each)
