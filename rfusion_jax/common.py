@@ -17,6 +17,8 @@ from typing import Any
 
 from rfusion_jax import __version__
 
+_ARTIFACTS = tuple(f":(top,exclude){d}" for d in ("bench/results", "reports", "policies"))
+
 
 def git_commit(short: bool = False) -> str:
     """The code version: git sha of the checkout (``unknown`` outside a git checkout).
@@ -31,8 +33,9 @@ def git_commit(short: bool = False) -> str:
         sha = out.stdout.strip()
         if out.returncode != 0 or not sha:
             return "unknown"
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(  # code changes only: a run that rewrites its own committed
+            # artifact (bench/results, reports, policies) leaves the code it ran clean
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ":(top)", *_ARTIFACTS],
             cwd=here,
             capture_output=True,
             text=True,
