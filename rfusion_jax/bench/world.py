@@ -15,7 +15,9 @@ Figures (all on the same scenes, same run):
 
 Environment: ``RFUSION_BENCH_BUDGET_S`` (levers start only before it, default 420 s);
 ``RFUSION_WORLD_BATCHES`` ("256": these batch sizes, JSON ``world-b256-DEVICE.json``) and
-``RFUSION_WORLD_LEVERS`` ("0,1": these ``LEVERS``) split a lever study into calls of its own.
+``RFUSION_WORLD_LEVERS`` ("0,1": these ``LEVERS``) split a lever study into calls of its own;
+``RFUSION_WORLD_PROFILE=1`` adds the per-stage profile of one MJX step (``stage_profile``; always
+with ``--quick``).
 """
 
 from __future__ import annotations
@@ -140,6 +142,46 @@ def mjx_rate(
     return b * nstep / (time.perf_counter() - t0), t_first
 
 
+PROFILE_STAGES = ("kinematics", "fwd_position", "forward", "step")  # each contains the last
+
+
+def stage_profile(cell: Any, fields: dict, qpos: np.ndarray, b: int, reps: int = 5) -> dict:
+    """Where an MJX step's time goes, for ``b`` worlds at the states ``qpos``: µs per world of
+    the nested stages (``kinematics`` ⊂ ``fwd_position`` (+ collision, constraint rows) ⊂
+    ``forward`` (+ velocity, actuation, the constraint solver) ⊂ ``step`` (+ integration)),
+    each jitted and vmapped on its own, median of ``reps`` calls after a compiling one; and
+    the differences: collision and constraint assembly, solver, integration."""
+    import jax
+    from mujoco import mjx
+
+    from rfusion_jax.world.piles import batched_model, mjx_model
+
+    mx = mjx_model(cell)
+    mb, in_axes = batched_model(mx, _tile_fields(fields, b))
+    d0 = mjx.make_data(mx)
+    q = jax.numpy.asarray(_tile(qpos, b), jax.numpy.float32)
+    d = jax.jit(jax.vmap(lambda m, x: mjx.forward(m, d0.replace(qpos=x)), in_axes=(in_axes, 0)))(
+        mb, q
+    )
+    out: dict = {}
+    for name in PROFILE_STAGES:
+        fn = jax.jit(jax.vmap(getattr(mjx, name), in_axes=(in_axes, 0)))
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(mb, d))
+        out[f"profile_first_call_s_{name}"] = time.perf_counter() - t0
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(mb, d))
+            ts.append(time.perf_counter() - t0)
+        out[f"profile_us_per_world_{name}"] = float(np.median(ts)) / b * 1e6
+    us = [out[f"profile_us_per_world_{n}"] for n in PROFILE_STAGES]
+    out["profile_us_per_world_collision_and_constraints"] = us[1] - us[0]
+    out["profile_us_per_world_solver_and_velocity"] = us[2] - us[1]
+    out["profile_us_per_world_integration"] = us[3] - us[2]
+    return out
+
+
 def main(cfg: Any, args: Any) -> int:
     """Run the world benchmark (``--quick``: a tiny cell) and write its JSON. On a CPU the
     full cell runs at one batch of 256 worlds (≥ 200 validity scenes), no levers."""
@@ -244,6 +286,9 @@ def main(cfg: Any, args: Any) -> int:
     val = validity(cell_v, init_v, rm, rc)
     figures.update({f"validity_{k}": v for k, v in val.items()})
     save("validity")
+    if os.environ.get("RFUSION_WORLD_PROFILE") or quick:  # what bounds the MJX rate
+        figures.update(stage_profile(cell, fields, piles, batches[0]))
+        save("profile")
     # levers: each setting's MJX rate and validity at the smallest batch (one compile each)
     b_lever = batches[0]
     for lev in levers:
