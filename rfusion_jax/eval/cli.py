@@ -70,20 +70,23 @@ def _config_drift(cfg: Any, meta: dict) -> list[str]:
     return out
 
 
-def link_budget_note(cfg: Any, arr: dict) -> str:
-    """Why the array baseline (and everything else) localizes badly: too few valid ranges.
-    Reports the array's valid measurements and the aligned, unoccluded SNR vs range."""
+def snr_below(cfg: Any, d_m: float, angle_deg: float = 0.0) -> float:
+    """SNR (dB, the sensors' ``snr_db``) of an unoccluded tag ``d_m`` straight below the tool,
+    its dipole turned ``angle_deg`` in the horizontal plane from the antennas' axis."""
     from rfusion_jax.geometry import antenna_positions
     from rfusion_jax.sensors.rf import snr_db
 
     x = np.array([1.0, 0.0, 0.0])
-    snr = {}
-    for d in (0.45, 0.55, 0.65, 0.8, *np.arange(0.3, 2.0, 0.01)):
-        tag = np.zeros(3)
-        tx, rx = antenna_positions(
-            np.array([0.0, 0.0, d], np.float32), np.float32(0.0), cfg.tool, np
-        )
-        snr[d] = float(snr_db(tag, x, tx, rx, x, 0, cfg.rf))
+    a = np.deg2rad(angle_deg)
+    dipole = np.array([np.cos(a), np.sin(a), 0.0])
+    tx, rx = antenna_positions(np.array([0.0, 0.0, d_m], np.float32), np.float32(0.0), cfg.tool, np)
+    return float(snr_db(np.zeros(3), dipole, tx, rx, x, 0, cfg.rf))
+
+
+def link_budget_note(cfg: Any, arr: dict) -> str:
+    """Why the array baseline (and everything else) localizes badly: too few valid ranges.
+    Reports the array's valid measurements and the aligned, unoccluded SNR vs range."""
+    snr = {d: snr_below(cfg, d) for d in (0.45, 0.55, 0.65, 0.8, *np.arange(0.3, 2.0, 0.01))}
     d_lim = max([d for d, v in snr.items() if v >= cfg.rf.snr_threshold_db], default=0.0)
     snr = {d: snr[d] for d in (0.45, 0.55, 0.65, 0.8)}
     by_sc = ", ".join(
@@ -193,12 +196,11 @@ def rotation_note(cfg: Any, suite: dict) -> str:
         d = np.linalg.norm(f13["hist_tx_m"] - f13["tag_pos_m"][:, None, :], axis=-1)
         med = float(np.median(d))
         rc = cfg.rf
-        gain = 2 * 10.0 * float(rc.path_loss_exp) * np.log10(float(rc.ref_range_m) / med)
         text += (
             f" The antennas are a median {med:.2f} m from the tag in these scenes, not "
-            f"rf.ref_range_m = {rc.ref_range_m:g} m: an aligned tag there has "
-            f"{rc.snr_ref_db + gain:.1f} dB SNR instead of {rc.snr_ref_db:g} dB, so a 60° tag "
-            f"(6 dB polarization loss) keeps {rc.snr_ref_db + gain - 6.0:.1f} dB, above the "
+            f"rf.ref_range_m = {rc.ref_range_m:g} m: an aligned tag straight below them has "
+            f"{snr_below(cfg, med):.1f} dB SNR instead of {snr_below(cfg, rc.ref_range_m):.1f} "
+            f"dB, and a 60° tag {snr_below(cfg, med, 60.0):.1f} dB, above the "
             f"{rc.snr_threshold_db:g} dB threshold. The trained policy flies lower than the "
             "standoff the link budget was set for, and the SNR grows as it descends (two-way "
             "path loss): a recalibration has to use the trained policy's standoff and then "
