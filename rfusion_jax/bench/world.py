@@ -16,6 +16,7 @@ Figures (all on the same scenes, same run):
 Environment: ``RFUSION_BENCH_BUDGET_S`` (levers start only before it, default 420 s);
 ``RFUSION_WORLD_BATCHES`` ("256": these batch sizes, JSON ``world-b256-DEVICE.json``) and
 ``RFUSION_WORLD_LEVERS`` ("0,1": these ``LEVERS``) split a lever study into calls of its own;
+``RFUSION_WORLD_LEVERS_ONLY=1`` runs only the levers (and the C reference they need);
 ``RFUSION_WORLD_PROFILE=1`` adds the per-stage profile of one MJX step (``stage_profile``; always
 with ``--quick``).
 """
@@ -216,6 +217,8 @@ def main(cfg: Any, args: Any) -> int:
         name = "world-b" + "-".join(str(b) for b in batches)
     if os.environ.get("RFUSION_WORLD_LEVERS"):  # e.g. "0,1": a subset of LEVERS, in that order
         levers = [LEVERS[int(i)] for i in os.environ["RFUSION_WORLD_LEVERS"].split(",")]
+    if os.environ.get("RFUSION_WORLD_LEVERS_ONLY"):
+        name += "-levers"
     # validity and the levers settle one batch of the smallest size: no extra compilations
     n_valid = batches[0]
     t_start = time.perf_counter()
@@ -256,8 +259,12 @@ def main(cfg: Any, args: Any) -> int:
     piles = res_c.qpos
     figures["c_world_steps_per_s"] = step_rate_c(cell, fields, piles, nstep, nthread)
     save(f"mujoco_c: {figures['c_world_steps_per_s']:.4g} world-steps/s")
+    # RFUSION_WORLD_LEVERS_ONLY=1: a call of its own for the levers (the MuJoCo C reference
+    # and validity scenes as usual; no MJX batch timing, main MJX validity or profile)
+    levers_only = bool(os.environ.get("RFUSION_WORLD_LEVERS_ONLY"))
+    config["levers_only"] = levers_only
     best = 0.0
-    for b in batches:
+    for b in batches if not levers_only else ():
         try:
             rate, t_first = mjx_rate(cell, fields, piles, init.active, init.obj_scale, w, b, nstep)
         except Exception as e:  # noqa: BLE001 - OOM is reported, anything else re-raised
@@ -279,17 +286,21 @@ def main(cfg: Any, args: Any) -> int:
     wv = w if quick else dataclasses.replace(w, settle_steps=max(w.settle_steps, VALIDITY_STEPS))
     config["validity_settle_steps"] = wv.settle_steps
     rc = settle_c(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv, nthread)
-    t0 = time.perf_counter()
-    rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv)
-    figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
-    figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
-    val = validity(cell_v, init_v, rm, rc)
-    figures.update({f"validity_{k}": v for k, v in val.items()})
-    save("validity")
-    if os.environ.get("RFUSION_WORLD_PROFILE") or quick:  # what bounds the MJX rate
+    if not levers_only:
+        t0 = time.perf_counter()
+        rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv)
+        figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
+        figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
+        val = validity(cell_v, init_v, rm, rc)
+        figures.update({f"validity_{k}": v for k, v in val.items()})
+        save("validity")
+    # what bounds the MJX rate
+    if (os.environ.get("RFUSION_WORLD_PROFILE") or quick) and not levers_only:
         figures.update(stage_profile(cell, fields, piles, batches[0]))
         save("profile")
-    # levers: each setting's MJX rate and validity at the smallest batch (one compile each)
+    # levers: each setting's MJX rate at the smallest batch and its validity against the same
+    # MuJoCo C reference as above (default solver, the same initial states and settle steps):
+    # one compile each, and what a lever costs is measured against C as it should be settled
     b_lever = batches[0]
     for lev in levers:
         cl = _cfg_with(cfg, **lev)
@@ -299,13 +310,21 @@ def main(cfg: Any, args: Any) -> int:
             extra["levers"].append(row)
             continue
         try:
+            t0 = time.perf_counter()
+            wl = dataclasses.replace(cl.world, settle_steps=wv.settle_steps)
             c2, i2, f2, q2 = _scenes(cl, n_valid, seed=w.seed + 1)
-            r2c = settle_c(c2, f2, q2, i2.active, i2.obj_scale, cl.world, nthread)
-            row["mjx_world_steps_per_s"] = mjx_rate(
-                c2, f2, r2c.qpos, i2.active, i2.obj_scale, cl.world, b_lever, nstep
-            )[0]
-            r2m = settle_mjx(c2, f2, q2, i2.active, i2.obj_scale, cl.world)
-            row.update(validity(c2, i2, r2m, r2c))
+            ref = rc
+            if not np.array_equal(q2, q_v):  # a lever that changes the scenes: its own C
+                ref = settle_c(c2, f2, q2, i2.active, i2.obj_scale, wl, nthread)
+            row["mjx_world_steps_per_s"], row["first_call_s"] = mjx_rate(
+                c2, f2, ref.qpos, i2.active, i2.obj_scale, wl, b_lever, nstep
+            )
+            t1 = time.perf_counter()
+            r2m = settle_mjx(c2, f2, q2, i2.active, i2.obj_scale, wl)
+            row["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t1)
+            row["settle_steps_mean_mjx"] = float(np.mean(r2m.steps))
+            row.update(validity(c2, i2, r2m, ref))
+            row["wall_s"] = time.perf_counter() - t0
         except Exception as e:  # noqa: BLE001
             if not _is_oom(e):
                 raise
