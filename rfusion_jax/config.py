@@ -250,6 +250,13 @@ class RFConfig:
         5.0,
     )
     path_loss_exp: float = _f(2.0, "one-way path-loss exponent (backscatter: 2x in dB)", 1.0, 6.0)
+    polarization_legs: int = _f(
+        2,
+        "links that pay the polarization mismatch: 2 = the backscatter link (the tag is "
+        "powered through the mismatch on the downlink and re-radiates along its dipole on the "
+        "uplink: cos^4 straight below, 12 dB at 60°); 1 = once (cos^2, 6 dB at 60°)",
+        choices=(1, 2),
+    )
     occlusion_db_per_obj: float = _f(
         0.3,
         "attenuation per object crossing an antenna-tag leg "

@@ -88,8 +88,12 @@ def test_orthogonal_tag_invalid_and_yaw_restores():
     print(f"\nSNR (dB) by tag angle at typical standoff, no rotation: {snr}")
     assert 6.0 <= snr[0] <= 10.0
     assert snr[30] >= 3.0 and max(snr[60], snr[90], snr[120]) < 3.0
-    # cos^2 loss (the antennas' small lateral offset tilts the field a little)
-    assert snr[0] - snr[60] == pytest.approx(10 * math.log10(4.0), abs=0.05)
+    # cos^2 on each leg of the backscatter link: cos^4, 12 dB at 60° (the antennas' small
+    # lateral offset tilts the field a little); polarization_legs=1 pays it once
+    assert snr[0] - snr[60] == pytest.approx(10 * math.log10(16.0), abs=0.1)
+    once = dataclasses.replace(CFG, rf=dataclasses.replace(CFG.rf, polarization_legs=1))
+    s60 = float(_measure_np(_scene(tag_angle_deg=60.0), cfg=once).snr_db)
+    assert snr[0] - s60 == pytest.approx(10 * math.log10(4.0), abs=0.05)
     # a dipole along the tool axis cannot be fixed by rotating: the robot moves on
     tag, _, tool, _, c, r, act, tgt = _scene(batch=(12,))
     yaws = np.arange(12) * math.radians(30.0)

@@ -11,8 +11,9 @@ Level 1 (``cfg.rf.fidelity = 1``, the fast model the env uses):
   stored in ``rfusion_jax/data/rf_calibration.json`` and copied into the ``cfg.rf`` defaults.
 * **SNR** (dB): a link budget ``snr_ref_db`` for an aligned, unoccluded tag with both antennas
   at ``ref_range_m``; two-way path loss (falls with both |tag - tx| and |tag - rx|);
-  polarization loss ``10 log10 |p_tag . p_ant|^2`` (linear antennas: cos^2 psi, so it turns with
-  the gripper's yaw); ``occlusion_db_per_obj`` per object whose bounding sphere cuts the
+  polarization loss ``10 log10 |p_tag . p_ant|^2`` on each leg of the backscatter link (linear
+  antennas: cos^4 psi in all straight below, ``polarization_legs``; it turns with the gripper's
+  yaw); ``occlusion_db_per_obj`` per object whose bounding sphere cuts the
   tx-tag or tag-rx segment (the target itself excluded). Valid iff SNR >= ``snr_threshold_db``.
   An invalid measurement still carries a finite range (a multipath-outlier-like draw).
 
@@ -221,9 +222,12 @@ def snr_db(
     path_db = 10.0 * float(rf_cfg.path_loss_exp) * (xp.log10(d_tx / ref) + xp.log10(d_rx / ref))
     occ_db = float(rf_cfg.occlusion_db_per_obj) * xp.asarray(n_blockers, dtype=d_tx.dtype)
     # polarization: the antenna's field at the tag is its axis projected normal to the line of
-    # sight (a linear antenna radiates no field along its propagation direction); each leg
-    # carries half of the loss, so straight below the antenna this is cos^2(psi) (Table 1)
-    pol_db = 0.5 * (
+    # sight (a linear antenna radiates no field along its propagation direction). A backscatter
+    # link pays the mismatch twice: the tag is powered through it on the downlink (tx leg) and
+    # re-radiates along its dipole on the uplink (rx leg), so straight below the antennas an
+    # angle psi costs cos^4(psi) (polarization_legs = 2); polarization_legs = 1 averages the
+    # two legs' losses instead (cos^2(psi))
+    pol_db = 0.5 * float(rf_cfg.polarization_legs) * (
         polarization_db(tag_axis, field_axis(ant_axis, tx_m, tag_m))
         + polarization_db(tag_axis, field_axis(ant_axis, rx_m, tag_m))
     )
