@@ -10,6 +10,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -110,6 +111,19 @@ def atomic_write(path: str | Path, data: bytes | str) -> None:
         raise
 
 
+def package_versions() -> dict:
+    """Versions of the packages whose numbers a benchmark depends on (absent ones omitted)."""
+    from importlib import metadata
+
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
 def write_bench(
     name: str,
     figures: dict,
@@ -126,6 +140,7 @@ def write_bench(
         "device": device,
         "commit": git_commit(),
         "date": now_iso(),
+        "versions": package_versions(),
         "config": config,
         "figures": {k: float(v) for k, v in figures.items()},
         "ratios": {k: float(v) for k, v in ratios.items()},
