@@ -50,6 +50,11 @@ def _f(
 # --------------------------------------------------------------------------------------------
 
 
+# Fields added after artifacts (policy files, banks) were written with their configs: what a
+# config that lacks the field ran with, when that differs from the field's default.
+PRE_FIELD_VALUES: dict[str, dict] = {"rf": {"polarization_legs": 1}}
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """The cell, the object library and pile settling (paper §6.2, §7)."""
@@ -93,11 +98,15 @@ class WorldConfig:
     )
     solver_iterations: int = _f(4, "constraint solver iterations", 1, 100)
     ls_iterations: int = _f(4, "solver line-search iterations", 1, 100)
+    # caps 64/128 (not 48/96): on 1024 piles (H200, MJX 4.1) the mean settled height moved
+    # from 2.5 mm to 0.33 mm off MuJoCo C's and p90 from 5.9 to 0.17 mm, 98 % of scenes rest by
+    # 2000 steps (92 %), a full settle runs 1.4x the scenes/s, for 8 % fewer world-steps/s
+    # (bench/results/world-b1024-h200.json, its lever study)
     max_geom_pairs: int = _f(
-        48, "MJX contact cap: geom pairs per collision function (-1: none)", -1, 100000
+        64, "MJX contact cap: geom pairs per collision function (-1: none)", -1, 100000
     )
     max_contact_points: int = _f(
-        96, "MJX contact cap: contacts per collision function (-1: none)", -1, 100000
+        128, "MJX contact cap: contacts per collision function (-1: none)", -1, 100000
     )
     backend: str = _f(
         "auto",

@@ -36,7 +36,7 @@ LEVERS = [  # MJX's own levers, each measured for rate and validity at the first
     dict(max_geom_pairs=32, max_contact_points=64),
     dict(solver_iterations=2, ls_iterations=2),
     dict(timestep_s=0.006),
-    dict(max_geom_pairs=64, max_contact_points=128),
+    dict(max_geom_pairs=48, max_contact_points=96),  # the default until caps 64/128 won
     dict(solver_iterations=8, ls_iterations=8),
     dict(max_geom_pairs=-1, max_contact_points=-1),  # last: slow and memory-hungry
 ]

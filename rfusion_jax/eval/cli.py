@@ -55,7 +55,7 @@ def _policy_path(cfg: Any) -> str:
 
 def _config_drift(cfg: Any, meta: dict) -> list[str]:
     """Sections whose values differ between the policy's training config and this one."""
-    from rfusion_jax.config import load_config
+    from rfusion_jax.config import PRE_FIELD_VALUES, load_config
 
     tc = meta.get("config") or {}
     now = cfg.to_dict()
@@ -64,7 +64,9 @@ def _config_drift(cfg: Any, meta: dict) -> list[str]:
     for sec in ("env", "fusion", "rf", "camera", "tool"):
         if sec not in tc:
             continue
-        keys = sorted(k for k in now[sec] if tc[sec].get(k, base[sec].get(k)) != now[sec][k])
+        # ... unless the field changed behaviour when it came: then its value from before
+        old = {**base[sec], **PRE_FIELD_VALUES.get(sec, {})}
+        keys = sorted(k for k in now[sec] if tc[sec].get(k, old.get(k)) != now[sec][k])
         if keys:
             out.append(f"{sec}: {', '.join(keys)}")
     return out

@@ -227,9 +227,13 @@ def snr_db(
     # re-radiates along its dipole on the uplink (rx leg), so straight below the antennas an
     # angle psi costs cos^4(psi) (polarization_legs = 2); polarization_legs = 1 averages the
     # two legs' losses instead (cos^2(psi))
-    pol_db = 0.5 * float(rf_cfg.polarization_legs) * (
-        polarization_db(tag_axis, field_axis(ant_axis, tx_m, tag_m))
-        + polarization_db(tag_axis, field_axis(ant_axis, rx_m, tag_m))
+    pol_db = (
+        0.5
+        * float(rf_cfg.polarization_legs)
+        * (
+            polarization_db(tag_axis, field_axis(ant_axis, tx_m, tag_m))
+            + polarization_db(tag_axis, field_axis(ant_axis, rx_m, tag_m))
+        )
     )
     return float(rf_cfg.snr_ref_db) - path_db + pol_db - occ_db
 
