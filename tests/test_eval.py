@@ -7,6 +7,7 @@ shape keep compilation to one localization program per env variant and one grasp
 
 import json
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import jax
@@ -205,7 +206,9 @@ def test_fail_probability_is_monotone(cfg):
     )
 
 
-def test_resume_fingerprint_keys_on_bank_contents_not_its_path(cfg, small_eval_bank, policy_file):
+def test_resume_fingerprint_keys_on_bank_contents_not_its_path(
+    cfg, small_eval_bank, policy_file, tmp_path
+):
     import dataclasses
 
     from rfusion_jax.eval.cli import fingerprint
@@ -219,6 +222,16 @@ def test_resume_fingerprint_keys_on_bank_contents_not_its_path(cfg, small_eval_b
     pos[0, 0, 0] += 1e-3
     other = dataclasses.replace(small_eval_bank, obj_pos=pos)
     assert fp("a/bank.npz", other) != fp("a/bank.npz", small_eval_bank)
+    # the policy file's bytes count, not its path: a copy of it matches its cached runs
+    import shutil
+
+    copy = tmp_path / "elsewhere" / Path(policy_file).name
+    copy.parent.mkdir()
+    shutil.copy(policy_file, copy)
+    for f in Path(policy_file).parent.glob(Path(policy_file).stem + ".*"):
+        shutil.copy(f, copy.parent / f.name)
+    c_moved = cfg.replace(eval=dataclasses.replace(cfg.eval, policy=str(copy)))
+    assert fingerprint(c_moved, [str(copy)], small_eval_bank) == fp("a/bank.npz", small_eval_bank)
 
 
 # ------------------------------------------------------------------------- end to end

@@ -213,7 +213,7 @@ def rotation_note(cfg: Any, suite: dict) -> str:
 
 def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
     """Hash of everything a run's results depend on: the config (less report-only keys and
-    the bank's path), the policy files' bytes and the evaluation bank's arrays (so a bank
+    the bank's and policies' paths), the policy files' bytes and the evaluation bank's arrays (so a bank
     moved or rebuilt identically still matches its cached runs)."""
     import dataclasses
     import hashlib
@@ -222,7 +222,7 @@ def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
     from rfusion_jax.eval.policies import resolve_policy_file
 
     d = cfg.to_dict()
-    for k in ("out_dir", "experiments", "replot", "resume", "bank"):
+    for k in ("out_dir", "experiments", "replot", "resume", "bank", "policy", "policy_rf_only"):
         d["eval"].pop(k, None)
     h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
     for p in policy_paths:
