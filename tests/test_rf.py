@@ -112,6 +112,21 @@ def test_orthogonal_tag_invalid_and_yaw_restores():
     assert not vert.valid.any() and np.isfinite(vert.range_m).all()
 
 
+def test_table1_holds_over_the_standoffs_policies_fly():
+    """Without rotation a 60°-120° tag fails and a 30° tag stays valid over the antenna-tag
+    distances the policies fly (RFusion's median 0.52 m, the array up to ≈ 0.7 m), not only at
+    ``rf.ref_range_m``: the two-way polarization loss leaves that margin, the one-way cos^2
+    did not (a 60° tag kept 5.2 dB at 0.52 m)."""
+    from rfusion_jax.eval.cli import snr_below
+
+    thr = CFG.rf.snr_threshold_db
+    for d in (0.45, 0.52, 0.6, 0.7):
+        assert snr_below(CFG, d, 30.0) >= thr, d
+        assert max(snr_below(CFG, d, a) for a in (60.0, 90.0, 120.0)) < thr, d
+    once = dataclasses.replace(CFG, rf=dataclasses.replace(CFG.rf, polarization_legs=1))
+    assert snr_below(once, 0.52, 60.0) >= thr  # what the one-way model got wrong
+
+
 def test_snr_two_way_path_loss_and_blockers():
     tag, axis, tool, yaw, c, r, act, tgt = _scene()
     tx, rx, _, s0 = rf.link(tag, axis, tool, yaw, c, r, act, tgt, CFG)
