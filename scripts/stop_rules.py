@@ -1,0 +1,111 @@
+"""Stop rules beyond Fig. 9, applied after the fact to a report's 13-vantage-point run.
+
+    python scripts/stop_rules.py [--report reports/paper] [key=value ...]
+
+The policy never sees the stop rule, so an episode stopped by any rule is a prefix of the
+report's ``fixed13`` run (``results.npz``). For each (X, k×) rule, alone and with a minimum number
+of valid ranges before it may fire, this prints and writes ``REPORT/stop_rules.json``: median 3D
+error, p90 per axis, the share of trials more than 5 cm off (the retrieval's attention mask then
+misses the tag), median travel and its ratio to the array baseline's median travel, and the
+median number of vantage points. It answers where the accuracy and travel targets meet for the
+policy that made the report, without another GPU run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+RULES = [(0.04, 2), (0.02, 3), (0.01, 3), (0.04, 3)]  # (X m, k): the paper's choice first
+MIN_VALID = (0, 5, 6)
+
+
+def main() -> None:
+    from rfusion_jax.config import load_config
+    from rfusion_jax.eval.experiments import prefix_metrics
+    from rfusion_jax.eval.report import load_raw
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report", default="reports/paper", help="a report folder with results.npz")
+    ap.add_argument("overrides", nargs="*", help="config overrides the report ran with")
+    args = ap.parse_args()
+    cfg = load_config(overrides=args.overrides)
+    raw = load_raw(Path(args.report) / "results.npz")
+    if "fixed13" not in raw:
+        raise SystemExit(f"{args.report}/results.npz has no fixed13 run (Fig. 8/9)")
+    out = raw["fixed13"]
+    pm = prefix_metrics(cfg, out)
+    array_travel = float(np.median(raw["main"]["array"]["travel_m"]))
+    n_valid = np.cumsum(np.asarray(out["hist_valid"], bool), axis=1)  # (n, T) valid so far
+    n, t = n_valid.shape
+    rows = []
+    for x, k in RULES:
+        holds = _holds(cfg, out, pm, x, k)  # (n, T): the rule's condition at each count
+        for mv in MIN_VALID:
+            fired = holds & (n_valid >= mv)
+            stop = np.where(fired.any(1), fired.argmax(1) + 1, t)  # T when it never fires
+            i = np.arange(n)
+            err = pm["error_m"][i, stop - 1]
+            ax = pm["error_axis_m"][i, stop - 1]
+            trav = pm["travel_m"][i, stop - 1]
+            rows.append(
+                {
+                    "rule": f"{x * 100:g}cm,{k}x" + (f",valid>={mv}" if mv else ""),
+                    "median_error_cm": float(np.median(err) * 100),
+                    "p90_error_cm_xyz": [
+                        float(np.percentile(ax[:, j], 90) * 100) for j in range(3)
+                    ],
+                    "over_5cm_frac": float(np.mean(err > 0.05)),
+                    "median_travel_m": float(np.median(trav)),
+                    "travel_ratio_vs_array": float(np.median(trav) / array_travel),
+                    "median_points": float(np.median(stop)),
+                }
+            )
+    for r in rows:
+        p = "/".join(f"{v:.2f}" for v in r["p90_error_cm_xyz"])
+        print(
+            f"{r['rule']:18s} median {r['median_error_cm']:.2f} cm  p90 x/y/z {p} cm  "
+            f">5 cm {100 * r['over_5cm_frac']:.1f} %  travel {r['median_travel_m']:.2f} m "
+            f"({r['travel_ratio_vs_array']:.2f}x array)  points {r['median_points']:.0f}"
+        )
+    path = Path(args.report) / "stop_rules.json"
+    doc = {"report": str(args.report), "trials": int(n), "array_median_travel_m": array_travel}
+    path.write_text(json.dumps({**doc, "rules": rows}, indent=1) + "\n")
+    print(f"-> {path}")
+
+
+def _holds(cfg, out, pm, x, k) -> np.ndarray:
+    """(n, T) bool: stop rule (X, k×) holds at vantage-point count 1..T (the env's
+    ``fusion.stop_rule``, with its ``fusion.stop_min_points``)."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from rfusion_jax import fusion
+
+    c = dataclasses.replace(
+        cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=x, stop_consecutive=int(k))
+    )
+    f = jax.vmap(
+        jax.vmap(
+            lambda e, ok, m, nd: fusion.stop_rule(e, ok, m, nd, c), in_axes=(None, None, 0, 0)
+        ),
+        in_axes=(0, 0, None, 0),
+    )
+    t = out["hist_est_m"].shape[1]
+    return np.asarray(
+        f(
+            jnp.asarray(out["hist_est_m"]),
+            jnp.asarray(out["hist_est_ok"]),
+            jnp.arange(1, t + 1),
+            jnp.asarray(pm["n_distinct"]),
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
