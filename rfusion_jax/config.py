@@ -221,17 +221,17 @@ class RFConfig:
         0.035, "δ: the p90 of |round-trip error| at default settings (m)", 0.001, 1.0
     )
     noise_sigma_m: float = _f(
-        0.01245,
+        0.01259,
         "Gaussian core std of the round-trip error (m); "
         "calibrated so that p90 = δ, see data/rf_calibration.json",
         0.0,
         1.0,
     )
     outlier_rate: float = _f(
-        0.2141, "probability a range is a multipath outlier (calibrated)", 0.0, 1.0
+        0.2128, "probability a range is a multipath outlier (calibrated)", 0.0, 1.0
     )
     outlier_halfwidth_m: float = _f(
-        0.06351, "outliers are uniform over ±this (m) (calibrated)", 0.0, 5.0
+        0.06361, "outliers are uniform over ±this (m) (calibrated)", 0.0, 5.0
     )
     calibration_file: str = _f(
         "",
@@ -297,7 +297,7 @@ class RFConfig:
     multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
     multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
     multipath_rel_amp: tuple = _f(
-        (0.001283, 0.1283),
+        (0.00127, 0.127),
         "tap amplitude relative to LOS, "
         "log-uniform; hi tuned by scripts/calibrate_rf.py so the "
         "level-2 p90 = δ",
