@@ -99,6 +99,13 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
     out["penetration_p99_mm_mjx"] = float(np.percentile(res_mjx.max_penetration_m, 99) * 1e3)
     out["penetration_p99_mm_c"] = float(np.percentile(res_c.max_penetration_m, 99) * 1e3)
     out["height_mean_mm_c"] = zc.mean() * 1e3
+    # where the deepest contacts are (scene index into the validity scenes, depth in mm), so a
+    # failing run names the scenes to replay on a CPU
+    for tag, r in (("mjx", res_mjx), ("c", res_c)):
+        worst = np.argsort(-r.max_penetration_m)[:5]
+        out[f"penetration_worst_scenes_{tag}"] = [
+            [int(i), float(r.max_penetration_m[i] * 1e3)] for i in worst
+        ]
     out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
     out["at_rest_frac_c"] = float(res_c.at_rest.mean())
     agree = (
@@ -292,6 +299,9 @@ def main(cfg: Any, args: Any) -> int:
         figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
         figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
         val = validity(cell_v, init_v, rm, rc)
+        extra["validity_worst_scenes"] = {
+            k: val.pop(k) for k in list(val) if k.startswith("penetration_worst")
+        }
         figures.update({f"validity_{k}": v for k, v in val.items()})
         save("validity")
     # what bounds the MJX rate
