@@ -896,9 +896,20 @@ def load_config(
     return cfg
 
 
+def with_pre_field_values(d: dict) -> dict:
+    """A config dict stored in an artifact, with the fields it predates set to what it ran
+    with (``PRE_FIELD_VALUES``) where that differs from today's default."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    for sec, vals in PRE_FIELD_VALUES.items():
+        if isinstance(out.get(sec), dict):
+            for k, v in vals.items():
+                out[sec].setdefault(k, v)
+    return out
+
+
 def config_from_json(text: str) -> Config:
     """Rebuild a config stored in an artifact (checkpoint, bank manifest, policy file)."""
-    return load_config(data=json.loads(text))
+    return load_config(data=with_pre_field_values(json.loads(text)))
 
 
 def describe(cls: type = Config, prefix: str = "") -> list[str]:
@@ -937,6 +948,7 @@ __all__ = [
     "from_dict",
     "to_dict",
     "config_from_json",
+    "with_pre_field_values",
     "describe",
 ]
 

@@ -11,8 +11,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
 # XLA's persistent cache lives in .jax_cache/ (ignored): name it in `carry` to reuse the compiles
 # of an earlier call on the same GPU kind (MJX settles compile for 85-117 s per batch size), and
 # end a call with `save_jax_cache` to get it back as one file ($OUT/jax_cache.tgz; unpack it into
-# .jax_cache/ here). Room in the 64 MiB carry: nothing imports orbax or tensorstore, so
-# `rm .whl/tensorstore-* .whl/orbax_checkpoint-*` frees 23 MB of the wheels.
+# .jax_cache/ here). Room in the 64 MiB carry: scripts/gpu_wheels.sh leaves out orbax and
+# tensorstore (nothing imports them), 23 MB of the shared wheel set.
 export RFUSION_JAX_CACHE=$PWD/.jax_cache
 mkdir -p "$RFUSION_JAX_CACHE"
 save_jax_cache() { tar czf "${OUT:-/tmp}/jax_cache.tgz" -C "$RFUSION_JAX_CACHE" . && du -h "${OUT:-/tmp}/jax_cache.tgz"; }

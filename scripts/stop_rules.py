@@ -25,7 +25,7 @@ MIN_VALID = (0, 5, 6)
 
 def main() -> None:
     from rfusion_jax.config import load_config
-    from rfusion_jax.eval.experiments import prefix_metrics
+    from rfusion_jax.eval.experiments import prefix_metrics, stop_holds
     from rfusion_jax.eval.report import load_raw
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -43,7 +43,7 @@ def main() -> None:
     n, t = n_valid.shape
     rows = []
     for x, k in RULES:
-        holds = _holds(cfg, out, pm, x, k)  # (n, T): the rule's condition at each count
+        holds = stop_holds(cfg, out, pm, x, k)  # (n, T): the rule's condition at each count
         for mv in MIN_VALID:
             fired = holds & (n_valid >= mv)
             stop = np.where(fired.any(1), fired.argmax(1) + 1, t)  # T when it never fires
@@ -75,36 +75,6 @@ def main() -> None:
     doc = {"report": str(args.report), "trials": int(n), "array_median_travel_m": array_travel}
     path.write_text(json.dumps({**doc, "rules": rows}, indent=1) + "\n")
     print(f"-> {path}")
-
-
-def _holds(cfg, out, pm, x, k) -> np.ndarray:
-    """(n, T) bool: stop rule (X, k×) holds at vantage-point count 1..T (the env's
-    ``fusion.stop_rule``, with its ``fusion.stop_min_points``)."""
-    import dataclasses
-
-    import jax
-    import jax.numpy as jnp
-
-    from rfusion_jax import fusion
-
-    c = dataclasses.replace(
-        cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=x, stop_consecutive=int(k))
-    )
-    f = jax.vmap(
-        jax.vmap(
-            lambda e, ok, m, nd: fusion.stop_rule(e, ok, m, nd, c), in_axes=(None, None, 0, 0)
-        ),
-        in_axes=(0, 0, None, 0),
-    )
-    t = out["hist_est_m"].shape[1]
-    return np.asarray(
-        f(
-            jnp.asarray(out["hist_est_m"]),
-            jnp.asarray(out["hist_est_ok"]),
-            jnp.arange(1, t + 1),
-            jnp.asarray(pm["n_distinct"]),
-        )
-    )
 
 
 if __name__ == "__main__":

@@ -85,3 +85,18 @@ def test_ci_runs_exactly_the_readme_test_command():
     assert ci == [readme[i + 1]]
     j = next(k for k, line in enumerate(readme) if line.startswith("# set up + main job"))
     assert readme[j + 1].endswith("rfusion train --config configs/train/default.yaml")
+
+
+def test_artifact_config_predating_a_field_keeps_its_old_behaviour():
+    """A config stored before ``rf.polarization_legs`` existed ran with 1 (the one-way loss):
+    rebuilding it must not silently switch it to today's default."""
+    import json
+
+    from rfusion_jax.config import config_from_json, load_config, with_pre_field_values
+
+    d = load_config().to_dict()
+    del d["rf"]["polarization_legs"]
+    assert config_from_json(json.dumps(d)).rf.polarization_legs == 1
+    assert load_config(data=d).rf.polarization_legs == 2  # a user's dict: the default
+    d["rf"]["polarization_legs"] = 2  # present: kept as written
+    assert with_pre_field_values(d)["rf"]["polarization_legs"] == 2

@@ -101,11 +101,13 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
     out["height_mean_mm_c"] = zc.mean() * 1e3
     # where the deepest contacts are (scene index into the validity scenes, depth in mm), so a
     # failing run names the scenes to replay on a CPU
-    for tag, r in (("mjx", res_mjx), ("c", res_c)):
-        worst = np.argsort(-r.max_penetration_m)[:5]
-        out[f"penetration_worst_scenes_{tag}"] = [
-            [int(i), float(r.max_penetration_m[i] * 1e3)] for i in worst
+    out["worst_scenes"] = {
+        tag: [
+            [int(i), float(r.max_penetration_m[i] * 1e3)]
+            for i in np.argsort(-r.max_penetration_m)[:5]
         ]
+        for tag, r in (("mjx", res_mjx), ("c", res_c))
+    }
     out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
     out["at_rest_frac_c"] = float(res_c.at_rest.mean())
     agree = (
@@ -224,7 +226,10 @@ def main(cfg: Any, args: Any) -> int:
         name = "world-b" + "-".join(str(b) for b in batches)
     if os.environ.get("RFUSION_WORLD_LEVERS"):  # e.g. "0,1": a subset of LEVERS, in that order
         levers = [LEVERS[int(i)] for i in os.environ["RFUSION_WORLD_LEVERS"].split(",")]
-    if os.environ.get("RFUSION_WORLD_LEVERS_ONLY"):
+    # RFUSION_WORLD_LEVERS_ONLY=1: a call of its own for the levers (the MuJoCo C reference
+    # and validity scenes as usual; no MJX batch timing, main MJX validity or profile)
+    levers_only = bool(os.environ.get("RFUSION_WORLD_LEVERS_ONLY"))
+    if levers_only:
         name += "-levers"
     # validity and the levers settle one batch of the smallest size: no extra compilations
     n_valid = batches[0]
@@ -266,9 +271,6 @@ def main(cfg: Any, args: Any) -> int:
     piles = res_c.qpos
     figures["c_world_steps_per_s"] = step_rate_c(cell, fields, piles, nstep, nthread)
     save(f"mujoco_c: {figures['c_world_steps_per_s']:.4g} world-steps/s")
-    # RFUSION_WORLD_LEVERS_ONLY=1: a call of its own for the levers (the MuJoCo C reference
-    # and validity scenes as usual; no MJX batch timing, main MJX validity or profile)
-    levers_only = bool(os.environ.get("RFUSION_WORLD_LEVERS_ONLY"))
     config["levers_only"] = levers_only
     best = 0.0
     for b in batches if not levers_only else ():
@@ -299,9 +301,7 @@ def main(cfg: Any, args: Any) -> int:
         figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
         figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
         val = validity(cell_v, init_v, rm, rc)
-        extra["validity_worst_scenes"] = {
-            k: val.pop(k) for k in list(val) if k.startswith("penetration_worst")
-        }
+        extra["validity_worst_scenes"] = val.pop("worst_scenes")  # not a figure: lists
         figures.update({f"validity_{k}": v for k, v in val.items()})
         save("validity")
     # what bounds the MJX rate

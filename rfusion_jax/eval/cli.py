@@ -55,18 +55,16 @@ def _policy_path(cfg: Any) -> str:
 
 def _config_drift(cfg: Any, meta: dict) -> list[str]:
     """Sections whose values differ between the policy's training config and this one."""
-    from rfusion_jax.config import PRE_FIELD_VALUES, load_config
+    from rfusion_jax.config import load_config, with_pre_field_values
 
-    tc = meta.get("config") or {}
+    tc = with_pre_field_values(meta.get("config") or {})
     now = cfg.to_dict()
     base = load_config().to_dict()  # a key newer than the policy file holds its default there
     out = []
     for sec in ("env", "fusion", "rf", "camera", "tool"):
         if sec not in tc:
             continue
-        # ... unless the field changed behaviour when it came: then its value from before
-        old = {**base[sec], **PRE_FIELD_VALUES.get(sec, {})}
-        keys = sorted(k for k in now[sec] if tc[sec].get(k, old.get(k)) != now[sec][k])
+        keys = sorted(k for k in now[sec] if tc[sec].get(k, base[sec].get(k)) != now[sec][k])
         if keys:
             out.append(f"{sec}: {', '.join(keys)}")
     return out
@@ -198,23 +196,24 @@ def rotation_note(cfg: Any, suite: dict) -> str:
         d = np.linalg.norm(f13["hist_tx_m"] - f13["tag_pos_m"][:, None, :], axis=-1)
         med = float(np.median(d))
         rc = cfg.rf
+        s60 = snr_below(cfg, med, 60.0)
+        side = "above" if s60 >= rc.snr_threshold_db else "below"
         text += (
             f" The antennas are a median {med:.2f} m from the tag in these scenes, not "
             f"rf.ref_range_m = {rc.ref_range_m:g} m: an aligned tag straight below them has "
             f"{snr_below(cfg, med):.1f} dB SNR instead of {snr_below(cfg, rc.ref_range_m):.1f} "
-            f"dB, and a 60° tag {snr_below(cfg, med, 60.0):.1f} dB, above the "
-            f"{rc.snr_threshold_db:g} dB threshold. The trained policy flies lower than the "
-            "standoff the link budget was set for, and the SNR grows as it descends (two-way "
-            "path loss): a recalibration has to use the trained policy's standoff and then "
-            "retrain, since every tag's readability changes with it."
+            f"dB, and a 60° tag {s60:.1f} dB, {side} the "
+            f"{rc.snr_threshold_db:g} dB threshold (rf.polarization_legs = "
+            f"{rc.polarization_legs}: the mismatch is paid on "
+            f"{'both legs' if rc.polarization_legs == 2 else 'one leg'} of the link)."
         )
     return text
 
 
 def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
     """Hash of everything a run's results depend on: the config (less report-only keys and
-    the bank's and policies' paths), the policy files' bytes and the evaluation bank's arrays (so a bank
-    moved or rebuilt identically still matches its cached runs)."""
+    the bank's and policies' paths), the policy files' bytes and the evaluation bank's arrays
+    (so a bank or policy moved, or a bank rebuilt identically, still matches its cached runs)."""
     import dataclasses
     import hashlib
     import json

@@ -250,9 +250,9 @@ def prefix_metrics(cfg: Any, out: dict) -> dict:
     }
 
 
-def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
-    """First vantage-point count (n,) at which stop rule (X = move_m, k×) fires on the prefix
-    (T if never), with the env's ``fusion.stop_min_points``."""
+def stop_holds(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
+    """(n, T) bool: stop rule (X = move_m, k×) holds on the prefix of 1..T vantage points
+    (the env's ``fusion.stop_rule``, with its ``fusion.stop_min_points``)."""
     c = dataclasses.replace(
         cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=move_m, stop_consecutive=int(k))
     )
@@ -263,7 +263,7 @@ def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndar
         ),
         in_axes=(0, 0, None, 0),
     )
-    fired = np.asarray(
+    return np.asarray(
         f(
             jnp.asarray(out["hist_est_m"]),
             jnp.asarray(out["hist_est_ok"]),
@@ -271,7 +271,13 @@ def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndar
             jnp.asarray(pm["n_distinct"]),
         )
     )
-    return np.where(fired.any(1), fired.argmax(1) + 1, t)
+
+
+def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
+    """First vantage-point count (n,) at which stop rule (X = move_m, k×) fires on the prefix
+    (T if never), with the env's ``fusion.stop_min_points``."""
+    fired = stop_holds(cfg, out, pm, move_m, k)
+    return np.where(fired.any(1), fired.argmax(1) + 1, fired.shape[1])
 
 
 def tag_turned_bank(bank: PileBank, angle_deg: float) -> PileBank:
@@ -478,6 +484,7 @@ __all__ = [
     "Context",
     "trial_keys",
     "take_keys",
+    "stop_holds",
     "localize",
     "main_trials",
     "run_main",
