@@ -52,12 +52,31 @@ def test_mjx_settle_is_finite_and_at_rest(tiny, settled):
 
 def test_mjx_agrees_with_mujoco_c(tiny, settled):
     from rfusion_jax.bench.world import validity
+    from rfusion_jax.world.settle_c import penetration_c
 
-    _, cell, init, _, _ = tiny
+    _, cell, init, fields, _ = tiny
     rm, rc = settled
-    v = validity(cell, init, rm, rc)
+    v = validity(cell, init, rm, rc, fields)
     assert v["height_mean_diff_mm"] <= 2.0 and v["height_p50_diff_mm"] <= 5.0, v
     assert v["contacts_rel_diff"] <= 0.5 and v["off_table_mjx_not_c"] == 0, v
+    # penetration is judged on geometry: C's collision on MJX's settled poses
+    assert 0.0 <= v["penetration_max_mm_mjx_geom"] < 5.0, v
+    assert len(v["worst_scenes"]["mjx_geom"]) == 4
+    # the geometric measurement reproduces C's own contact depths on C's poses
+    pen_c, cpo_c = penetration_c(cell, fields, rc.qpos, init.active)
+    np.testing.assert_allclose(pen_c, rc.max_penetration_m, atol=1e-6)
+    np.testing.assert_allclose(cpo_c, rc.contacts_per_object, atol=1e-6)
+    # overlap two objects by hand: the measurement sees it
+    from rfusion_jax.world.build import poses_from_qpos
+
+    q = rc.qpos.copy()
+    pos, _ = poses_from_qpos(cell, q)
+    s = int(np.flatnonzero(init.active.sum(1) >= 2)[0])
+    a, b = np.flatnonzero(init.active[s])[:2]
+    adr = int(cell.slot_qpos_adr[b])
+    q[s, adr : adr + 3] = pos[s, a]
+    pen_o, _ = penetration_c(cell, fields, q, init.active)
+    assert pen_o[s] > 0.01
 
 
 def test_mjx_declutter_resettles(tiny, settled):

@@ -38,7 +38,8 @@ LEVERS = [  # MJX's own levers, each measured for rate and validity at the first
     dict(timestep_s=0.006),
     dict(max_geom_pairs=48, max_contact_points=96),  # the default until caps 64/128 won
     dict(solver_iterations=8, ls_iterations=8),
-    dict(max_geom_pairs=-1, max_contact_points=-1),  # last: slow and memory-hungry
+    dict(max_geom_pairs=-1, max_contact_points=-1),  # slow and memory-hungry
+    dict(max_geom_pairs=96, max_contact_points=192),  # room for every pile contact?
 ]
 VALIDITY_STEPS = 2000  # validity compares settled piles: ~97 % of C scenes rest by then
 TIME_BUDGET_S = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))  # levers start only
@@ -69,9 +70,17 @@ def _tile_fields(fields: dict, b: int) -> dict:
     return {k: _tile(v, b) for k, v in fields.items()}
 
 
-def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
-    """MJX vs MuJoCo C on the same initial states: height stats (m), contacts, penetration."""
+def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any, fields: dict | None = None) -> dict:
+    """MJX vs MuJoCo C on the same initial states: height stats (m), contacts, penetration.
+
+    Penetration is judged on geometry: with ``fields`` (the scenes' model fields), MuJoCo C's
+    collision detection (no contact caps) measures how far MJX's settled poses overlap
+    (``penetration_max_mm_mjx_geom``); that is the pass criterion. MJX's own contact depths
+    (``penetration_max_mm_mjx``, only the pairs its caps kept, from its own narrow phase) stay
+    a diagnostic. Without ``fields`` the pass falls back on MJX's own depths.
+    """
     from rfusion_jax.world.build import poses_from_qpos
+    from rfusion_jax.world.settle_c import penetration_c
 
     out = {}
     zs = []
@@ -99,6 +108,12 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
     out["penetration_p99_mm_mjx"] = float(np.percentile(res_mjx.max_penetration_m, 99) * 1e3)
     out["penetration_p99_mm_c"] = float(np.percentile(res_c.max_penetration_m, 99) * 1e3)
     out["height_mean_mm_c"] = zc.mean() * 1e3
+    pen_judged = res_mjx.max_penetration_m
+    if fields is not None:
+        pen_geom, _ = penetration_c(cell, fields, np.asarray(res_mjx.qpos), init.active)
+        out["penetration_max_mm_mjx_geom"] = float(pen_geom.max() * 1e3)
+        out["penetration_p99_mm_mjx_geom"] = float(np.percentile(pen_geom, 99) * 1e3)
+        pen_judged = pen_geom
     # where the deepest contacts are (scene index into the validity scenes, depth in mm), so a
     # failing run names the scenes to replay on a CPU
     out["worst_scenes"] = {
@@ -108,13 +123,16 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any) -> dict:
         ]
         for tag, r in (("mjx", res_mjx), ("c", res_c))
     }
+    out["worst_scenes"]["mjx_geom"] = [
+        [int(i), float(pen_judged[i] * 1e3)] for i in np.argsort(-pen_judged)[:5]
+    ]
     out["at_rest_frac_mjx"] = float(res_mjx.at_rest.mean())
     out["at_rest_frac_c"] = float(res_c.at_rest.mean())
     agree = (
         out["height_mean_diff_mm"] <= 2
         and all(out[f"height_p{p}_diff_mm"] <= 5 for p in (10, 50, 90))
         and out["contacts_rel_diff"] <= 0.2
-        and out["penetration_max_mm_mjx"] <= 5
+        and float(pen_judged.max() * 1e3) <= 5
     )
     out["valid"] = float(agree and out["off_table_mjx_not_c"] == 0)
     # the same test with off-table *counts* (which object rolls off is chaotic: in a 16-scene
@@ -300,7 +318,7 @@ def main(cfg: Any, args: Any) -> int:
         rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv)
         figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
         figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
-        val = validity(cell_v, init_v, rm, rc)
+        val = validity(cell_v, init_v, rm, rc, fields_v)
         extra["validity_worst_scenes"] = val.pop("worst_scenes")  # not a figure: lists
         figures.update({f"validity_{k}": v for k, v in val.items()})
         save("validity")
@@ -333,7 +351,7 @@ def main(cfg: Any, args: Any) -> int:
             r2m = settle_mjx(c2, f2, q2, i2.active, i2.obj_scale, wl)
             row["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t1)
             row["settle_steps_mean_mjx"] = float(np.mean(r2m.steps))
-            row.update(validity(c2, i2, r2m, ref))
+            row.update(validity(c2, i2, r2m, ref, f2))
             row["wall_s"] = time.perf_counter() - t0
         except Exception as e:  # noqa: BLE001
             if not _is_oom(e):

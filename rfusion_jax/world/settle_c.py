@@ -93,6 +93,25 @@ def contact_stats(model: Any, data: Any, cell: Cell, active: np.ndarray) -> tupl
     return depth, count
 
 
+def penetration_c(
+    cell: Cell, fields: dict, qpos: np.ndarray, active: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo C's collision detection on given poses: (max penetration (S,) m, contacts per
+    active object (S,)) of scenes ``qpos`` (S, nq) with per-scene ``fields``. C's contact list
+    has no caps, so this measures how far the poses overlap whichever engine produced them
+    (the world bench applies it to MJX's settled poses too)."""
+    S = qpos.shape[0]
+    d = mujoco.MjData(cell.model)
+    pen, cpo = np.zeros(S), np.zeros(S)
+    for s in range(S):
+        m = scene_mjmodel(cell, fields, s)
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = qpos[s]
+        mujoco.mj_forward(m, d)
+        pen[s], cpo[s] = contact_stats(m, d, cell, active[s])
+    return pen, cpo
+
+
 def _initial_states(cell: Cell, fields: dict, qpos0: np.ndarray, nthread: int | None) -> tuple:
     """Per-scene models, one MjData per thread (at most one per scene) and the rollout initial
     states (S, nstate) of scenes starting at ``qpos0`` (S, nq) at rest."""
