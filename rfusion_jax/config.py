@@ -52,7 +52,11 @@ def _f(
 
 # Fields added after artifacts (policy files, banks) were written with their configs: what a
 # config that lacks the field ran with, when that differs from the field's default.
-PRE_FIELD_VALUES: dict[str, dict] = {"rf": {"polarization_legs": 1}}
+PRE_FIELD_VALUES: dict[str, dict] = {
+    "rf": {"polarization_legs": 1},
+    "fusion": {"stop_min_valid": 0},
+    "eval": {"relocalize_check": "oracle"},
+}
 
 
 @dataclass(frozen=True)
@@ -451,6 +455,14 @@ class FusionConfig:
     stop_move_m: float = _f(0.04, "stop rule X: estimates within X (m) (§8.2)", 0.0, 1.0)
     stop_consecutive: int = _f(2, "stop rule k: the last k estimates agree (§8.2)", 1, 20)
     stop_min_points: int = _f(3, "the stop rule fires only after this many distinct points", 1, 100)
+    stop_min_valid: int = _f(
+        6,
+        "the stop rule fires only after this many valid ranges (0: no gate). With ~21 % "
+        "outliers, 4 ranges leave one spare degree of freedom to reject one, and one of 4 is an "
+        "outlier 62 % of the time; 6 leave three",
+        0,
+        100,
+    )
 
     def validate(self) -> None:
         if self.ring_tol_wide_m < self.ring_tol_m:
@@ -667,10 +679,24 @@ class EvalConfig:
         3, "abort after this many consecutive grasps that hold nothing (§9.5)", 1, 100
     )
     max_picks: int = _f(15, "grasp attempts per trial before it counts as failed", 1, 1000)
+    relocalize_check: str = _f(
+        "range",
+        "when a trial re-localizes (§5 'Recovering from errors'): 'range' = a new RF range at "
+        "the grasp view before each re-attempt disagrees with the estimate by > check_tol_m; "
+        "'oracle' = the true tag moved > moved_tol_m after a wrong pick",
+        choices=("range", "oracle"),
+    )
+    check_tol_m: float = _f(
+        0.06,
+        "range check: re-localize when the view's round trip differs from the estimate's by "
+        "more than this (m); the ring tolerance, ≈ 4σ of the noise core",
+        0.0,
+        1.0,
+    )
+    max_relocalizations: int = _f(3, "range check: re-localizations per trial at most", 0, 100)
     moved_tol_m: float = _f(
         0.02,
-        "a target whose tag moved more than this after a pick is "
-        "re-localized (§5 'Recovering from errors') (m)",
+        "oracle check: a target whose tag moved more than this after a pick is re-localized (m)",
         0.0,
         1.0,
     )
@@ -692,6 +718,7 @@ class EvalConfig:
             raise ConfigError(f"eval.experiments has unknown {bad}; choose from {list(known)}")
         if self.grasp_fail_min > self.grasp_fail_max:
             raise ConfigError("eval.grasp_fail_min must be ≤ eval.grasp_fail_max")
+
         if not self.stop_moves_cm or not self.stop_counts or not self.fig10_errors_cm:
             raise ConfigError(
                 "eval.stop_moves_cm, eval.stop_counts and eval.fig10_errors_cm must not be empty"

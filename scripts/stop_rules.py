@@ -39,13 +39,11 @@ def main() -> None:
     out = raw["fixed13"]
     pm = prefix_metrics(cfg, out)
     array_travel = float(np.median(raw["main"]["array"]["travel_m"]))
-    n_valid = np.cumsum(np.asarray(out["hist_valid"], bool), axis=1)  # (n, T) valid so far
-    n, t = n_valid.shape
+    n, t = np.asarray(out["hist_valid"]).shape
     rows = []
     for x, k in RULES:
-        holds = stop_holds(cfg, out, pm, x, k)  # (n, T): the rule's condition at each count
         for mv in MIN_VALID:
-            fired = holds & (n_valid >= mv)
+            fired = stop_holds(cfg, out, pm, x, k, min_valid=mv)  # (n, T) at each count
             stop = np.where(fired.any(1), fired.argmax(1) + 1, t)  # T when it never fires
             i = np.arange(n)
             err = pm["error_m"][i, stop - 1]

@@ -144,28 +144,79 @@ def test_grasp_respects_mask_and_ignores_segmentation(cfg, env, small_eval_bank)
     assert np.all(d_xy[has] <= cfg.eval.mask_radius_m + 1e-4)
     assert np.all((fake["slot"] == 0) | (fake["slot"] == -1))
     assert np.all((real["slot"] >= 0) == (fake["slot"] >= 0))
+    # the view's RF range check: an estimate at the tag predicts the measured round trip
+    # within the noise; one at a far corner does not
+    dr = np.abs(real["check_range_m"] - real["check_expected_m"])
+    ok = real["check_valid"].astype(bool)
+    assert ok[:4].any()
+    assert np.all(dr[:4][ok[:4]] < 0.1), dr
+    assert dr[4] > cfg.eval.check_tol_m, dr
 
 
 # ------------------------------------------------------------------------- abort rule
 
 
-def _scripted_grasp(script):
-    """A grasp function that returns scripted slots (one row per round) with quality 1."""
+def _scripted_grasp(script, check_off=None):
+    """A grasp function that returns scripted slots (one row per round) with quality 1;
+    ``check_off``: per-round (B,) range-check disagreement (m), else no valid check."""
     calls = {"n": 0}
 
     def fn(scenes, est, keys):
         r = calls["n"]
         calls["n"] += 1
         b = est.shape[0]
+        off = np.zeros(b)
+        if check_off is not None:
+            off = np.asarray(check_off[min(r, len(check_off) - 1)])
         return {
             "slot": np.asarray(script[min(r, len(script) - 1)], np.int32),
             "quality": np.ones(b, np.float32),
             "grasp_m": np.asarray(est),
             "mask_px": np.full(b, 10),
             "view_m": np.asarray(est) + 0.3,
+            "check_range_m": 0.6 + off,
+            "check_valid": np.full(b, check_off is not None),
+            "check_expected_m": np.full(b, 0.6),
         }
 
     return fn
+
+
+def test_range_check_relocalizes_before_a_reattempt(cfg, small_eval_bank, small_cell):
+    """§5: a new range that disagrees with the estimate re-localizes instead of grasping (not
+    before the first attempt, at most eval.max_relocalizations times); one that agrees does not."""
+    from rfusion_jax.eval.retrieval import retrieve
+
+    c = load_config(
+        data=to_dict(cfg),
+        overrides=["eval.grasp_fail_min=0.0", "eval.max_picks=8", "eval.max_relocalizations=2"],
+    )
+    assert c.eval.relocalize_check == "range"
+    bank = small_eval_bank.take(np.array([0, 1]))
+    tgt = bank.target.astype(np.int64)
+    far = c.eval.check_tol_m + 0.05
+    # every round: trial 0 grasps nothing; trial 1's check always disagrees
+    calls = []
+
+    def reloc(live, view, need):
+        calls.append(need.copy())
+        return np.full((2, 3), 0.5, np.float32)
+
+    out = retrieve(
+        c,
+        small_cell,
+        _scripted_grasp([[-1, -1]], check_off=[[0.0, far]]),
+        bank,
+        tgt,
+        np.zeros((2, 3)),
+        0,
+        reloc,
+    )
+    assert [n.tolist() for n in calls] == [[False, True], [False, True]]
+    assert out["relocalizations"].tolist() == [0, 2]
+    assert out["aborted"].tolist() == [True, True]
+    # trial 1: round 0 grasps, rounds 1-2 re-localize, rounds 3-4 grasp → aborted after 3
+    assert out["failed_grasps"].tolist() == [3, 3] and out["attempts"].tolist() == [3, 3]
 
 
 def test_abort_after_three_empty_grasps_wrong_item_is_a_pick(cfg, small_eval_bank, small_cell):

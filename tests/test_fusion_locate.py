@@ -130,6 +130,13 @@ def test_stop_rule_six_criteria(move_m, k):
     ok2 = ok.copy()
     ok2[t - 1] = False
     assert not bool(F.stop_rule(hist, ok2, t, 5, cfg))  # latest estimate undetermined
+    # the valid-range gate: below fusion.stop_min_valid valid ranges the rule holds back
+    mv = cfg.fusion.stop_min_valid
+    assert mv > 0
+    assert bool(F.stop_rule(hist, ok, t, 5, cfg, mv)) == fired[-1]
+    assert not bool(F.stop_rule(hist, ok, t, 5, cfg, mv - 1))
+    off = cfg.replace(fusion=dataclasses.replace(cfg.fusion, stop_min_valid=0))
+    assert bool(F.stop_rule(hist, ok, t, 5, off, 0)) == fired[-1]
 
 
 def test_count_distinct():

@@ -32,5 +32,8 @@ eval:
   grasp_fail_power: 1.0
   abort_after: 3                  # §9.5: abort after 3 consecutive grasps holding nothing
   max_picks: 15                   # attempts before a trial counts as failed
-  moved_tol_m: 0.02               # re-localize when the target moved more than this
+  relocalize_check: range         # §5: a new range at the grasp view before each re-attempt;
+  check_tol_m: 0.06               # re-localize when it disagrees with the estimate by > 6 cm
+  max_relocalizations: 3          # (the ring tolerance), at most 3 times per trial
+  moved_tol_m: 0.02               # relocalize_check: oracle: true tag moved more than this
   experiments: [fig8, fig9, fig10, fig11, fig12, fig13, fig14, table1, table2]

@@ -250,18 +250,28 @@ def prefix_metrics(cfg: Any, out: dict) -> dict:
     }
 
 
-def stop_holds(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
+def stop_holds(
+    cfg: Any, out: dict, pm: dict, move_m: float, k: int, min_valid: int | None = None
+) -> np.ndarray:
     """(n, T) bool: stop rule (X = move_m, k×) holds on the prefix of 1..T vantage points
-    (the env's ``fusion.stop_rule``, with its ``fusion.stop_min_points``)."""
+    (the env's ``fusion.stop_rule``, with its ``fusion.stop_min_points`` and the valid-range
+    gate ``min_valid``, default ``fusion.stop_min_valid``)."""
+    fc = cfg.fusion
+    mv = int(fc.stop_min_valid if min_valid is None else min_valid)
     c = dataclasses.replace(
-        cfg, fusion=dataclasses.replace(cfg.fusion, stop_move_m=move_m, stop_consecutive=int(k))
+        cfg,
+        fusion=dataclasses.replace(
+            fc, stop_move_m=move_m, stop_consecutive=int(k), stop_min_valid=mv
+        ),
     )
     t = out["hist_est_m"].shape[1]
+    n_valid = np.cumsum(np.asarray(out["hist_valid"], bool), axis=1)  # (n, T) valid so far
     f = jax.vmap(
         jax.vmap(
-            lambda e, ok, m, nd: fusion.stop_rule(e, ok, m, nd, c), in_axes=(None, None, 0, 0)
+            lambda e, ok, m, nd, nv: fusion.stop_rule(e, ok, m, nd, c, nv),
+            in_axes=(None, None, 0, 0, 0),
         ),
-        in_axes=(0, 0, None, 0),
+        in_axes=(0, 0, None, 0, 0),
     )
     return np.asarray(
         f(
@@ -269,13 +279,14 @@ def stop_holds(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarr
             jnp.asarray(out["hist_est_ok"]),
             jnp.arange(1, t + 1),
             jnp.asarray(pm["n_distinct"]),
+            jnp.asarray(n_valid, jnp.int32),
         )
     )
 
 
 def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
     """First vantage-point count (n,) at which stop rule (X = move_m, k×) fires on the prefix
-    (T if never), with the env's ``fusion.stop_min_points``."""
+    (T if never), with the env's ``fusion.stop_min_points`` and ``fusion.stop_min_valid``."""
     fired = stop_holds(cfg, out, pm, move_m, k)
     return np.where(fired.any(1), fired.argmax(1) + 1, fired.shape[1])
 

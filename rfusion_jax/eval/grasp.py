@@ -16,6 +16,10 @@ mask_radius_m`` (a radius, DESIGN) of the estimate in x-y; the best-quality pixe
 is the grasp. Only then does simulation look at segmentation: the slot hit by that pixel is
 what the gripper would close on (-1: the table, nothing). Whether the grasp holds is drawn by
 the caller from :func:`fail_probability` of the quality.
+
+Before the grasp, the view also takes an RF range measurement (the orientation module as in
+the env): §5's "obtain a new distance measurement before re-attempting to grasp", which the
+retrieval compares with the range the estimate predicts (``eval.relocalize_check``).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import numpy as np
 
 from rfusion_jax import fusion
 from rfusion_jax.env.actions import clip_to_reach, min_tool_height
-from rfusion_jax.env.core import grasp_point
+from rfusion_jax.env.core import grasp_point, sense_rf
 from rfusion_jax.geometry import camera_pose, intrinsics_of
 from rfusion_jax.world.scene import geom_poses
 
@@ -75,7 +79,11 @@ def make_grasp(env: Any) -> Any:
     """Jitted ``grasp(scenes (B,), estimate_m (B, 3), keys (B,)) -> dict`` of (B, ...) arrays:
     ``slot`` int32 (what the chosen grasp closes on, -1 nothing), ``quality`` in [0, 1],
     ``grasp_m`` (3,) world point of the grasp, ``mask_px`` pixels in the attention mask,
-    ``view_m`` (3,) tool position of the grasp view."""
+    ``view_m`` (3,) tool position of the grasp view, and the view's RF measurement:
+    ``check_range_m`` (round trip), ``check_valid``, ``check_expected_m`` (the round trip the
+    estimate predicts from the same antennas)."""
+    from rfusion_jax.sensors.rf import draw_noise
+
     cfg = env.cfg
     ec = cfg.eval
     h, w = int(cfg.camera.height), int(cfg.camera.width)
@@ -86,6 +94,10 @@ def make_grasp(env: Any) -> Any:
         z_min = min_tool_height(cfg, scene.pile_top_m, jnp)
         view = clip_to_reach(cfg, grasp_point(cfg, est, jnp), z_min, jnp)
         yaw = jnp.zeros((), jnp.float32)
+        key, k_rf = jax.random.split(key)
+        draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
+        tx, rx, rng, valid, _, _, _ = sense_rf(cfg, scene, view, yaw, draws, jnp)
+        expect = jnp.linalg.norm(est - tx) + jnp.linalg.norm(est - rx)
         xpos, xmat = geom_poses(env.cell, scene.obj_pos, scene.obj_quat, scene.geom_size)
         depth, seg = env.camera(
             key, xpos, xmat, scene.geom_size, env.geom_active(scene.active), view, yaw
@@ -108,6 +120,9 @@ def make_grasp(env: Any) -> Any:
             "grasp_m": jnp.where(any_px, pts[i], est),
             "mask_px": jnp.sum(in_mask.astype(jnp.int32)),
             "view_m": view,
+            "check_range_m": rng,
+            "check_valid": valid,
+            "check_expected_m": expect,
         }
 
     return jax.jit(jax.vmap(one))

@@ -9,8 +9,17 @@ slot and its current estimate. Each round, every unfinished trial grasps once
 * it holds the target (the RFID check, §5): success;
 * it holds another item: a *wrong-item pick* (a pick, not a failure). The item is set aside
   and the pile re-settles (``world.bank.declutter``, batched over the trials of the round:
-  MJX on an accelerator, MuJoCo C threads on a CPU). If the target's tag moved more than
-  ``eval.moved_tol_m``, the trial re-localizes from the current pose (``relocalize``).
+  MJX on an accelerator, MuJoCo C threads on a CPU).
+
+Re-localization (§5 "Recovering from errors"), per ``eval.relocalize_check``:
+
+* ``range`` (default): before every grasp attempt but the first, the grasp view takes a new RF
+  range measurement; if it is valid and differs from the round trip the current estimate
+  predicts by more than ``eval.check_tol_m``, the target has moved (or the estimate was wrong)
+  and the trial re-localizes from the view (``relocalize``) instead of grasping this round —
+  at most ``eval.max_relocalizations`` times per trial. The robot only knows what it measures.
+* ``oracle``: after a wrong-item pick, re-localize when the true tag moved more than
+  ``eval.moved_tol_m`` (what the simulation knows; the behaviour before the range check).
 
 Picks are counted as §8.3 and §9.3 do: only grasps that held *an* item (wrong or target)
 count; failed grasps are counted apart. A trial still running after ``eval.max_picks``
@@ -119,6 +128,7 @@ def retrieve(
     done, success, aborted = z(bool), z(bool), z(bool)
     picks, wrong, nothing, consec, reloc = z(), z(), z(), z(), z()
     pad = min(b, int(cfg.world.batch_size)) if resolve_backend(cfg.world) == "mjx" else None
+    by_range = str(ec.relocalize_check) == "range"
     for r in range(int(ec.max_picks)):
         if done.all():
             break
@@ -126,6 +136,15 @@ def retrieve(
         g = run_grasp(grasp_fn, scenes, est, jax.random.split(keys[r], b))
         holds = (g["slot"] >= 0) & (rng.uniform(size=b) >= fail_probability(g["quality"], cfg))
         act = ~done
+        if by_range and r > 0:  # the new distance measurement before re-attempting (§5)
+            off = np.abs(g["check_range_m"] - g["check_expected_m"]) > float(ec.check_tol_m)
+            need = act & g["check_valid"].astype(bool) & off
+            need &= reloc < int(ec.max_relocalizations)
+            if need.any():
+                new = relocalize(live, g["view_m"], need)
+                est = np.where(need[:, None], new, est).astype(np.float32)
+                reloc += need
+                act = act & ~need  # this round went to re-localizing; grasp next round
         got_t = act & holds & (g["slot"] == target)
         got_w = act & holds & (g["slot"] != target)
         none = act & ~holds
@@ -142,7 +161,7 @@ def retrieve(
             before = target_tags(live, target)
             live = declutter_rows(cfg, cell, live, idx, g["slot"][idx], pad)
             moved = np.linalg.norm(target_tags(live, target) - before, axis=-1) > ec.moved_tol_m
-            need = got_w & moved
+            need = got_w & moved & (not by_range)
             if need.any():
                 new = relocalize(live, g["view_m"], need)
                 est = np.where(need[:, None], new, est).astype(np.float32)

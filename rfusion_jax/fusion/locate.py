@@ -291,9 +291,12 @@ def locate_fused(
     return e2._replace(ok=e2.ok & e1.ok)
 
 
-def stop_rule(est_hist_m: Any, est_ok: Any, n_steps: Any, n_distinct: Any, cfg: Any) -> Any:
-    """§8.2 stop rule (X, k×): the last k estimates are valid and pairwise within X, and there
-    are ≥ ``fusion.stop_min_points`` distinct vantage points.
+def stop_rule(
+    est_hist_m: Any, est_ok: Any, n_steps: Any, n_distinct: Any, cfg: Any, n_valid: Any = None
+) -> Any:
+    """§8.2 stop rule (X, k×): the last k estimates are valid and pairwise within X, there
+    are ≥ ``fusion.stop_min_points`` distinct vantage points and (given ``n_valid``, the valid
+    ranges so far) ≥ ``fusion.stop_min_valid`` valid ranges.
 
     est_hist_m (T, 3) estimates per vantage point; est_ok (T,) bool; n_steps () entries filled
     (the latest is n_steps − 1); n_distinct () distinct vantage points so far. → () bool.
@@ -313,4 +316,7 @@ def stop_rule(est_hist_m: Any, est_ok: Any, n_steps: Any, n_distinct: Any, cfg: 
     )
     dd = norm(xp, last[:, None, :] - last[None, :, :])
     close = xp.all(dd <= float(fc.stop_move_m))
-    return xp.all(ok) & close & (xp.asarray(n_distinct) >= int(fc.stop_min_points))
+    fire = xp.all(ok) & close & (xp.asarray(n_distinct) >= int(fc.stop_min_points))
+    if n_valid is not None and int(fc.stop_min_valid) > 0:
+        fire = fire & (xp.asarray(n_valid) >= int(fc.stop_min_valid))
+    return fire

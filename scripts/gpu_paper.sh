@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Train the paper's two policies and run the paper suite in ONE GPU call, packing each stage's
+# output into $OUT as soon as it exists (a call cut short by its time limit keeps what it made):
+#
+#   bash scripts/gpu_paper.sh [TRAIN_STEPS] [RF_ONLY_STEPS] [EVAL_S] [EVAL_BANK]
+#
+# 1. RFusion: configs/train/gpu.yaml for TRAIN_STEPS env steps (default 12.6 M, ~2 min on an
+#    H200 with compilation) -> $OUT/pol.tgz (the run folder: policy.npz, policy.json,
+#    curves.png, eval.json, metrics.jsonl, train.log)
+# 2. RL-no-vision (train.feature_mask=rf_only, env.rf_only=true) for RF_ONLY_STEPS
+#    -> $OUT/polrf.tgz
+# 3. `rfusion eval --config configs/eval/paper.yaml` with both policies, for EVAL_S s; its runs
+#    are cached in the report folder (eval.resume), so a CPU finishes what the GPU did not:
+#    -> $OUT/ev.tgz
+# Piles settle in MuJoCo C on the host's threads (world.backend=mujoco_c: 3.5x MJX's full
+# settle on an H200). Set RFUSION_COMMIT to the commit checked out.
+set -u
+train_n=${1:-12582912}; rf_n=${2:-8388608}; eval_s=${3:-200}; bank=${4:-}
+out=${OUT:-/tmp/out}
+source "$(dirname "$0")/gpu_setup.sh" || exit 1
+stage() { echo "=== $1 $(date -u +%T)"; }
+common="world.backend=mujoco_c train.checkpoint_every=1000"
+stage "train rfusion (${train_n} steps)"
+timeout 300 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
+  $common train.total_steps="$train_n" train.out_dir=/tmp/pol \
+  > /tmp/pol.log 2>&1; echo "rc=$?"; tail -12 /tmp/pol.log; cp /tmp/pol.log /tmp/pol/train.log
+tar czf "$out/pol.tgz" -C /tmp pol
+stage "train rl-no-vision (${rf_n} steps)"
+timeout 240 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
+  $common train.total_steps="$rf_n" train.feature_mask=rf_only \
+  env.rf_only=true train.out_dir=/tmp/polrf > /tmp/polrf.log 2>&1; echo "rc=$?"
+tail -6 /tmp/polrf.log; cp /tmp/polrf.log /tmp/polrf/train.log
+tar czf "$out/polrf.tgz" -C /tmp polrf
+stage "eval (${eval_s}s)"
+timeout "$eval_s" python3 -m rfusion_jax.cli eval --config configs/eval/paper.yaml \
+  eval.policy=/tmp/pol/policy.npz eval.policy_rf_only=/tmp/polrf/policy.npz \
+  ${bank:+eval.bank=$bank} world.backend=mujoco_c eval.out_dir=/tmp/ev > /tmp/ev.log 2>&1
+echo "rc=$?"; grep -v -i warning /tmp/ev.log | tail -15; cp /tmp/ev.log /tmp/ev/eval.log
+tar czf "$out/ev.tgz" -C /tmp ev
+stage done
