@@ -54,7 +54,7 @@ def _f(
 # config that lacks the field ran with, when that differs from the field's default.
 PRE_FIELD_VALUES: dict[str, dict] = {
     "rf": {"polarization_legs": 1},
-    "fusion": {"stop_min_valid": 0},
+    "fusion": {"stop_min_valid": 0, "stop_max_sigma_m": 0.0},
     "eval": {"relocalize_check": "oracle"},
 }
 
@@ -462,6 +462,14 @@ class FusionConfig:
         "outlier 62 % of the time; 6 leave three",
         0,
         100,
+    )
+    stop_max_sigma_m: float = _f(
+        0.02,
+        "the stop rule fires only once the estimate's predicted 3D std (noise core σ × the "
+        "geometric dilution of its inlying ranges) is at most this (m; 0: no gate): close "
+        "vantage points agree with each other long before they pin the tag down",
+        0.0,
+        1.0,
     )
 
     def validate(self) -> None:

@@ -205,3 +205,33 @@ def test_cap_points_even_and_same_in_jax(n_masked):
     np.testing.assert_array_equal(np.asarray(pj)[m], kept)
     same = cap_points(pts, mask, 2000)  # a cap above the point count changes nothing
     assert same[0] is pts and same[1] is mask
+
+
+def test_predicted_sigma_is_the_fit_dilution_and_gates_the_stop():
+    """σ·sqrt(trace((JᵀJ)⁻¹)) exactly; a spread geometry predicts less than a clustered one;
+    fewer than 3 inliers is undefined (finite); the stop rule waits for σ ≤ the gate."""
+    sig = CFG.rf.noise_sigma_m
+    jac = np.array([[2.0, 0, 0], [0, 2.0, 0], [0, 0, 2.0], [0, 0, 2.0]], np.float32)
+    inl = np.array([True, True, True, False])
+    np.testing.assert_allclose(F.predicted_sigma(jac, inl, CFG), sig * np.sqrt(0.75), rtol=1e-5)
+    assert float(F.predicted_sigma(jac, np.array([True, True, False, False]), CFG)) >= 1e3
+    tag = np.array([0.55, 0.0, 0.05], np.float32)
+
+    def sigma_of(xy):
+        tx = np.concatenate([xy, np.full((len(xy), 1), 0.5)], 1).astype(np.float32)
+        rx = tx + np.array([0.05, 0, 0], np.float32)
+        d = np.linalg.norm(tag - tx, axis=1) + np.linalg.norm(tag - rx, axis=1)
+        return float(F.fit_sigma(tag, tx, rx, d, np.ones(len(xy), bool), CFG))
+
+    g = np.stack(np.meshgrid([0.35, 0.55, 0.75], [-0.27, 0.0, 0.27]), -1).reshape(-1, 2)
+    spread = sigma_of(g)
+    close = sigma_of(0.55 + 0.1 * (g - g.mean(0)) + np.array([0.0, -0.55]))
+    assert spread < 0.02 < close, (spread, close)
+    # the gate
+    t = 6
+    hist = np.tile(tag, (t, 1))
+    ok = np.ones(t, bool)
+    gate = CFG.fusion.stop_max_sigma_m
+    assert gate > 0
+    assert bool(F.stop_rule(hist, ok, t, 5, CFG, 6, spread))
+    assert not bool(F.stop_rule(hist, ok, t, 5, CFG, 6, close))

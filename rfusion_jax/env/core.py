@@ -248,7 +248,7 @@ def visit(
         fstate, clusters, est, pos, yaw, ant_mid, h_rng, h_val, rng, valid, n_distinct, cfg
     )
     n_valid = xp.sum(xp.astype(h_val, xp.int32))
-    stop = fusion.stop_rule(h_est, h_eok, n, n_distinct, cfg, n_valid)
+    stop = fusion.stop_rule(h_est, h_eok, n, n_distinct, cfg, n_valid, est.sigma_m)
     done = (
         (xp.asarray(allow_stop, dtype=bool) & stop)
         | (n >= t_cap)

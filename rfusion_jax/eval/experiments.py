@@ -224,7 +224,8 @@ def run_fixed13(ctx: Context) -> dict:
 
 def prefix_metrics(cfg: Any, out: dict) -> dict:
     """Per trial and per vantage-point count n = 1..T: error (n, T) m to the tag, per-axis
-    error (n, T, 3), travel (n, T) m to the grasp point, estimate ok, distinct points."""
+    error (n, T, 3), travel (n, T) m to the grasp point, estimate ok, distinct points, the
+    estimate's predicted 3D std (n, T) m."""
     h_tool, h_est = out["hist_tool_m"], out["hist_est_m"]
     n, t = h_est.shape[:2]
     off_fn = jax.vmap(
@@ -247,31 +248,63 @@ def prefix_metrics(cfg: Any, out: dict) -> dict:
         "travel_m": cum + leg,
         "est_ok": out["hist_est_ok"],
         "n_distinct": n_dist,
+        "sigma_m": prefix_sigma(cfg, out),
     }
 
 
+def prefix_sigma(cfg: Any, out: dict) -> np.ndarray:
+    """(n, T) predicted 3D std (m) of each prefix's estimate (``fusion.fit_sigma`` over the
+    valid ranges of the first t + 1 vantage points), as the env's stop rule sees it."""
+    t = out["hist_est_m"].shape[1]
+    prefix = jnp.arange(t)[:, None] >= jnp.arange(t)[None, :]  # [t, i]: i within prefix t
+
+    def one(est, tx, rx, rng, valid):
+        return jax.vmap(lambda e, m: fusion.fit_sigma(e, tx, rx, rng, valid & m, cfg))(
+            est, prefix
+        )
+
+    return np.asarray(
+        jax.jit(jax.vmap(one))(
+            jnp.asarray(out["hist_est_m"], jnp.float32),
+            jnp.asarray(out["hist_tx_m"], jnp.float32),
+            jnp.asarray(out["hist_rx_m"], jnp.float32),
+            jnp.asarray(out["hist_range_m"], jnp.float32),
+            jnp.asarray(out["hist_valid"], bool),
+        )
+    )
+
+
 def stop_holds(
-    cfg: Any, out: dict, pm: dict, move_m: float, k: int, min_valid: int | None = None
+    cfg: Any,
+    out: dict,
+    pm: dict,
+    move_m: float,
+    k: int,
+    min_valid: int | None = None,
+    max_sigma_m: float | None = None,
 ) -> np.ndarray:
     """(n, T) bool: stop rule (X = move_m, k×) holds on the prefix of 1..T vantage points
-    (the env's ``fusion.stop_rule``, with its ``fusion.stop_min_points`` and the valid-range
-    gate ``min_valid``, default ``fusion.stop_min_valid``)."""
+    (the env's ``fusion.stop_rule``, with its ``fusion.stop_min_points``, the valid-range gate
+    ``min_valid`` (default ``fusion.stop_min_valid``) and the precision gate ``max_sigma_m``
+    (default ``fusion.stop_max_sigma_m``))."""
     fc = cfg.fusion
     mv = int(fc.stop_min_valid if min_valid is None else min_valid)
+    ms = float(fc.stop_max_sigma_m if max_sigma_m is None else max_sigma_m)
     c = dataclasses.replace(
         cfg,
         fusion=dataclasses.replace(
-            fc, stop_move_m=move_m, stop_consecutive=int(k), stop_min_valid=mv
+            fc, stop_move_m=move_m, stop_consecutive=int(k), stop_min_valid=mv, stop_max_sigma_m=ms
         ),
     )
     t = out["hist_est_m"].shape[1]
     n_valid = np.cumsum(np.asarray(out["hist_valid"], bool), axis=1)  # (n, T) valid so far
+    sig = pm["sigma_m"] if "sigma_m" in pm else prefix_sigma(cfg, out)
     f = jax.vmap(
         jax.vmap(
-            lambda e, ok, m, nd, nv: fusion.stop_rule(e, ok, m, nd, c, nv),
-            in_axes=(None, None, 0, 0, 0),
+            lambda e, ok, m, nd, nv, s: fusion.stop_rule(e, ok, m, nd, c, nv, s),
+            in_axes=(None, None, 0, 0, 0, 0),
         ),
-        in_axes=(0, 0, None, 0, 0),
+        in_axes=(0, 0, None, 0, 0, 0),
     )
     return np.asarray(
         f(
@@ -280,13 +313,14 @@ def stop_holds(
             jnp.arange(1, t + 1),
             jnp.asarray(pm["n_distinct"]),
             jnp.asarray(n_valid, jnp.int32),
+            jnp.asarray(sig, jnp.float32),
         )
     )
 
 
 def stop_points(cfg: Any, out: dict, pm: dict, move_m: float, k: int) -> np.ndarray:
     """First vantage-point count (n,) at which stop rule (X = move_m, k×) fires on the prefix
-    (T if never), with the env's ``fusion.stop_min_points`` and ``fusion.stop_min_valid``."""
+    (T if never), with the env's ``fusion.stop_min_points`` and its gates."""
     fired = stop_holds(cfg, out, pm, move_m, k)
     return np.where(fired.any(1), fired.argmax(1) + 1, fired.shape[1])
 
@@ -495,6 +529,7 @@ __all__ = [
     "Context",
     "trial_keys",
     "take_keys",
+    "prefix_sigma",
     "stop_holds",
     "localize",
     "main_trials",

@@ -128,6 +128,12 @@ def render_markdown(
             f"1 cm costs {p9['one_cm_vs_four_cm_extra_travel']:.0%} more than 4 cm; "
             f"median error ≈ {p9['error_all_criteria_cm']} cm for all.\n"
         )
+        mv = int(cfg.fusion.stop_min_valid) if cfg is not None else 0
+        if mv:
+            L.append(
+                f"Ours: every criterion also waits for {mv} valid ranges "
+                "(`fusion.stop_min_valid`; the paper has no such gate).\n"
+            )
         L.append(
             _table(
                 [

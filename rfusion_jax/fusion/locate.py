@@ -22,13 +22,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import det3, f32, fori, norm, solve3
+from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, solve3
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec, voxel_index
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
 
 _BIG = 1e9
+SIGMA_UNDEFINED_M = 1e3  # predicted_sigma where the geometry does not determine the fit
 
 
 class Estimate(NamedTuple):
@@ -38,6 +39,39 @@ class Estimate(NamedTuple):
     inliers: Any  # (T,) bool: valid and |residual| ≤ outlier_m
     cost: Any  # () truncated-Huber cost at pos_m
     rms_m: Any  # () RMS of inlier residuals (m)
+    sigma_m: Any  # () predicted 3D std (m) of pos_m from its inliers' geometry (predicted_sigma)
+
+
+def predicted_sigma(jac: Any, inliers: Any, cfg: Any) -> Any:
+    """Predicted 3D standard deviation () m of a range fit: σ·sqrt(trace((JᵀJ)⁻¹)) over the
+    inlying rows of the Jacobian ``jac`` (T, 3) (∂ round trip / ∂ position), σ = the noise
+    core ``rf.noise_sigma_m``. It is the geometric dilution of precision of the vantage points
+    actually used (the stop rule's ``fusion.stop_max_sigma_m`` gate); ``SIGMA_UNDEFINED_M``
+    (finite, like every output here) with < 3 inliers or a singular geometry."""
+    xp = xp_of(jac, inliers)
+    w = xp.astype(xp.asarray(inliers, dtype=xp.bool), xp.float32)
+    j = f32(xp, jac)
+    h = xp.einsum("tk,tl->kl", j * w[:, None], j)
+    det = det3(xp, h)
+    adj = adj3(xp, h)
+    tr_adj = adj[0, 0] + adj[1, 1] + adj[2, 2]
+    well = (xp.abs(det) > 1e-6 * xp.maximum(xp.sum(xp.abs(h)), 1e-12) ** 3 / 27.0) & (
+        xp.sum(w) >= 3
+    )
+    var = tr_adj / xp.where(well, det, xp.ones_like(det))
+    ok = well & xp.isfinite(var) & (var > 0)
+    sig = float(cfg.rf.noise_sigma_m) * xp.sqrt(xp.where(ok, var, xp.ones_like(var)))
+    return xp.where(ok, sig, xp.asarray(SIGMA_UNDEFINED_M, dtype=xp.float32))
+
+
+def fit_sigma(pos_m: Any, tx_m: Any, rx_m: Any, range_m: Any, valid: Any, cfg: Any) -> Any:
+    """:func:`predicted_sigma` of an estimate ``pos_m`` (3,) from its ranges (T,) (inliers:
+    valid and |residual| ≤ ``fusion.outlier_m``, as :func:`locate` counts them)."""
+    xp = xp_of(pos_m, tx_m, rx_m, range_m, valid)
+    p = f32(xp, pos_m)
+    r, jac = _residuals(xp, p[None, :], f32(xp, tx_m), f32(xp, rx_m), f32(xp, range_m))
+    inl = xp.asarray(valid, dtype=xp.bool) & (xp.abs(r[0]) <= float(cfg.fusion.outlier_m))
+    return predicted_sigma(jac[0], inl, cfg)
 
 
 def _residuals(xp: Any, p: Any, tx: Any, rx: Any, d: Any) -> tuple[Any, Any]:
@@ -182,6 +216,7 @@ def locate(
         inliers=inl,
         cost=xp.where(xp.isfinite(best_cost), best_cost, _BIG),
         rms_m=xp.where(xp.isfinite(rms), rms, 0.0),
+        sigma_m=predicted_sigma(jac, inl, cfg),
     )
 
 
@@ -292,11 +327,18 @@ def locate_fused(
 
 
 def stop_rule(
-    est_hist_m: Any, est_ok: Any, n_steps: Any, n_distinct: Any, cfg: Any, n_valid: Any = None
+    est_hist_m: Any,
+    est_ok: Any,
+    n_steps: Any,
+    n_distinct: Any,
+    cfg: Any,
+    n_valid: Any = None,
+    sigma_m: Any = None,
 ) -> Any:
     """§8.2 stop rule (X, k×): the last k estimates are valid and pairwise within X, there
     are ≥ ``fusion.stop_min_points`` distinct vantage points and (given ``n_valid``, the valid
-    ranges so far) ≥ ``fusion.stop_min_valid`` valid ranges.
+    ranges so far) ≥ ``fusion.stop_min_valid`` valid ranges, and (given ``sigma_m``, the latest
+    estimate's :func:`predicted_sigma`) σ ≤ ``fusion.stop_max_sigma_m``.
 
     est_hist_m (T, 3) estimates per vantage point; est_ok (T,) bool; n_steps () entries filled
     (the latest is n_steps − 1); n_distinct () distinct vantage points so far. → () bool.
@@ -319,4 +361,6 @@ def stop_rule(
     fire = xp.all(ok) & close & (xp.asarray(n_distinct) >= int(fc.stop_min_points))
     if n_valid is not None and int(fc.stop_min_valid) > 0:
         fire = fire & (xp.asarray(n_valid) >= int(fc.stop_min_valid))
+    if sigma_m is not None and float(fc.stop_max_sigma_m) > 0:
+        fire = fire & (xp.asarray(sigma_m) <= float(fc.stop_max_sigma_m))
     return fire
