@@ -259,9 +259,7 @@ def prefix_sigma(cfg: Any, out: dict) -> np.ndarray:
     prefix = jnp.arange(t)[:, None] >= jnp.arange(t)[None, :]  # [t, i]: i within prefix t
 
     def one(est, tx, rx, rng, valid):
-        return jax.vmap(lambda e, m: fusion.fit_sigma(e, tx, rx, rng, valid & m, cfg))(
-            est, prefix
-        )
+        return jax.vmap(lambda e, m: fusion.fit_sigma(e, tx, rx, rng, valid & m, cfg))(est, prefix)
 
     return np.asarray(
         jax.jit(jax.vmap(one))(
