@@ -3,12 +3,13 @@
     python scripts/stop_rules.py [--report reports/paper] [key=value ...]
 
 The policy never sees the stop rule, so an episode stopped by any rule is a prefix of the
-report's ``fixed13`` run (``results.npz``). For each (X, k×) rule, alone and with a minimum number
-of valid ranges before it may fire, this prints and writes ``REPORT/stop_rules.json``: median 3D
-error, p90 per axis, the share of trials more than 5 cm off (the retrieval's attention mask then
-misses the tag), median travel and its ratio to the array baseline's median travel, and the
-median number of vantage points. It answers where the accuracy and travel targets meet for the
-policy that made the report, without another GPU run.
+report's ``fixed13`` run (``results.npz``). For each (X, k×) rule, alone and with a minimum
+number of valid ranges and a largest predicted 3D std of the estimate before it may fire, this
+prints and writes ``REPORT/stop_rules.json``: median 3D error, p90 per axis, the share of
+trials more than 5 cm off (the retrieval's attention mask then misses the tag), median travel
+and its ratio to the array baseline's median travel, and the median number of vantage points.
+It answers where the accuracy and travel targets meet for the policy that made the report,
+without another GPU run.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 RULES = [(0.04, 2), (0.02, 3), (0.01, 3), (0.04, 3)]  # (X m, k): the paper's choice first
 MIN_VALID = (0, 5, 6)
+MAX_SIGMA_M = (0.0, 0.03, 0.02)  # the precision gate (fusion.stop_max_sigma_m); 0: off
 
 
 def main() -> None:
@@ -42,8 +44,8 @@ def main() -> None:
     n, t = np.asarray(out["hist_valid"]).shape
     rows = []
     for x, k in RULES:
-        for mv in MIN_VALID:
-            fired = stop_holds(cfg, out, pm, x, k, min_valid=mv)  # (n, T) at each count
+        for mv, ms in ((mv, ms) for mv in MIN_VALID for ms in MAX_SIGMA_M):
+            fired = stop_holds(cfg, out, pm, x, k, min_valid=mv, max_sigma_m=ms)  # (n, T)
             stop = np.where(fired.any(1), fired.argmax(1) + 1, t)  # T when it never fires
             i = np.arange(n)
             err = pm["error_m"][i, stop - 1]
@@ -51,7 +53,9 @@ def main() -> None:
             trav = pm["travel_m"][i, stop - 1]
             rows.append(
                 {
-                    "rule": f"{x * 100:g}cm,{k}x" + (f",valid>={mv}" if mv else ""),
+                    "rule": f"{x * 100:g}cm,{k}x"
+                    + (f",valid>={mv}" if mv else "")
+                    + (f",sigma<={ms * 100:g}cm" if ms else ""),
                     "median_error_cm": float(np.median(err) * 100),
                     "p90_error_cm_xyz": [
                         float(np.percentile(ax[:, j], 90) * 100) for j in range(3)
@@ -65,7 +69,7 @@ def main() -> None:
     for r in rows:
         p = "/".join(f"{v:.2f}" for v in r["p90_error_cm_xyz"])
         print(
-            f"{r['rule']:18s} median {r['median_error_cm']:.2f} cm  p90 x/y/z {p} cm  "
+            f"{r['rule']:30s} median {r['median_error_cm']:.2f} cm  p90 x/y/z {p} cm  "
             f">5 cm {100 * r['over_5cm_frac']:.1f} %  travel {r['median_travel_m']:.2f} m "
             f"({r['travel_ratio_vs_array']:.2f}x array)  points {r['median_points']:.0f}"
         )
