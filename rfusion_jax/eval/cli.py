@@ -108,6 +108,27 @@ def link_budget_note(cfg: Any, arr: dict) -> str:
     )
 
 
+def _gate_note(cfg: Any) -> str:
+    """What the stop rule waits for beyond the paper's (X, k×), if anything."""
+    if cfg is None:
+        return ""
+    fc = cfg.fusion
+    bits = []
+    if int(fc.stop_min_valid) > 0:
+        bits.append(f"{int(fc.stop_min_valid)} valid ranges (fusion.stop_min_valid)")
+    if float(fc.stop_max_sigma_m) > 0:
+        bits.append(
+            f"a predicted 3D std ≤ {100 * float(fc.stop_max_sigma_m):g} cm "
+            "(fusion.stop_max_sigma_m)"
+        )
+    if not bits:
+        return ""
+    return (
+        " The stop rule here also waits for " + " and ".join(bits) + ": a policy trained "
+        "without these gates reaches them only slowly (scripts/stop_rules.py shows the trade)."
+    )
+
+
 def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
     """Diagnostics for every failed check: the measured quantities that say why."""
     notes = []
@@ -133,8 +154,22 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
             f"Travel ratio above target: RFusion takes a median of "
             f"{np.median(rf['vantage_points']):.0f} vantage points; the array takes 10 (the "
             "reset's pose + 9). A policy that has not learned to stop early travels like a "
-            "fixed pattern; see the policy's training curves."
+            "fixed pattern; see the policy's training curves." + _gate_note(cfg)
         )
+    for k in sorted(failed):
+        if k.startswith(("rl_no_vision", "no_rl_vision")) and k.split(":")[0] in main:
+            name = k.split(":")[0]
+            notes.append(
+                f"{name} travels {np.median(main[name]['travel_m']):.2f} m (median "
+                f"{np.median(main[name]['vantage_points']):.0f} vantage points), outside "
+                "RFusion–array"
+                + (
+                    "; its policy is eval.policy_rf_only, trained apart (see its training config)."
+                    if name == "rl_no_vision"
+                    else "."
+                )
+                + _gate_note(cfg)
+            )
     if any(k.startswith("success") for k in failed) and "retrieval" in suite["raw"]:
         r = suite["raw"]["retrieval"]
         far = rf["error_m"] > 0.05 if rf is not None else np.zeros_like(r["success"])
@@ -253,6 +288,11 @@ def replot(cfg: Any, out: Path) -> int:
         "device": meta.get("run_device", {}),
         "commit": meta.get("run_commit", {}),
     }
+    if "n_setup_notes" in meta:  # the setup's notes as saved, the results' explained anew
+        from rfusion_jax.eval.report import checks, tables
+
+        t = tables(suite, cfg)
+        notes = notes[: int(meta["n_setup_notes"])] + explain(t, checks(t), suite, cfg)
     path = write_report(out, suite, cfg, meta, notes)
     print(f"rfusion eval: report rebuilt in {path}")
     return 0
@@ -327,6 +367,7 @@ def main(cfg: Any, args: Any) -> int:
     suite = run_suite(ctx, tuple(ec.experiments), out if ec.resume else None, fp)
     t = tables(suite, cfg)
     ch = checks(t)
+    n_setup = len(notes)  # notes on the setup; the rest explain the results (replot redoes them)
     notes += explain(t, ch, suite, cfg)
     trials = int(ec.n_trials)
     runs_on = sorted(set(suite["device"].values()))
@@ -335,6 +376,7 @@ def main(cfg: Any, args: Any) -> int:
         "commit": git_commit(),
         "date": now_iso(),
         "trials_per_cell": trials,
+        "n_setup_notes": n_setup,
         "wall_s_total": float(sum(suite["wall_s"].values())),  # the runs, wherever they ran
         "wall_s_this_call": time.perf_counter() - t0,
         "wall_s": suite["wall_s"],
