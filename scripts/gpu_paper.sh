@@ -8,7 +8,7 @@
 #    H200 with compilation) -> $OUT/pol.tgz (the run folder: policy.npz, policy.json,
 #    curves.png, eval.json, metrics.jsonl, train.log)
 # 2. RL-no-vision (train.feature_mask=rf_only, env.rf_only=true) for RF_ONLY_STEPS
-#    -> $OUT/polrf.tgz
+#    -> $OUT/polrf.tgz (0: skip, and evaluate the committed policies/rf_only-cpu2)
 # 3. `rfusion eval --config configs/eval/paper.yaml` with both policies, for EVAL_S s; its runs
 #    are cached in the report folder (eval.resume), so a CPU finishes what the GPU did not:
 #    -> $OUT/ev.tgz
@@ -16,6 +16,7 @@
 # settle on an H200). Set RFUSION_COMMIT to the commit checked out.
 set -u
 train_n=${1:-12582912}; rf_n=${2:-8388608}; eval_s=${3:-200}; bank=${4:-}
+experiments=${EXPERIMENTS:-}  # e.g. "[fig8,fig9,fig11,fig12,fig13,table1]": the GPU-heavy runs
 out=${OUT:-/tmp/out}
 source "$(dirname "$0")/gpu_setup.sh" || exit 1
 stage() { echo "=== $1 $(date -u +%T)"; }
@@ -25,16 +26,22 @@ timeout 300 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
   $common train.total_steps="$train_n" train.out_dir=/tmp/pol \
   > /tmp/pol.log 2>&1; echo "rc=$?"; tail -12 /tmp/pol.log; cp /tmp/pol.log /tmp/pol/train.log
 tar czf "$out/pol.tgz" -C /tmp pol
-stage "train rl-no-vision (${rf_n} steps)"
-timeout 240 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
-  $common train.total_steps="$rf_n" train.feature_mask=rf_only \
-  env.rf_only=true train.out_dir=/tmp/polrf > /tmp/polrf.log 2>&1; echo "rc=$?"
-tail -6 /tmp/polrf.log; cp /tmp/polrf.log /tmp/polrf/train.log
-tar czf "$out/polrf.tgz" -C /tmp polrf
+rf_pol=/tmp/polrf/policy.npz
+if [ "$rf_n" -gt 0 ]; then
+  stage "train rl-no-vision (${rf_n} steps)"
+  timeout 240 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
+    $common train.total_steps="$rf_n" train.feature_mask=rf_only \
+    env.rf_only=true train.out_dir=/tmp/polrf > /tmp/polrf.log 2>&1; echo "rc=$?"
+  tail -6 /tmp/polrf.log; cp /tmp/polrf.log /tmp/polrf/train.log
+  tar czf "$out/polrf.tgz" -C /tmp polrf
+else  # RF_ONLY_STEPS=0: the committed RL-no-vision policy
+  rf_pol=policies/rf_only-cpu2/policy.npz
+fi
 stage "eval (${eval_s}s)"
 timeout "$eval_s" python3 -m rfusion_jax.cli eval --config configs/eval/paper.yaml \
-  eval.policy=/tmp/pol/policy.npz eval.policy_rf_only=/tmp/polrf/policy.npz \
-  ${bank:+eval.bank=$bank} world.backend=mujoco_c eval.out_dir=/tmp/ev > /tmp/ev.log 2>&1
+  eval.policy=/tmp/pol/policy.npz eval.policy_rf_only="$rf_pol" \
+  ${bank:+eval.bank=$bank} ${experiments:+eval.experiments=$experiments} \
+  world.backend=mujoco_c eval.out_dir=/tmp/ev > /tmp/ev.log 2>&1
 echo "rc=$?"; grep -v -i warning /tmp/ev.log | tail -15; cp /tmp/ev.log /tmp/ev/eval.log
 tar czf "$out/ev.tgz" -C /tmp ev
 stage done
