@@ -1,0 +1,82 @@
+"""MJX vs MuJoCo C settling validity on a few scenes, runnable on a CPU.
+
+    python scripts/world_validity.py [--n 48] [--out bench/results] [key=value ...]
+
+The world bench's validity check (``rfusion_jax.bench.world.validity``) without its timing
+parts: N validity scenes (seed ``world.seed + 1``, as the bench uses) dropped and settled for
+2000 steps by MJX and by MuJoCo C from the same initial states. Penetration is measured three
+ways: MJX's own contact depths, MuJoCo C's uncapped collision detection on MJX's settled
+poses (the pass criterion), and C on its own poses. Writes
+``bench/results/world-validity-nN-DEVICE.json`` with the per-scene depths in ``extra``. On the
+2-core CPU, 48 scenes take about 13 minutes of MJX settling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+
+
+def main() -> None:
+    from rfusion_jax.bench.world import VALIDITY_STEPS, _scenes, validity
+    from rfusion_jax.common import enable_compilation_cache, write_bench
+    from rfusion_jax.config import load_config
+    from rfusion_jax.world.piles import settle_mjx
+    from rfusion_jax.world.settle_c import penetration_c, settle_c
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=48, help="validity scenes")
+    ap.add_argument("--out", default="bench/results", help="folder for the JSON")
+    ap.add_argument("overrides", nargs="*", help="config overrides (world.max_geom_pairs=96 ...)")
+    args = ap.parse_args()
+    enable_compilation_cache()
+    cfg = load_config(overrides=args.overrides)
+    w = dataclasses.replace(cfg.world, settle_steps=max(cfg.world.settle_steps, VALIDITY_STEPS))
+    cfg = cfg.replace(world=w)
+    cell, init, fields, q = _scenes(cfg, args.n, seed=w.seed + 1)
+    t0 = time.perf_counter()
+    rc = settle_c(cell, fields, q, init.active, init.obj_scale, w)
+    t_c = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rm = settle_mjx(cell, fields, q, init.active, init.obj_scale, w)
+    t_m = time.perf_counter() - t0
+    v = validity(cell, init, rm, rc, fields)
+    worst = v.pop("worst_scenes")
+    geom, _ = penetration_c(cell, fields, np.asarray(rm.qpos), init.active)
+    figures = {f"validity_{k}": val for k, val in v.items()}
+    figures["c_settle_scenes_per_s"] = args.n / t_c
+    figures["settle_scenes_per_s"] = args.n / t_m
+    figures["scenes_over_5mm_mjx_geom"] = float((geom > 0.005).sum())
+    config = {
+        "validity_scenes": args.n,
+        "settle_steps": w.settle_steps,
+        "max_geom_pairs": w.max_geom_pairs,
+        "max_contact_points": w.max_contact_points,
+        "solver_iterations": w.solver_iterations,
+        "overrides": list(args.overrides),
+    }
+    extra = {
+        "worst_scenes": worst,
+        "per_scene_penetration_mm": {
+            "mjx_own": np.round(rm.max_penetration_m * 1e3, 3).tolist(),
+            "mjx_geom": np.round(geom * 1e3, 3).tolist(),
+            "c": np.round(rc.max_penetration_m * 1e3, 3).tolist(),
+        },
+    }
+    name = f"world-validity-n{args.n}" + (
+        f"-caps{w.max_geom_pairs}" if w.max_geom_pairs != 64 else ""
+    )
+    ratios = {"settle_mjx_vs_mujoco_c": t_c / t_m}
+    path = write_bench(name, figures, ratios, config, out_dir=args.out, extra=extra)
+    print(
+        f"MJX own {v['penetration_max_mm_mjx']:.2f} mm · C on MJX's poses "
+        f"{v['penetration_max_mm_mjx_geom']:.2f} mm · C {v['penetration_max_mm_c']:.2f} mm · "
+        f"height mean diff {v['height_mean_diff_mm']:.2f} mm · valid {v['valid']:.0f} -> {path}"
+    )
+
+
+if __name__ == "__main__":
+    main()
