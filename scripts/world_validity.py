@@ -20,6 +20,35 @@ import time
 import numpy as np
 
 
+def deepest_pairs(cell, fields, qpos: np.ndarray, depth: np.ndarray, n: int = 3) -> list:
+    """For the ``n`` scenes whose poses overlap deepest (``depth`` (S,) m), C's three deepest
+    contacts there: depth (mm), geom names and MuJoCo geom types."""
+    import mujoco
+
+    from rfusion_jax.world.scene import scene_mjmodel
+
+    d = mujoco.MjData(cell.model)
+    out = []
+    for s in np.argsort(-depth)[:n]:
+        m = scene_mjmodel(cell, fields, int(s))
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = qpos[s]
+        mujoco.mj_forward(m, d)
+        con = sorted(range(d.ncon), key=lambda i: d.contact.dist[i])[:3]
+        rows = []
+        for i in con:
+            g = [int(x) for x in d.contact.geom[i]]
+            rows.append(
+                {
+                    "depth_mm": float(-d.contact.dist[i] * 1e3),
+                    "geoms": [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, x) for x in g],
+                    "types": [mujoco.mjtGeom(int(m.geom_type[x])).name for x in g],
+                }
+            )
+        out.append({"scene": int(s), "ncon_c": int(d.ncon), "contacts": rows})
+    return out
+
+
 def main() -> None:
     from rfusion_jax.bench.world import VALIDITY_STEPS, _scenes, validity
     from rfusion_jax.common import enable_compilation_cache, write_bench
@@ -60,6 +89,7 @@ def main() -> None:
     }
     extra = {
         "worst_scenes": worst,
+        "deepest_pairs": deepest_pairs(cell, fields, np.asarray(rm.qpos), geom),
         "per_scene_penetration_mm": {
             "mjx_own": np.round(rm.max_penetration_m * 1e3, 3).tolist(),
             "mjx_geom": np.round(geom * 1e3, 3).tolist(),
