@@ -282,9 +282,10 @@ def stop_holds(
     max_sigma_m: float | None = None,
 ) -> np.ndarray:
     """(n, T) bool: stop rule (X = move_m, k×) holds on the prefix of 1..T vantage points
-    (the env's ``fusion.stop_rule``, with its ``fusion.stop_min_points``, the valid-range gate
-    ``min_valid`` (default ``fusion.stop_min_valid``) and the precision gate ``max_sigma_m``
-    (default ``fusion.stop_max_sigma_m``))."""
+    (``pm`` from :func:`prefix_metrics`). It is the env's ``fusion.stop_rule``, with its
+    ``fusion.stop_min_points``, the valid-range gate ``min_valid`` (default
+    ``fusion.stop_min_valid``) and the precision gate ``max_sigma_m`` (default
+    ``fusion.stop_max_sigma_m``)."""
     fc = cfg.fusion
     mv = int(fc.stop_min_valid if min_valid is None else min_valid)
     ms = float(fc.stop_max_sigma_m if max_sigma_m is None else max_sigma_m)
@@ -296,7 +297,6 @@ def stop_holds(
     )
     t = out["hist_est_m"].shape[1]
     n_valid = np.cumsum(np.asarray(out["hist_valid"], bool), axis=1)  # (n, T) valid so far
-    sig = pm["sigma_m"] if "sigma_m" in pm else prefix_sigma(cfg, out)
     f = jax.vmap(
         jax.vmap(
             lambda e, ok, m, nd, nv, s: fusion.stop_rule(e, ok, m, nd, c, nv, s),
@@ -311,7 +311,7 @@ def stop_holds(
             jnp.arange(1, t + 1),
             jnp.asarray(pm["n_distinct"]),
             jnp.asarray(n_valid, jnp.int32),
-            jnp.asarray(sig, jnp.float32),
+            jnp.asarray(pm["sigma_m"], jnp.float32),
         )
     )
 

@@ -82,7 +82,7 @@ def make_grasp(env: Any) -> Any:
     ``view_m`` (3,) tool position of the grasp view, and the view's RF measurement:
     ``check_range_m`` (round trip), ``check_valid``, ``check_expected_m`` (the round trip the
     estimate predicts from the same antennas)."""
-    from rfusion_jax.sensors.rf import draw_noise
+    from rfusion_jax.sensors.rf import draw_noise, round_trip_m
 
     cfg = env.cfg
     ec = cfg.eval
@@ -97,7 +97,7 @@ def make_grasp(env: Any) -> Any:
         key, k_rf = jax.random.split(key)
         draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
         tx, rx, rng, valid, _, _, _ = sense_rf(cfg, scene, view, yaw, draws, jnp)
-        expect = jnp.linalg.norm(est - tx) + jnp.linalg.norm(est - rx)
+        expect = round_trip_m(est, tx, rx)
         xpos, xmat = geom_poses(env.cell, scene.obj_pos, scene.obj_quat, scene.geom_size)
         depth, seg = env.camera(
             key, xpos, xmat, scene.geom_size, env.geom_active(scene.active), view, yaw

@@ -158,10 +158,13 @@ def retrieve(
         done |= got_t | ab
         if got_w.any():
             idx = np.flatnonzero(got_w)
+            if by_range:  # the range check decides, before the next attempt
+                live = declutter_rows(cfg, cell, live, idx, g["slot"][idx], pad)
+                continue
             before = target_tags(live, target)
             live = declutter_rows(cfg, cell, live, idx, g["slot"][idx], pad)
             moved = np.linalg.norm(target_tags(live, target) - before, axis=-1) > ec.moved_tol_m
-            need = got_w & moved & (not by_range)
+            need = got_w & moved
             if need.any():
                 new = relocalize(live, g["view_m"], need)
                 est = np.where(need[:, None], new, est).astype(np.float32)

@@ -42,6 +42,26 @@ class Estimate(NamedTuple):
     sigma_m: Any  # () predicted 3D std (m) of pos_m from its inliers' geometry (predicted_sigma)
 
 
+def _normal_matrix(xp: Any, jac: Any, inliers: Any) -> tuple[Any, Any, Any]:
+    """JᵀJ (3, 3) over the inlying rows of ``jac`` (T, 3), the inlier count, and whether the
+    matrix is well-conditioned (the test :func:`locate`'s ``ok`` and the predicted σ share)."""
+    w = xp.astype(xp.asarray(inliers, dtype=xp.bool), xp.float32)
+    j = f32(xp, jac)
+    h = xp.einsum("tk,tl->kl", j * w[:, None], j)
+    well = xp.abs(det3(xp, h)) > 1e-6 * xp.maximum(xp.sum(xp.abs(h)), 1e-12) ** 3 / 27.0
+    return h, xp.sum(w), well
+
+
+def _sigma_of(xp: Any, h: Any, n_in: Any, well: Any, cfg: Any) -> Any:
+    det = det3(xp, h)
+    adj = adj3(xp, h)
+    ok_geom = well & (n_in >= 3)
+    var = (adj[0, 0] + adj[1, 1] + adj[2, 2]) / xp.where(ok_geom, det, xp.ones_like(det))
+    ok = ok_geom & xp.isfinite(var) & (var > 0)
+    sig = float(cfg.rf.noise_sigma_m) * xp.sqrt(xp.where(ok, var, xp.ones_like(var)))
+    return xp.where(ok, sig, xp.asarray(SIGMA_UNDEFINED_M, dtype=xp.float32))
+
+
 def predicted_sigma(jac: Any, inliers: Any, cfg: Any) -> Any:
     """Predicted 3D standard deviation () m of a range fit: σ·sqrt(trace((JᵀJ)⁻¹)) over the
     inlying rows of the Jacobian ``jac`` (T, 3) (∂ round trip / ∂ position), σ = the noise
@@ -49,19 +69,7 @@ def predicted_sigma(jac: Any, inliers: Any, cfg: Any) -> Any:
     actually used (the stop rule's ``fusion.stop_max_sigma_m`` gate); ``SIGMA_UNDEFINED_M``
     (finite, like every output here) with < 3 inliers or a singular geometry."""
     xp = xp_of(jac, inliers)
-    w = xp.astype(xp.asarray(inliers, dtype=xp.bool), xp.float32)
-    j = f32(xp, jac)
-    h = xp.einsum("tk,tl->kl", j * w[:, None], j)
-    det = det3(xp, h)
-    adj = adj3(xp, h)
-    tr_adj = adj[0, 0] + adj[1, 1] + adj[2, 2]
-    well = (xp.abs(det) > 1e-6 * xp.maximum(xp.sum(xp.abs(h)), 1e-12) ** 3 / 27.0) & (
-        xp.sum(w) >= 3
-    )
-    var = tr_adj / xp.where(well, det, xp.ones_like(det))
-    ok = well & xp.isfinite(var) & (var > 0)
-    sig = float(cfg.rf.noise_sigma_m) * xp.sqrt(xp.where(ok, var, xp.ones_like(var)))
-    return xp.where(ok, sig, xp.asarray(SIGMA_UNDEFINED_M, dtype=xp.float32))
+    return _sigma_of(xp, *_normal_matrix(xp, jac, inliers), cfg)
 
 
 def fit_sigma(pos_m: Any, tx_m: Any, rx_m: Any, range_m: Any, valid: Any, cfg: Any) -> Any:
@@ -198,9 +206,7 @@ def locate(
     res, jac = res[0] * wv, jac[0]
     inl = vm & (xp.abs(res) <= rej)
     wi = xp.astype(inl, xp.float32)
-    n_in = xp.sum(wi)
-    h = xp.einsum("tk,tl->kl", jac * wi[:, None], jac)
-    cond_ok = xp.abs(det3(xp, h)) > 1e-6 * xp.maximum(xp.sum(xp.abs(h)), 1e-12) ** 3 / 27.0
+    h, n_in, cond_ok = _normal_matrix(xp, jac, inl)
     mid = (tx + rx) / 2
     n_pts = count_distinct(mid, inl, float(fc.stop_same_point_m))
     finite = xp.all(xp.isfinite(pos))
@@ -216,7 +222,7 @@ def locate(
         inliers=inl,
         cost=xp.where(xp.isfinite(best_cost), best_cost, _BIG),
         rms_m=xp.where(xp.isfinite(rms), rms, 0.0),
-        sigma_m=predicted_sigma(jac, inl, cfg),
+        sigma_m=_sigma_of(xp, h, n_in, cond_ok, cfg),
     )
 
 

@@ -94,17 +94,18 @@ def contact_stats(model: Any, data: Any, cell: Cell, active: np.ndarray) -> tupl
 
 
 def penetration_c(
-    cell: Cell, fields: dict, qpos: np.ndarray, active: np.ndarray
+    cell: Cell, fields: dict, qpos: np.ndarray, active: np.ndarray, models: list | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """MuJoCo C's collision detection on given poses: (max penetration (S,) m, contacts per
-    active object (S,)) of scenes ``qpos`` (S, nq) with per-scene ``fields``. C's contact list
-    has no caps, so this measures how far the poses overlap whichever engine produced them
-    (the world bench applies it to MJX's settled poses too)."""
+    active object (S,)) of scenes ``qpos`` (S, nq) with per-scene ``fields`` (or their
+    ``models``, already built). C's contact list has no caps, so this measures how far the
+    poses overlap whichever engine produced them (the world bench applies it to MJX's settled
+    poses; :func:`settle_c` to its own)."""
     S = qpos.shape[0]
     d = mujoco.MjData(cell.model)
     pen, cpo = np.zeros(S), np.zeros(S)
     for s in range(S):
-        m = scene_mjmodel(cell, fields, s)
+        m = scene_mjmodel(cell, fields, s) if models is None else models[s]
         mujoco.mj_resetData(m, d)
         d.qpos[:] = qpos[s]
         mujoco.mj_forward(m, d)
@@ -144,7 +145,6 @@ def settle_c(
     base = cell.model
     t_off, _, _ = _offsets(base)
     models, datas, state = _initial_states(cell, fields, qpos0, nthread)
-    d = datas[0]
     radius = slot_radius(cell, obj_scale)
     steps = np.zeros(S, np.int64)
     rest = np.zeros(S, bool)
@@ -170,12 +170,7 @@ def settle_c(
             speed[todo] = sp
             rest[todo] = sp < world_cfg.rest_speed_m_s
     qpos = state[:, t_off : t_off + base.nq].copy()
-    pen = np.zeros(S)
-    cpo = np.zeros(S)
-    for s in range(S):
-        mujoco.mj_setState(models[s], d, state[s], _SPEC)
-        mujoco.mj_forward(models[s], d)
-        pen[s], cpo[s] = contact_stats(models[s], d, cell, active[s])
+    pen, cpo = penetration_c(cell, fields, qpos, active, models)
     return SettleResult(qpos, steps, rest, speed, pen, cpo)
 
 
