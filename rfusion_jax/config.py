@@ -138,6 +138,12 @@ class WorldConfig:
         "object types in the slots, cycled (slot i gets type "
         "i mod len); 'all': the whole library (world/objects.py names)",
     )
+    object_geoms: str = _f(
+        "mesh",
+        "how the tape roll and the plastic cup are built: 'mesh' (one convex mesh each) or "
+        "'primitives' (capsules; MJX lets spheres and capsules sink into meshes)",
+        choices=("mesh", "primitives"),
+    )
     eval_distractors: tuple = _f((5, 15), "distractors per evaluation scene (§7: 5-15)")
     nlos_views: tuple = _f(
         (4, 5),

@@ -85,6 +85,7 @@ def main() -> None:
         "max_geom_pairs": w.max_geom_pairs,
         "max_contact_points": w.max_contact_points,
         "solver_iterations": w.solver_iterations,
+        "object_geoms": w.object_geoms,
         "overrides": list(args.overrides),
     }
     extra = {
@@ -96,8 +97,10 @@ def main() -> None:
             "c": np.round(rc.max_penetration_m * 1e3, 3).tolist(),
         },
     }
-    name = f"world-validity-n{args.n}" + (
-        f"-caps{w.max_geom_pairs}" if w.max_geom_pairs != 64 else ""
+    name = (
+        f"world-validity-n{args.n}"
+        + (f"-caps{w.max_geom_pairs}" if w.max_geom_pairs != 64 else "")
+        + ("-prim" if w.object_geoms == "primitives" else "")
     )
     ratios = {"settle_mjx_vs_mujoco_c": t_c / t_m}
     path = write_bench(name, figures, ratios, config, out_dir=args.out, extra=extra)

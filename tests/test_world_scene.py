@@ -125,3 +125,65 @@ def test_contacts_use_the_configured_stiffness(small_cfg, small_cell):
     m = small_cell.model
     np.testing.assert_allclose(m.geom_solref[:, 0], small_cfg.world.contact_timeconst_s)
     np.testing.assert_allclose(m.geom_solref[:, 1], 1.0)
+
+
+def _surface_distance(obj, p: np.ndarray) -> float:
+    """Signed distance (m) from p (body frame, scale 1) to the union of obj's primitive geoms."""
+    from rfusion_jax.world.objects import quat_to_mat
+
+    best = np.inf
+    for g in obj.geoms:
+        R = quat_to_mat(np.asarray(g.quat))
+        q = R.T @ (p - np.asarray(g.pos))
+        if g.kind == "sphere":
+            d = np.linalg.norm(q) - g.size[0]
+        elif g.kind == "capsule":
+            z = np.clip(q[2], -g.size[1], g.size[1])
+            d = np.linalg.norm(q - np.array([0, 0, z])) - g.size[0]
+        else:  # box
+            e = np.abs(q) - np.asarray(g.size)
+            d = np.linalg.norm(np.maximum(e, 0)) + min(e.max(), 0.0)
+        best = min(best, d)
+    return float(best)
+
+
+def test_primitive_library_replaces_the_meshes_only():
+    """world.object_geoms=primitives: the two mesh types become capsules, keep their ids,
+    names, outer size (±1.2 cm) and have their tag sites on the new surface; the cell has no
+    mesh and its masses still match MuJoCo's."""
+    from rfusion_jax.world.objects import object_box, object_types
+
+    prim = object_types("primitives")
+    assert [t.name for t in prim] == [t.name for t in OBJECT_TYPES]
+    assert {g.kind for t in prim for g in t.geoms} <= {"sphere", "capsule", "box"}
+    changed = [i for i, (a, b) in enumerate(zip(OBJECT_TYPES, prim)) if a is not b]
+    assert {OBJECT_TYPES[i].name for i in changed} == {"tape_roll", "plastic_cup"}
+    for i in changed:
+        _, h_mesh = object_box(OBJECT_TYPES[i])
+        _, h_prim = object_box(prim[i])
+        np.testing.assert_allclose(h_prim, h_mesh, atol=0.012)
+        assert prim[i].scalable
+    for i, t in enumerate(prim):
+        for point, normal, axis in t.tag_sites:
+            d = _surface_distance(t, np.asarray(point, float))
+            assert abs(d) < (1e-6 if i in changed else 0.005), (t.name, d)  # flat tag over a groove
+            assert abs(np.dot(normal, axis)) < 1e-9
+    cell = build_cell(
+        load_config(
+            overrides=["world.object_geoms=primitives", "world.n_slots=12", "world.n_objects=12"]
+        )
+    )
+    assert cell.model.nmesh == 0 and cell.types == prim
+    for i in range(cell.n_slots):
+        b = cell.slot_body[i]
+        mass, _, inertia, _ = mass_properties(
+            prim[cell.slot_type[i]], np.ones(1), np.full(1, 1000.0)
+        )
+        assert mass[0] == pytest.approx(cell.model.body_mass[b], rel=1e-5)
+        np.testing.assert_allclose(
+            np.sort(inertia[0]), np.sort(cell.model.body_inertia[b]), rtol=1e-4
+        )
+    with pytest.raises(ConfigError, match="object_geoms"):
+        load_config(overrides=["world.object_geoms=voxels"])
+    with pytest.raises(ValueError, match="object_geoms"):
+        object_types("voxels")

@@ -2,7 +2,10 @@
 
 Every object type is a rigid body made of spheres, capsules, boxes and (for two types) one
 small convex mesh (≤ 24 vertices, fixed shape). No cylinders or ellipsoids: MJX lacks
-cylinder-box, cylinder-mesh and ellipsoid-box collisions.
+cylinder-box, cylinder-mesh and ellipsoid-box collisions. ``world.object_geoms = primitives``
+builds those two types from capsules instead (:data:`PRIMITIVE_VARIANTS`, :func:`object_types`):
+MJX's primitive-versus-convex-mesh collision lets spheres and capsules sink 7-8 mm into a mesh
+under a pile, which MuJoCo C's collision finds on MJX's settled poses.
 
 Frames and scaling. An object's *body frame* is its geometric frame (not its center of mass):
 geom positions are given in it, and a per-scene size scale ``s`` multiplies every geom size and
@@ -194,6 +197,46 @@ OBJECT_TYPES: tuple[ObjectType, ...] = (
 N_TYPES = len(OBJECT_TYPES)
 TYPE_NAMES = tuple(t.name for t in OBJECT_TYPES)
 
+# The mesh types rebuilt from capsules (world.object_geoms = primitives), same names, nearly
+# the same outer box, scalable like every other type.
+# tape roll: four horizontal capsules around a square (a rounded square ring, 9.6 cm across,
+# 4 cm tall, a small hole); plastic cup: one upright capsule (6.8 cm across, 9 cm tall).
+_TAPE_R, _TAPE_D = 0.020, 0.028  # capsule radius, distance of each capsule's axis from center
+PRIMITIVE_VARIANTS: dict[str, ObjectType] = {
+    "tape_roll": ObjectType(
+        "tape_roll",
+        (
+            GeomSpec("capsule", (_TAPE_R, _TAPE_D), (_TAPE_D, 0, 0), _QX90),  # along y
+            GeomSpec("capsule", (_TAPE_R, _TAPE_D), (-_TAPE_D, 0, 0), _QX90),
+            GeomSpec("capsule", (_TAPE_R, _TAPE_D), (0, _TAPE_D, 0), _qy(math.pi / 2)),  # x
+            GeomSpec("capsule", (_TAPE_R, _TAPE_D), (0, -_TAPE_D, 0), _qy(math.pi / 2)),
+        ),
+        (
+            ((_TAPE_D, 0, _TAPE_R), _Z, _Y),
+            ((_TAPE_D, 0, -_TAPE_R), _NZ, _Y),
+            ((_TAPE_D + _TAPE_R, 0, 0), _X, _Y),
+        ),
+        (0.7, 0.5, 0.3, 1),
+    ),
+    "plastic_cup": ObjectType(
+        "plastic_cup",
+        (GeomSpec("capsule", (0.034, 0.011)),),
+        (((0.034, 0, 0.0), _X, _Z), ((-0.034, 0, 0.0), _NX, _Z), ((0, 0.034, 0.0), _Y, _Z)),
+        (0.3, 0.7, 0.4, 1),
+    ),
+}
+OBJECT_GEOMS = ("mesh", "primitives")
+
+
+def object_types(object_geoms: str = "mesh") -> tuple[ObjectType, ...]:
+    """The object library for ``world.object_geoms``: ``mesh`` (:data:`OBJECT_TYPES`) or
+    ``primitives`` (the mesh types replaced by :data:`PRIMITIVE_VARIANTS`). Same type ids."""
+    if object_geoms == "mesh":
+        return OBJECT_TYPES
+    if object_geoms != "primitives":
+        raise ValueError(f"object_geoms must be one of {OBJECT_GEOMS}, got {object_geoms!r}")
+    return tuple(PRIMITIVE_VARIANTS.get(t.name, t) for t in OBJECT_TYPES)
+
 
 # ------------------------------------------------------------------------------------------
 # Mass properties (uniform density), vectorized over scenes
@@ -347,12 +390,17 @@ def object_radius(obj: ObjectType) -> float:
 
 
 def sample_tags(
-    obj_type: np.ndarray, scale: np.ndarray, site_u: np.ndarray, angle_rad: np.ndarray
+    obj_type: np.ndarray,
+    scale: np.ndarray,
+    site_u: np.ndarray,
+    angle_rad: np.ndarray,
+    types: tuple = OBJECT_TYPES,
 ) -> tuple:
     """Tag center, dipole axis and width axis in the body frame for each object.
 
     obj_type (...,) int type ids; scale (...,); site_u (...,) uniform [0, 1) picks a tag site;
-    angle_rad (...,) in-plane rotation of the dipole from the site's reference axis.
+    angle_rad (...,) in-plane rotation of the dipole from the site's reference axis; ``types``:
+    the library (:func:`object_types`).
     Returns pos (..., 3) m, axis (..., 3), width_axis (..., 3) (unit vectors, in the face).
     """
     obj_type = np.asarray(obj_type)
@@ -360,7 +408,7 @@ def sample_tags(
     pos, axis, width = np.zeros(shape + (3,)), np.zeros(shape + (3,)), np.zeros(shape + (3,))
     site_u, angle = np.broadcast_to(site_u, shape), np.broadcast_to(angle_rad, shape)
     scale = np.broadcast_to(scale, shape)
-    for t, obj in enumerate(OBJECT_TYPES):
+    for t, obj in enumerate(types):
         m = obj_type == t
         if not m.any():
             continue

@@ -9,6 +9,7 @@ becomes a loose heap that collapses.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -18,8 +19,15 @@ from rfusion_jax.world.scene import Cell, slot_scale_ok
 
 SCENARIOS = ("los_scattered", "los_1_pile", "nlos_1_pile", "nlos_2_piles", "nlos_big_small_pile")
 NLOS_SCENARIOS = (2, 3, 4)
-_BOX = [object_box(t) for t in OBJECT_TYPES]
-_BOX_C, _BOX_H = np.array([b[0] for b in _BOX]), np.array([b[1] for b in _BOX])
+
+
+@functools.lru_cache(maxsize=4)
+def _boxes(types: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Per type: center (T, 3) and half-extents (T, 3) of its body-frame box at scale 1."""
+    b = [object_box(t) for t in types]
+    return np.array([x[0] for x in b]), np.array([x[1] for x in b])
+
+
 # Types that hide others well (large and flat; best first) and types small enough to be hidden.
 _NAMES = tuple(t.name for t in OBJECT_TYPES)
 OCCLUDER_TYPES = tuple(
@@ -170,6 +178,7 @@ def _scene_arrays(cell: Cell, cfg: Any, rng: np.random.Generator, n: int) -> dic
         scale,
         rng.uniform(size=(n, N)),
         rng.uniform(0, 2 * np.pi, size=(n, N)),
+        cell.types,
     )
     return dict(
         obj_pos=pos,
@@ -209,12 +218,13 @@ def _drop(
         q_all = np.concatenate([a["obj_quat"][s, prev], quat])
     else:
         t_all, sc_all, xy_all, q_all = t, sc, xy, quat
+    box_c, box_h = _boxes(cell.types)
     xy_all, z_all = place_drops(
         rng,
         xy_all,
         q_all,
-        _BOX_C[t_all] * sc_all,
-        _BOX_H[t_all] * sc_all,
+        box_c[t_all] * sc_all,
+        box_h[t_all] * sc_all,
         z0,
         z0 + cfg.world.drop_height_m[0],
         z0 + cfg.world.drop_height_m[1],
@@ -240,9 +250,10 @@ def _stack_flat(
     table, its occluders just above it, so they come to rest covering it."""
     z = cfg.world.table_height_m
     xy = a["obj_pos"][s, slots[0], :2].copy()
+    box_c, box_h = _boxes(cell.types)
     for i in slots:
-        c = _BOX_C[cell.slot_type[i]] * a["obj_scale"][s, i]
-        h = _BOX_H[cell.slot_type[i], 2] * a["obj_scale"][s, i]
+        c = box_c[cell.slot_type[i]] * a["obj_scale"][s, i]
+        h = box_h[cell.slot_type[i], 2] * a["obj_scale"][s, i]
         a["obj_pos"][s, i] = (xy[0] - c[0], xy[1] - c[1], z + h - c[2] + 1e-3)
         a["obj_quat"][s, i] = _yaw_quat(0.0)
         a["active"][s, i] = True

@@ -34,6 +34,7 @@ from rfusion_jax.world.objects import (
     MESHES,
     N_TYPES,
     OBJECT_TYPES,
+    object_types,
     quat_to_mat,
 )
 from rfusion_jax.xp import xp_of
@@ -59,7 +60,8 @@ class Cell:
     poses at the model's default state (valid for static geoms). ``slot_type``/``slot_body``/
     ``slot_qpos_adr``/``slot_dof_adr`` (N,). ``parked_pos`` (N, 3), ``parked_quat`` (N, 4).
     ``mesh_vert``: per mesh (V, 3) vertices in the geom frame; ``mesh_planes`` (M, F, 4) the
-    convex hull as half-spaces n·x ≤ d (rows n, d; padding rows 0, 0, 0, 1).
+    convex hull as half-spaces n·x ≤ d (rows n, d; padding rows 0, 0, 0, 1). ``types``: the
+    object library the slots were built from (``world.object_geoms``, indexed by slot_type).
     """
 
     model: Any
@@ -93,6 +95,7 @@ class Cell:
     site_ids: dict
     robot_base_m: np.ndarray
     damping_tau_s: tuple
+    types: tuple = OBJECT_TYPES
 
     @property
     def n_geoms(self) -> int:
@@ -151,14 +154,15 @@ def cell_xml(cfg: Any) -> str:
         '<material name="robot" rgba="0.7 0.7 0.75 1"/>',
         '<material name="tool" rgba="0.2 0.2 0.2 1"/>',
     ]
-    mats += [f'<material name="m_{t.name}" rgba="{_fmt(t.rgba)}"/>' for t in OBJECT_TYPES]
-    used = {g.mesh for i in slot_types(w) for g in OBJECT_TYPES[i].geoms if g.kind == "mesh"}
+    lib = object_types(w.object_geoms)
+    mats += [f'<material name="m_{t.name}" rgba="{_fmt(t.rgba)}"/>' for t in lib]
+    used = {g.mesh for i in slot_types(w) for g in lib[i].geoms if g.kind == "mesh"}
     meshes = [f'<mesh name="{k}" vertex="{_fmt(v)}"/>' for k, v in MESHES.items() if k in used]
     park_pos, _ = parked_poses(w.n_slots, w)
     bodies = []
     types = slot_types(w)
     for i in range(w.n_slots):
-        t = OBJECT_TYPES[types[i]]
+        t = lib[types[i]]
         geoms = []
         for j, g in enumerate(t.geoms):
             shape = (
@@ -302,6 +306,7 @@ def build_cell(cfg: Any) -> Cell:
         site_ids=sid,
         robot_base_m=ur5e.base_position(cfg),
         damping_tau_s=(float(w.damping_tau_lin_s), float(w.damping_tau_ang_s)),
+        types=object_types(w.object_geoms),
     )
 
 
@@ -352,7 +357,7 @@ def geom_poses(cell: Cell, obj_pos: Any, obj_quat: Any, geom_size: Any) -> tuple
 
 def slot_scale_ok(cell: Cell, obj_scale: np.ndarray) -> np.ndarray:
     """Scales with fixed-shape (mesh) types forced to 1: (S, N)."""
-    scalable = np.array([t.scalable for t in OBJECT_TYPES])[cell.slot_type]
+    scalable = np.array([t.scalable for t in cell.types])[cell.slot_type]
     return np.where(scalable, obj_scale, 1.0).astype(np.float32)
 
 

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from rfusion_jax.world.objects import OBJECT_TYPES, object_radius
+from rfusion_jax.world.objects import object_radius
 from rfusion_jax.world.scene import Cell, scene_mjmodel
 
 _SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -41,7 +41,7 @@ class SettleResult(NamedTuple):
 
 def slot_radius(cell: Cell, obj_scale: np.ndarray) -> np.ndarray:
     """Bounding radius (S, N) m of every slot's object about its body origin."""
-    r = np.array([object_radius(OBJECT_TYPES[t]) for t in cell.slot_type])
+    r = np.array([object_radius(cell.types[t]) for t in cell.slot_type])
     return r * np.asarray(obj_scale)
 
 
