@@ -156,7 +156,7 @@ def test_primitive_library_replaces_the_meshes_only():
     prim = object_types("primitives")
     assert [t.name for t in prim] == [t.name for t in OBJECT_TYPES]
     assert {g.kind for t in prim for g in t.geoms} <= {"sphere", "capsule", "box"}
-    changed = [i for i, (a, b) in enumerate(zip(OBJECT_TYPES, prim)) if a is not b]
+    changed = [i for i, (a, b) in enumerate(zip(OBJECT_TYPES, prim, strict=True)) if a is not b]
     assert {OBJECT_TYPES[i].name for i in changed} == {"tape_roll", "plastic_cup"}
     for i in changed:
         _, h_mesh = object_box(OBJECT_TYPES[i])

@@ -40,7 +40,10 @@ LEVERS = [  # MJX's own levers, each measured for rate and validity at the first
     dict(solver_iterations=8, ls_iterations=8),
     dict(max_geom_pairs=-1, max_contact_points=-1),  # slow and memory-hungry
     dict(max_geom_pairs=96, max_contact_points=192),  # room for every pile contact?
+    dict(object_geoms="primitives"),  # tape roll and cup from capsules: no mesh collisions
+    dict(object_geoms="primitives", max_geom_pairs=48, max_contact_points=96),
 ]
+GEOMETRY_KEYS = ("object_geoms",)  # levers that change the bodies: C is re-measured on them
 VALIDITY_STEPS = 2000  # validity compares settled piles: ~97 % of C scenes rest by then
 TIME_BUDGET_S = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))  # levers start only
 # while the run is younger than this (10-min runs)
@@ -342,11 +345,16 @@ def main(cfg: Any, args: Any) -> int:
             wl = dataclasses.replace(cl.world, settle_steps=wv.settle_steps)
             c2, i2, f2, q2 = _scenes(cl, n_valid, seed=w.seed + 1)
             ref = rc
-            if not np.array_equal(q2, q_v):  # a lever that changes the scenes: its own C
+            new_bodies = any(k in lev for k in GEOMETRY_KEYS)
+            if new_bodies or not np.array_equal(q2, q_v):  # other scenes: their own C
                 ref = settle_c(c2, f2, q2, i2.active, i2.obj_scale, wl, nthread)
+            if new_bodies:  # other bodies: C's step rate on them too, for the lever's ratio
+                row["c_world_steps_per_s"] = step_rate_c(c2, f2, ref.qpos, nstep, nthread)
             row["mjx_world_steps_per_s"], row["first_call_s"] = mjx_rate(
                 c2, f2, ref.qpos, i2.active, i2.obj_scale, wl, b_lever, nstep
             )
+            c_rate = row.get("c_world_steps_per_s", figures["c_world_steps_per_s"])
+            row["mjx_vs_mujoco_c"] = row["mjx_world_steps_per_s"] / c_rate
             t1 = time.perf_counter()
             r2m = settle_mjx(c2, f2, q2, i2.active, i2.obj_scale, wl)
             row["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t1)
@@ -367,8 +375,9 @@ def main(cfg: Any, args: Any) -> int:
         rows.append(
             (
                 f"lever {r['setting']}",
-                f"{r.get('mjx_world_steps_per_s', 0):.4g} st/s, "
-                f"valid={r.get('valid')} dmean={r.get('height_mean_diff_mm', 0):.2f}mm",
+                f"{r.get('mjx_world_steps_per_s', 0):.4g} st/s "
+                f"({r.get('mjx_vs_mujoco_c', 0):.2f}x C), valid={r.get('valid')} "
+                f"dmean={r.get('height_mean_diff_mm', 0):.2f}mm",
             )
         )
     print_table(f"bench world on {device_name()} -> {path}", rows)
