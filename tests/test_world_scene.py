@@ -148,7 +148,8 @@ def _surface_distance(obj, p: np.ndarray) -> float:
 
 
 def test_primitive_library_replaces_the_meshes_only():
-    """world.object_geoms=primitives: the two mesh types become capsules, keep their ids,
+    """world.object_geoms=primitives: the two mesh types (and the duck's beak) become capsules,
+    keep their ids,
     names, outer size (±1.2 cm) and have their tag sites on the new surface; the cell has no
     mesh and its masses still match MuJoCo's."""
     from rfusion_jax.world.objects import object_box, object_types
@@ -157,7 +158,7 @@ def test_primitive_library_replaces_the_meshes_only():
     assert [t.name for t in prim] == [t.name for t in OBJECT_TYPES]
     assert {g.kind for t in prim for g in t.geoms} <= {"sphere", "capsule", "box"}
     changed = [i for i, (a, b) in enumerate(zip(OBJECT_TYPES, prim, strict=True)) if a is not b]
-    assert {OBJECT_TYPES[i].name for i in changed} == {"tape_roll", "plastic_cup"}
+    assert {OBJECT_TYPES[i].name for i in changed} == {"tape_roll", "plastic_cup", "toy_duck"}
     for i in changed:
         _, h_mesh = object_box(OBJECT_TYPES[i])
         _, h_prim = object_box(prim[i])

@@ -3,9 +3,10 @@
 Every object type is a rigid body made of spheres, capsules, boxes and (for two types) one
 small convex mesh (≤ 24 vertices, fixed shape). No cylinders or ellipsoids: MJX lacks
 cylinder-box, cylinder-mesh and ellipsoid-box collisions. ``world.object_geoms = primitives``
-builds those two types from capsules instead (:data:`PRIMITIVE_VARIANTS`, :func:`object_types`):
-MJX's primitive-versus-convex-mesh collision lets spheres and capsules sink 7-8 mm into a mesh
-under a pile, which MuJoCo C's collision finds on MJX's settled poses.
+builds those two types (and the duck's 1 cm beak box) from capsules instead
+(:data:`PRIMITIVE_VARIANTS`, :func:`object_types`): MJX's primitive-versus-convex-mesh
+collision lets spheres and capsules sink 7-8 mm into a mesh under a pile, which MuJoCo C's
+collision finds on MJX's settled poses.
 
 Frames and scaling. An object's *body frame* is its geometric frame (not its center of mass):
 geom positions are given in it, and a per-scene size scale ``s`` multiplies every geom size and
@@ -196,9 +197,10 @@ OBJECT_TYPES: tuple[ObjectType, ...] = (
 
 N_TYPES = len(OBJECT_TYPES)
 TYPE_NAMES = tuple(t.name for t in OBJECT_TYPES)
+OBJECT_TYPES_BY_NAME = {t.name: t for t in OBJECT_TYPES}
 
-# The mesh types rebuilt from capsules (world.object_geoms = primitives), same names, nearly
-# the same outer box, scalable like every other type.
+# The mesh types (and the duck's thin beak box) rebuilt from capsules (world.object_geoms =
+# primitives), same names, nearly the same outer box, scalable like every other type.
 # tape roll: four horizontal capsules around a square (a rounded square ring, 9.6 cm across,
 # 4 cm tall, a small hole); plastic cup: one upright capsule (6.8 cm across, 9 cm tall).
 _TAPE_R, _TAPE_D = 0.020, 0.028  # capsule radius, distance of each capsule's axis from center
@@ -217,6 +219,16 @@ PRIMITIVE_VARIANTS: dict[str, ObjectType] = {
             ((_TAPE_D + _TAPE_R, 0, 0), _X, _Y),
         ),
         (0.7, 0.5, 0.3, 1),
+    ),
+    "toy_duck": ObjectType(  # the beak as a capsule: MJX's capsule-box lets capsules sink
+        "toy_duck",  # 12 mm into the 1 cm thin beak box (48-scene validity run, CPU)
+        (
+            GeomSpec("sphere", (0.040,)),
+            GeomSpec("sphere", (0.024,), (0.030, 0, 0.040)),
+            GeomSpec("capsule", (0.007, 0.008), (0.058, 0, 0.040), _qy(math.pi / 2)),
+        ),
+        OBJECT_TYPES_BY_NAME["toy_duck"].tag_sites,
+        OBJECT_TYPES_BY_NAME["toy_duck"].rgba,
     ),
     "plastic_cup": ObjectType(
         "plastic_cup",
