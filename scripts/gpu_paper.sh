@@ -12,6 +12,9 @@
 # 3. `rfusion eval --config configs/eval/paper.yaml` with both policies, for EVAL_S s; its runs
 #    are cached in the report folder (eval.resume), so a CPU finishes what the GPU did not:
 #    -> $OUT/ev.tgz
+# 4. optional, with WORLD_LEVERS set (e.g. "7,8"): `rfusion bench world` for those LEVERS only,
+#    at 1024 worlds, in whatever is left of DEADLINE_S (default 585 s) -> $OUT/world-*.json
+#    (the bench saves after every lever, so a run cut short keeps the levers it finished)
 # Piles settle in MuJoCo C on the host's threads (world.backend=mujoco_c: 3.5x MJX's full
 # settle on an H200). Set RFUSION_COMMIT to the commit checked out.
 set -u
@@ -44,4 +47,14 @@ timeout "$eval_s" python3 -m rfusion_jax.cli eval --config configs/eval/paper.ya
   world.backend=mujoco_c eval.out_dir=/tmp/ev > /tmp/ev.log 2>&1
 echo "rc=$?"; grep -v -i warning /tmp/ev.log | tail -15; cp /tmp/ev.log /tmp/ev/eval.log
 tar czf "$out/ev.tgz" -C /tmp ev
+if [ -n "${WORLD_LEVERS:-}" ]; then
+  left=$(( ${DEADLINE_S:-585} - SECONDS ))
+  stage "bench world levers ${WORLD_LEVERS} (${left}s left)"
+  if [ "$left" -gt 120 ]; then
+    RFUSION_WORLD_BATCHES=1024 RFUSION_WORLD_LEVERS="$WORLD_LEVERS" RFUSION_WORLD_LEVERS_ONLY=1 \
+      RFUSION_BENCH_BUDGET_S=$(( left - 150 )) timeout "$left" \
+      python3 -m rfusion_jax.cli bench world --out "$out" > "$out/world.log" 2>&1
+    echo "rc=$?"; grep -v -i warning "$out/world.log" | tail -12
+  fi
+fi
 stage done
