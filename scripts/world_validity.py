@@ -49,6 +49,41 @@ def deepest_pairs(cell, fields, qpos: np.ndarray, depth: np.ndarray, n: int = 3)
     return out
 
 
+def mjx_sees(cfg, cell, fields, qpos: np.ndarray, pairs: list) -> list:
+    """Does MJX's collision find C's deepest pairs on the same poses? For each entry of
+    :func:`deepest_pairs`, MJX's depth (mm) for its deepest geom pair with the cell's contact
+    caps and with none (None: MJX returned no contact for that pair). Tells a pair the caps
+    dropped from one MJX's collision function misses."""
+    import dataclasses as dc
+
+    import jax
+    from mujoco import mjx
+
+    from rfusion_jax.world.scene import build_cell, scene_mjmodel
+
+    uncapped = build_cell(
+        cfg.replace(world=dc.replace(cfg.world, max_geom_pairs=-1, max_contact_points=-1))
+    )
+    fwd = jax.jit(mjx.forward)
+    out = []
+    for row in pairs:
+        s = row["scene"]
+        names = set(row["contacts"][0]["geoms"]) if row["contacts"] else set()
+        res = {"scene": s, "pair": sorted(names), "c_depth_mm": row["contacts"][0]["depth_mm"]}
+        for label, c in (("capped", cell), ("uncapped", uncapped)):
+            m = scene_mjmodel(c, fields, s)
+            ids = {int(m.geom(n).id) for n in names}
+            mx = mjx.put_model(m)
+            d = fwd(mx, mjx.make_data(mx).replace(qpos=qpos[s].astype(np.float32)))
+            con = d._impl.contact
+            geom, dist = np.asarray(con.geom), np.asarray(con.dist)
+            hit = [i for i in range(len(dist)) if set(geom[i].tolist()) == ids]
+            res[f"mjx_{label}_depth_mm"] = float(-dist[hit].min() * 1e3) if hit else None
+            res[f"mjx_{label}_slots"] = int(len(dist))
+        out.append(res)
+    return out
+
+
 def main() -> None:
     from rfusion_jax.bench.world import VALIDITY_STEPS, _scenes, validity
     from rfusion_jax.common import enable_compilation_cache, write_bench
@@ -88,9 +123,11 @@ def main() -> None:
         "object_geoms": w.object_geoms,
         "overrides": list(args.overrides),
     }
+    pairs = deepest_pairs(cell, fields, np.asarray(rm.qpos), geom)
     extra = {
         "worst_scenes": worst,
-        "deepest_pairs": deepest_pairs(cell, fields, np.asarray(rm.qpos), geom),
+        "deepest_pairs": pairs,
+        "mjx_sees_deepest_pairs": mjx_sees(cfg, cell, fields, np.asarray(rm.qpos), pairs),
         "per_scene_penetration_mm": {
             "mjx_own": np.round(rm.max_penetration_m * 1e3, 3).tolist(),
             "mjx_geom": np.round(geom * 1e3, 3).tolist(),
