@@ -107,10 +107,18 @@ class WorldConfig:
     # 2000 steps (92 %), a full settle runs 1.4x the scenes/s, for 8 % fewer world-steps/s
     # (bench/results/world-b1024-h200.json, its lever study)
     max_geom_pairs: int = _f(
-        64, "MJX contact cap: geom pairs per collision function (-1: none)", -1, 100000
+        64,
+        "MJX contact cap: geom pairs per collision function (geom-type pair), the pairs whose "
+        "bounding spheres overlap most; a pair left out gets no contact at all (-1: none)",
+        -1,
+        100000,
     )
     max_contact_points: int = _f(
-        128, "MJX contact cap: contacts per collision function (-1: none)", -1, 100000
+        128,
+        "MJX contact cap: contacts kept per condim group, the deepest (every geom here has "
+        "condim 3, so this caps the scene's contacts) (-1: none)",
+        -1,
+        100000,
     )
     backend: str = _f(
         "auto",
