@@ -156,3 +156,28 @@ def test_tag_distance_is_to_the_rectangle():
     assert tag_distance(np.array([0.02, 0.01, 0.0]), c, ax, wd) == pytest.approx(0.0)
     assert tag_distance(np.array([0.0, 0.0, 0.03]), c, ax, wd) == pytest.approx(0.03)
     assert tag_distance(np.array([0.145, 0.0, 0.0]), c, ax, wd) == pytest.approx(0.1)
+
+
+def test_primitive_world_builds_checked_banks(tmp_path, small_cfg):
+    """world.object_geoms=primitives: §7 scenes build and settle on MuJoCo C with no mesh,
+    every scenario keeps its checked visibility, and a bank refuses a config with other
+    bodies (its poses are only valid for its own geoms)."""
+    import dataclasses
+
+    from rfusion_jax.world.build import build_bank, initial_qpos
+    from rfusion_jax.world.scene import build_cell
+
+    cfg = small_cfg.replace(world=dataclasses.replace(small_cfg.world, object_geoms="primitives"))
+    cell = build_cell(cfg)
+    assert cell.model.nmesh == 0
+    b = build_bank(cfg, 5, seed=0, eval=True, progress=False, cell=cell)
+    fields = scene_model_fields(cell, b.obj_scale, b.obj_density, b.active)
+    vis = nlos.target_visibility(
+        cell, cfg, fields, initial_qpos(cell, b.obj_pos, b.obj_quat), b.target
+    )
+    for s in range(5):
+        assert (vis[s] == 0) == (b.scenario[s] in NLOS_SCENARIOS), (s, vis[s])
+    path = save_bank(tmp_path / "prim", b, cfg)
+    load_bank(path, cfg)
+    with pytest.raises(BankError, match="object_geoms='primitives'"):
+        load_bank(path, small_cfg)

@@ -205,6 +205,15 @@ def load_bank(path: str | Path, cfg: Any = None) -> tuple[PileBank, dict]:
             f"pile bank {npz} has {dims['N']} slots but world.n_slots="
             f"{cfg.world.n_slots}; rebuild it or use the bank's config"
         )
+    if cfg is not None:  # the same bodies: a bank's poses are only valid for its own geoms
+        bw = (meta.get("config") or {}).get("world") or {}
+        for key, default in (("object_geoms", "mesh"), ("object_types", ["all"])):
+            have, want = bw.get(key, default), getattr(cfg.world, key)
+            if list(np.atleast_1d(have)) != list(np.atleast_1d(want)):
+                raise BankError(
+                    f"pile bank {npz} was built with world.{key}={have!r} but the config has "
+                    f"{want!r}; rebuild it or use the bank's config"
+                )
     return PileBank(**{k: arrays[k] for k in _SCHEMA}), meta
 
 
