@@ -6,8 +6,10 @@ Figures (all on the same scenes, same run):
   (contact-rich: the hard case), compile time apart; an out-of-memory batch is skipped.
 * MuJoCo C world-steps/s with all host threads (``mujoco.rollout``) on the same piles.
 * Full drop-and-settle scenes/s, MJX (best batch) and MuJoCo C.
-* Lever study: contact caps, solver / line-search iterations, timestep; each with its MJX rate
-  and its validity against MuJoCo C settling the same initial states.
+* Lever study: contact caps, solver / line-search iterations, timestep, primitives over meshes
+  (``world.object_geoms``); each with its MJX rate and its validity against MuJoCo C settling
+  the same initial states. A lever that changes the bodies gets its own MuJoCo C settle and
+  step rate, and every lever row carries its ``mjx_vs_mujoco_c`` ratio.
 * Validity (``validity_scenes``, ≥ 200 on a GPU): MJX vs MuJoCo C settled heights (mean,
   p10/p50/p90), contacts per object, interpenetration, objects off the table; DESIGN
   tolerances: 2 mm, 5 mm, 20 %, 5 mm, none off unless in C too (``valid``); ``valid_counts``
