@@ -107,13 +107,13 @@ def main() -> None:
     t0 = time.perf_counter()
     rm = settle_mjx(cell, fields, q, init.active, init.obj_scale, w)
     t_m = time.perf_counter() - t0
-    v = validity(cell, init, rm, rc, fields)
-    worst = v.pop("worst_scenes")
     geom, _ = penetration_c(cell, fields, np.asarray(rm.qpos), init.active)
+    v = validity(cell, init, rm, rc, fields, pen_geom=geom)
+    worst = v.pop("worst_scenes")
     figures = {f"validity_{k}": val for k, val in v.items()}
     figures["c_settle_scenes_per_s"] = args.n / t_c
     figures["settle_scenes_per_s"] = args.n / t_m
-    figures["scenes_over_5mm_mjx_geom"] = float((geom > 0.005).sum())
+    figures["scenes_over_5mm_mjx_geom"] = v["scenes_over_5mm_mjx_geom"]  # the JSON key so far
     config = {
         "validity_scenes": args.n,
         "settle_steps": w.settle_steps,

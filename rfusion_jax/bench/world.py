@@ -75,14 +75,22 @@ def _tile_fields(fields: dict, b: int) -> dict:
     return {k: _tile(v, b) for k, v in fields.items()}
 
 
-def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any, fields: dict | None = None) -> dict:
+def validity(
+    cell: Any,
+    init: Any,
+    res_mjx: Any,
+    res_c: Any,
+    fields: dict | None = None,
+    pen_geom: np.ndarray | None = None,
+) -> dict:
     """MJX vs MuJoCo C on the same initial states: height stats (m), contacts, penetration.
 
     Penetration is judged on geometry: with ``fields`` (the scenes' model fields), MuJoCo C's
     collision detection (no contact caps) measures how far MJX's settled poses overlap
     (``penetration_max_mm_mjx_geom``); that is the pass criterion. MJX's own contact depths
     (``penetration_max_mm_mjx``, only the pairs its caps kept, from its own narrow phase) stay
-    a diagnostic. Without ``fields`` the pass falls back on MJX's own depths.
+    a diagnostic. Without ``fields`` the pass falls back on MJX's own depths. ``pen_geom``
+    (S,) m: that per-scene measure, when the caller has it already (``penetration_c``).
     """
     from rfusion_jax.world.build import poses_from_qpos
     from rfusion_jax.world.settle_c import penetration_c
@@ -114,10 +122,12 @@ def validity(cell: Any, init: Any, res_mjx: Any, res_c: Any, fields: dict | None
     out["penetration_p99_mm_c"] = float(np.percentile(res_c.max_penetration_m, 99) * 1e3)
     out["height_mean_mm_c"] = zc.mean() * 1e3
     pen_judged = res_mjx.max_penetration_m
-    if fields is not None:
+    if fields is not None and pen_geom is None:
         pen_geom, _ = penetration_c(cell, fields, np.asarray(res_mjx.qpos), init.active)
+    if pen_geom is not None:
         out["penetration_max_mm_mjx_geom"] = float(pen_geom.max() * 1e3)
         out["penetration_p99_mm_mjx_geom"] = float(np.percentile(pen_geom, 99) * 1e3)
+        out["scenes_over_5mm_mjx_geom"] = float((pen_geom > 0.005).sum())
         pen_judged = pen_geom
     # where the deepest contacts are (scene index into the validity scenes, depth in mm), so a
     # failing run names the scenes to replay on a CPU

@@ -206,10 +206,13 @@ def load_bank(path: str | Path, cfg: Any = None) -> tuple[PileBank, dict]:
             f"{cfg.world.n_slots}; rebuild it or use the bank's config"
         )
     if cfg is not None:  # the same bodies: a bank's poses are only valid for its own geoms
-        bw = (meta.get("config") or {}).get("world") or {}
-        for key, default in (("object_geoms", "mesh"), ("object_types", ["all"])):
-            have, want = bw.get(key, default), getattr(cfg.world, key)
-            if list(np.atleast_1d(have)) != list(np.atleast_1d(want)):
+        from rfusion_jax.config import with_pre_field_values
+
+        bw = with_pre_field_values(meta.get("config") or {}).get("world") or {}
+        for key in ("object_geoms", "object_types"):
+            want = getattr(cfg.world, key)
+            have = bw.get(key, getattr(type(cfg.world)(), key))  # older banks: the default
+            if (tuple(have) if isinstance(have, list) else have) != want:
                 raise BankError(
                     f"pile bank {npz} was built with world.{key}={have!r} but the config has "
                     f"{want!r}; rebuild it or use the bank's config"

@@ -95,7 +95,7 @@ class Cell:
     site_ids: dict
     robot_base_m: np.ndarray
     damping_tau_s: tuple
-    types: tuple = OBJECT_TYPES
+    types: tuple
 
     @property
     def n_geoms(self) -> int:
