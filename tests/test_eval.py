@@ -356,7 +356,12 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
         "retrieval/picks",
         "table1/without_rotation/90/error_m",
         "fig10/8/success",
+        "ceiling/success",
+        "ceiling/scenario_id",
     } <= names
+    # Table 2's ceiling: the same trials retrieved from the true tag + the paper's median error
+    assert "ceiling: rate from tag + 1.1 cm" in md
+    assert 0.0 <= s["success_rate_min_scenario_ceiling"] <= 1.0
     assert travel.shape == (5,) and np.all(travel > 0.5)
     assert np.all(vp == N_ARRAY_POINTS + 1)  # the reset's pose + 9 array points
     assert np.all(sq == 5)  # no-RL-vision stops after the 5th measurement
@@ -380,7 +385,7 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     # a second call reuses the cached runs (eval.resume) and writes the same tables
     before = (out / "tables.json").read_text()
     assert sorted(p.name for p in out.glob("run-*.npz")) == [
-        f"run-{n}.npz" for n in ("fig10", "fixed13", "main", "retrieval", "table1")
+        f"run-{n}.npz" for n in ("ceiling", "fig10", "fixed13", "main", "retrieval", "table1")
     ]
     assert main(c, SimpleNamespace(config=None)) == 0
     assert (out / "tables.json").read_text() == before

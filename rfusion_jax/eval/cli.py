@@ -178,10 +178,30 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
             f"in a row), {(~r['success'] & ~r['aborted']).mean():.0%} ran out of picks; among "
             f"failures {far[~r['success']].mean() if (~r['success']).any() else 0:.0%} started "
             "from an estimate more than 5 cm off (the mask then misses the target)."
+            + _ceiling_note(t)
         )
     if any(k.startswith("w/o rotation") for k in failed):
         notes.append(rotation_note(cfg, suite))
     return notes
+
+
+def _ceiling_note(t: dict) -> str:
+    """What the grasp model allows from a near-perfect estimate (Table 2's ceiling)."""
+    ceil = t.get("table2_ceiling", {})
+    cs = ceil.get("scenarios", {})
+    if not cs:
+        return ""
+    worst = min(cs, key=lambda k: cs[k]["rate"])
+    return (
+        f" From the true tag + {ceil['error_cm']:g} cm (the ceiling columns) the same trials "
+        f"succeed in {min(v['rate'] for v in cs.values()):.1%}–"
+        f"{max(v['rate'] for v in cs.values()):.1%} per scenario (worst: {worst}, "
+        f"{cs[worst]['aborted']} of {cs[worst]['n']} aborted, "
+        f"{cs[worst]['failed_grasps_mean']:.2f} empty grasps per trial): the grasp-failure "
+        "model is calibrated so that about 2 of 50 paper-like trials abort (DESIGN; the paper "
+        "had 48 of 50), and a scenario whose covering items grasp poorly stays below that from "
+        "any estimate. The model is not tuned down to pass."
+    )
 
 
 def _geometry_note(t: dict, arr: dict | None) -> str:

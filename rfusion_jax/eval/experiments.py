@@ -456,6 +456,32 @@ def run_fig10(ctx: Context) -> dict:
     return out
 
 
+def ceiling_error_m() -> float:
+    """The paper-like estimate error of the grasp-limited ceiling: the paper's median RFusion
+    error (§9.2b, Fig. 13; ``paper_results.json``), the estimate the grasp-failure model was
+    calibrated from (true tag + 1.1 cm: about 2 of 50 trials abort, DESIGN)."""
+    from rfusion_jax.eval.report import paper_results
+
+    return float(paper_results()["fig13_ablations"]["median_error_cm"]["rfusion"]) / 100.0
+
+
+def run_ceiling(ctx: Context) -> dict:
+    """Table 2's grasp-limited ceiling: the retrieval of the ``main`` trials (same scenes and
+    targets) from the true tag plus :func:`ceiling_error_m` in a random horizontal direction,
+    each re-localization likewise. What the grasp and pick model allows a near-perfect
+    localizer, per scenario type."""
+    from rfusion_jax.eval.retrieval import target_tags
+
+    idx, tgt = main_trials(ctx)
+    e = ceiling_error_m()
+    rng = np.random.default_rng([int(ctx.cfg.eval.seed), 11])
+    est = target_tags(ctx.bank.take(idx), tgt) + horizontal_error(rng, idx.size, e)
+    out = retrieval_trials(ctx, idx, est, 400, inject_m=e, desc=f"table2: ceiling ({e:.3f} m)")
+    out["scenario_id"] = ctx.bank.scenario[idx].astype(np.int32)
+    out["error_injected_m"] = np.full(idx.size, e, np.float32)
+    return out
+
+
 def run_suite(
     ctx: Context, experiments: tuple, cache_dir: Any = None, fingerprint: str = ""
 ) -> dict:
@@ -518,6 +544,8 @@ def run_suite(
             return retrieval_trials(c, m["scene_idx"], m["estimate_m"], 300, desc="table2")
 
         timed("retrieval", _ret)
+    if "table2" in exps:
+        timed("ceiling", run_ceiling)
     return {"raw": raw, "wall_s": wall, "device": where, "commit": made}
 
 
@@ -538,6 +566,8 @@ __all__ = [
     "tag_turned_bank",
     "run_table1",
     "retrieval_trials",
+    "ceiling_error_m",
+    "run_ceiling",
     "horizontal_error",
     "run_fig10",
     "run_suite",

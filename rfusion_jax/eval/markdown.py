@@ -287,6 +287,8 @@ def render_markdown(
         )
         L.append(_table(["variant"] + [f"{a}°" for a in angs], rows))
     if "table2" in t:
+        ceil = t.get("table2_ceiling", {})
+        cs = ceil.get("scenarios", {})
         rows = [
             [
                 k,
@@ -296,16 +298,23 @@ def render_markdown(
                 str(v["aborted"]),
                 v["relocalizations_mean"],
             ]
+            + ([cs[k]["rate"], str(cs[k]["aborted"])] if k in cs else (["—", "—"] if cs else []))
             for (k, v), p2 in zip(
                 t["table2"].items(), [pt2["success"].get(k) for k in t["table2"]], strict=True
             )
         ]
+        head = ["scenario", "success", "rate", "paper", "aborted", "mean re-localizations"]
         L.append("## Table 2: end-to-end success per scenario\n")
-        L.append(
-            _table(
-                ["scenario", "success", "rate", "paper", "aborted", "mean re-localizations"], rows
+        if cs:
+            e = ceil["error_cm"]
+            head += [f"ceiling: rate from tag + {e:g} cm", "ceiling: aborted"]
+            L.append(
+                f"The ceiling columns retrieve the same trials from the true tag plus {e:g} cm "
+                "in a random horizontal direction (the paper's median RFusion error, the "
+                "estimate the grasp-failure model is calibrated from): what the grasp and pick "
+                "model allows a near-perfect localizer.\n"
             )
-        )
+        L.append(_table(head, rows))
     L.append("## Figures\n")
     L += [f"![{k}]({v})\n" for k, v in figs.items()]
     L.append("## Differences from the paper, and why\n")

@@ -118,6 +118,23 @@ def tables(suite: dict, cfg: Any) -> dict:
                 "relocalizations_mean": float(np.mean(r["relocalizations"][sel])),
             }
         t["fig14"], t["table2"] = f14, t2
+    if "ceiling" in raw:
+        c = raw["ceiling"]
+        ceil = {}
+        for i, name in enumerate(SCENARIOS):
+            sel = c["scenario_id"] == i
+            if sel.any():
+                ceil[name] = {
+                    "success": int(c["success"][sel].sum()),
+                    "n": int(sel.sum()),
+                    "rate": float(np.mean(c["success"][sel])),
+                    "aborted": int(c["aborted"][sel].sum()),
+                    "failed_grasps_mean": float(np.mean(c["failed_grasps"][sel])),
+                }
+        t["table2_ceiling"] = {
+            "error_cm": float(c["error_injected_m"][0]) * 100.0,
+            "scenarios": ceil,
+        }
     if "table1" in raw:
         rows: dict = {"rfusion": {}, "without_rotation": {}}
         for var, ang, m in ((v, a, m) for v, d in raw["table1"].items() for a, m in d.items()):
@@ -195,6 +212,10 @@ def summary(t: dict, meta: dict) -> dict:
             s[f"p90_error_cm_{ax}"] = t["fig11"][ax]["p90"]
     if "table2" in t:
         s["success_rate_min_scenario"] = min(v["rate"] for v in t["table2"].values())
+    if t.get("table2_ceiling", {}).get("scenarios"):
+        s["success_rate_min_scenario_ceiling"] = min(
+            v["rate"] for v in t["table2_ceiling"]["scenarios"].values()
+        )
     s["ablation_travel_m"] = {
         k: f13[k]["travel_m"]["median"]
         for k in ("no_rl_vision", "no_rl_vision_side", "rl_no_vision")
