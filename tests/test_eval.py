@@ -362,6 +362,9 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     # Table 2's ceiling: the same trials retrieved from the true tag + the paper's median error
     assert "ceiling: rate from tag + 1.1 cm" in md
     assert 0.0 <= s["success_rate_min_scenario_ceiling"] <= 1.0
+    with np.load(out / "results.npz") as z:
+        ab, last = z["retrieval/aborted"], z["retrieval/last_empty_type"]
+    assert np.all(last[ab] >= -1)  # an aborted trial had empty grasps, on an item or the table
     assert travel.shape == (5,) and np.all(travel > 0.5)
     assert np.all(vp == N_ARRAY_POINTS + 1)  # the reset's pose + 9 array points
     assert np.all(sq == 5)  # no-RL-vision stops after the 5th measurement

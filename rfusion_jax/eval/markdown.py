@@ -315,6 +315,16 @@ def render_markdown(
                 "model allows a near-perfect localizer.\n"
             )
         L.append(_table(head, rows))
+        for label, ab in (
+            ("end-to-end", t.get("table2_aborts_by_item", {})),
+            ("ceiling", ceil.get("aborts_by_item", {})),
+        ):
+            if ab:
+                L.append(
+                    f"Aborted trials ({label}) by the item their last empty grasp closed on: "
+                    + ", ".join(f"{k} {v}" for k, v in ab.items())
+                    + ".\n"
+                )
     L.append("## Figures\n")
     L += [f"![{k}]({v})\n" for k, v in figs.items()]
     L.append("## Differences from the paper, and why\n")

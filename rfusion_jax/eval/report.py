@@ -118,6 +118,7 @@ def tables(suite: dict, cfg: Any) -> dict:
                 "relocalizations_mean": float(np.mean(r["relocalizations"][sel])),
             }
         t["fig14"], t["table2"] = f14, t2
+        t["table2_aborts_by_item"] = aborts_by_item(r)
     if "ceiling" in raw:
         c = raw["ceiling"]
         ceil = {}
@@ -134,6 +135,7 @@ def tables(suite: dict, cfg: Any) -> dict:
         t["table2_ceiling"] = {
             "error_cm": float(c["error_injected_m"][0]) * 100.0,
             "scenarios": ceil,
+            "aborts_by_item": aborts_by_item(c),
         }
     if "table1" in raw:
         rows: dict = {"rfusion": {}, "without_rotation": {}}
@@ -148,6 +150,20 @@ def tables(suite: dict, cfg: Any) -> dict:
             }
         t["table1"] = rows
     return t
+
+
+def aborts_by_item(r: dict) -> dict:
+    """{item name: aborted trials} by what each aborted trial's last empty grasp closed on
+    (``table`` when it closed on nothing); {} for results without ``last_empty_type``."""
+    from rfusion_jax.world.objects import OBJECT_TYPES
+
+    if "last_empty_type" not in r:
+        return {}
+    ty = np.asarray(r["last_empty_type"])[np.asarray(r["aborted"], bool)]
+    names = {-1: "table", -2: "none"} | {i: o.name for i, o in enumerate(OBJECT_TYPES)}
+    vals, cnt = np.unique(ty, return_counts=True)
+    out = {names.get(int(v), str(int(v))): int(c) for v, c in zip(vals, cnt, strict=True)}
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def checks(t: dict) -> list[dict]:

@@ -23,7 +23,9 @@ Re-localization (§5 "Recovering from errors"), per ``eval.relocalize_check``:
 
 Picks are counted as §8.3 and §9.3 do: only grasps that held *an* item (wrong or target)
 count; failed grasps are counted apart. A trial still running after ``eval.max_picks``
-attempts counts as failed (not aborted).
+attempts counts as failed (not aborted). ``last_empty_type`` is the object type the trial's
+last empty grasp closed on (-1 the table, -2 none was empty): for an aborted trial, the item
+it could not lift.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ OUTCOMES = (
     "failed_grasps",
     "attempts",
     "relocalizations",
+    "last_empty_type",
 )
 
 
@@ -127,6 +130,8 @@ def retrieve(
     z = lambda dt=np.int32: np.zeros(b, dt)  # noqa: E731
     done, success, aborted = z(bool), z(bool), z(bool)
     picks, wrong, nothing, consec, reloc = z(), z(), z(), z(), z()
+    last_empty = np.full(b, -2, np.int32)  # object type the last empty grasp closed on
+    obj_type = np.asarray(bank.obj_type, np.int32)
     pad = min(b, int(cfg.world.batch_size)) if resolve_backend(cfg.world) == "mjx" else None
     by_range = str(ec.relocalize_check) == "range"
     for r in range(int(ec.max_picks)):
@@ -151,6 +156,8 @@ def retrieve(
         picks += got_t | got_w
         wrong += got_w
         nothing += none
+        slot_type = np.where(g["slot"] >= 0, obj_type[np.maximum(g["slot"], 0)], -1)
+        last_empty = np.where(none, slot_type, last_empty).astype(np.int32)
         consec = np.where(act & holds, 0, consec + none)
         success |= got_t
         ab = act & (consec >= int(ec.abort_after))
@@ -177,6 +184,7 @@ def retrieve(
         "failed_grasps": nothing,
         "attempts": picks + nothing,
         "relocalizations": reloc,
+        "last_empty_type": last_empty,
     }
 
 
