@@ -110,11 +110,7 @@ def tables(suite: dict, cfg: Any) -> dict:
                 "wrong_picks": _stats(r["wrong_picks"][ok]),
                 "failed_grasps_mean": float(np.mean(r["failed_grasps"][sel])),
             }
-            t2[name] = {
-                "success": int(r["success"][sel].sum()),
-                "n": int(sel.sum()),
-                "rate": float(np.mean(r["success"][sel])),
-                "aborted": int(r["aborted"][sel].sum()),
+            t2[name] = _success_row(r, sel) | {
                 "relocalizations_mean": float(np.mean(r["relocalizations"][sel])),
             }
         t["fig14"], t["table2"] = f14, t2
@@ -125,11 +121,7 @@ def tables(suite: dict, cfg: Any) -> dict:
         for i, name in enumerate(SCENARIOS):
             sel = c["scenario_id"] == i
             if sel.any():
-                ceil[name] = {
-                    "success": int(c["success"][sel].sum()),
-                    "n": int(sel.sum()),
-                    "rate": float(np.mean(c["success"][sel])),
-                    "aborted": int(c["aborted"][sel].sum()),
+                ceil[name] = _success_row(c, sel) | {
                     "failed_grasps_mean": float(np.mean(c["failed_grasps"][sel])),
                 }
         t["table2_ceiling"] = {
@@ -150,6 +142,16 @@ def tables(suite: dict, cfg: Any) -> dict:
             }
         t["table1"] = rows
     return t
+
+
+def _success_row(r: dict, sel: np.ndarray) -> dict:
+    """Table 2's counts for the retrieval trials ``sel`` of ``r``."""
+    return {
+        "success": int(r["success"][sel].sum()),
+        "n": int(sel.sum()),
+        "rate": float(np.mean(r["success"][sel])),
+        "aborted": int(r["aborted"][sel].sum()),
+    }
 
 
 def aborts_by_item(r: dict) -> dict:
