@@ -436,10 +436,21 @@ def horizontal_error(rng: np.random.Generator, n: int, size_m: float) -> np.ndar
     return (size_m * np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], -1)).astype(np.float32)
 
 
-def run_fig10(ctx: Context) -> dict:
-    """Retrieval efficiency vs injected error on LOS scenes (scenario types 0 and 1)."""
+def injected_retrieval(
+    ctx: Context, idx: np.ndarray, error_m: float, rng: np.random.Generator, tag: int, desc: str
+) -> dict:
+    """Retrieval of scenes ``idx`` (their bank targets) from the true tag plus ``error_m`` in a
+    random horizontal direction (``rng``), every re-localization likewise (Fig. 10, Table 2's
+    ceiling)."""
     from rfusion_jax.eval.retrieval import target_tags
 
+    tags = target_tags(ctx.bank.take(idx), ctx.bank.target[idx])
+    est = tags + horizontal_error(rng, idx.size, error_m)
+    return retrieval_trials(ctx, idx, est, tag, inject_m=error_m, desc=desc)
+
+
+def run_fig10(ctx: Context) -> dict:
+    """Retrieval efficiency vs injected error on LOS scenes (scenario types 0 and 1)."""
     ec = ctx.cfg.eval
     los = np.flatnonzero(np.isin(ctx.bank.scenario, (0, 1)))
     if los.size == 0:
@@ -448,10 +459,8 @@ def run_fig10(ctx: Context) -> dict:
     out = {}
     for j, e_cm in enumerate(ec.fig10_errors_cm):
         rng = np.random.default_rng([int(ec.seed), 10, j])
-        tags = target_tags(ctx.bank.take(idx), ctx.bank.target[idx])
-        est = tags + horizontal_error(rng, idx.size, e_cm / 100.0)
-        out[f"{e_cm:g}"] = retrieval_trials(
-            ctx, idx, est, 200 + j, inject_m=e_cm / 100.0, desc=f"fig10: {e_cm:g} cm"
+        out[f"{e_cm:g}"] = injected_retrieval(
+            ctx, idx, e_cm / 100.0, rng, 200 + j, f"fig10: {e_cm:g} cm"
         )
     return out
 
@@ -470,15 +479,11 @@ def run_ceiling(ctx: Context) -> dict:
     targets) from the true tag plus :func:`ceiling_error_m` in a random horizontal direction,
     each re-localization likewise. What the grasp and pick model allows a near-perfect
     localizer, per scenario type."""
-    from rfusion_jax.eval.retrieval import target_tags
-
-    idx, tgt = main_trials(ctx)
+    idx, _ = main_trials(ctx)
     e = ceiling_error_m()
     rng = np.random.default_rng([int(ctx.cfg.eval.seed), 11])
-    est = target_tags(ctx.bank.take(idx), tgt) + horizontal_error(rng, idx.size, e)
-    out = retrieval_trials(ctx, idx, est, 400, inject_m=e, desc=f"table2: ceiling ({e:.3f} m)")
+    out = injected_retrieval(ctx, idx, e, rng, 400, f"table2: ceiling ({e:.3f} m)")
     out["scenario_id"] = ctx.bank.scenario[idx].astype(np.int32)
-    out["error_injected_m"] = np.full(idx.size, e, np.float32)
     return out
 
 
@@ -569,6 +574,7 @@ __all__ = [
     "ceiling_error_m",
     "run_ceiling",
     "horizontal_error",
+    "injected_retrieval",
     "run_fig10",
     "run_suite",
 ]

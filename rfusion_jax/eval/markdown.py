@@ -298,7 +298,7 @@ def render_markdown(
                 str(v["aborted"]),
                 v["relocalizations_mean"],
             ]
-            + ([cs[k]["rate"], str(cs[k]["aborted"])] if k in cs else (["—", "—"] if cs else []))
+            + ([cs[k]["rate"], str(cs[k]["aborted"])] if cs else [])  # the same trials
             for (k, v), p2 in zip(
                 t["table2"].items(), [pt2["success"].get(k) for k in t["table2"]], strict=True
             )

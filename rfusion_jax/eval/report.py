@@ -116,6 +116,8 @@ def tables(suite: dict, cfg: Any) -> dict:
         t["fig14"], t["table2"] = f14, t2
         t["table2_aborts_by_item"] = aborts_by_item(r)
     if "ceiling" in raw:
+        from rfusion_jax.eval.experiments import ceiling_error_m
+
         c = raw["ceiling"]
         ceil = {}
         for i, name in enumerate(SCENARIOS):
@@ -125,7 +127,7 @@ def tables(suite: dict, cfg: Any) -> dict:
                     "failed_grasps_mean": float(np.mean(c["failed_grasps"][sel])),
                 }
         t["table2_ceiling"] = {
-            "error_cm": float(c["error_injected_m"][0]) * 100.0,
+            "error_cm": ceiling_error_m() * 100.0,
             "scenarios": ceil,
             "aborts_by_item": aborts_by_item(c),
         }
@@ -157,12 +159,12 @@ def _success_row(r: dict, sel: np.ndarray) -> dict:
 def aborts_by_item(r: dict) -> dict:
     """{item name: aborted trials} by what each aborted trial's last empty grasp closed on
     (``table`` when it closed on nothing); {} for results without ``last_empty_type``."""
-    from rfusion_jax.world.objects import OBJECT_TYPES
+    from rfusion_jax.world.objects import TYPE_NAMES
 
     if "last_empty_type" not in r:
         return {}
     ty = np.asarray(r["last_empty_type"])[np.asarray(r["aborted"], bool)]
-    names = {-1: "table", -2: "none"} | {i: o.name for i, o in enumerate(OBJECT_TYPES)}
+    names = {-1: "table", -2: "none"} | dict(enumerate(TYPE_NAMES))
     vals, cnt = np.unique(ty, return_counts=True)
     out = {names.get(int(v), str(int(v))): int(c) for v, c in zip(vals, cnt, strict=True)}
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
