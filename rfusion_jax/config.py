@@ -56,6 +56,7 @@ PRE_FIELD_VALUES: dict[str, dict] = {
     "rf": {"polarization_legs": 1},
     "fusion": {"stop_min_valid": 0, "stop_max_sigma_m": 0.0},
     "eval": {"relocalize_check": "oracle"},
+    "world": {"mjx_convex_collision": "mjx"},
 }
 
 
@@ -119,6 +120,13 @@ class WorldConfig:
         "condim 3, so this caps the scene's contacts) (-1: none)",
         -1,
         100000,
+    )
+    mjx_convex_collision: str = _f(
+        "exact",
+        "MJX's sphere- and capsule-versus-box/mesh contacts: 'exact' (world/narrowphase.py: "
+        "closest features found exactly) or 'mjx' (MJX 4.1's own, which misses overlaps of "
+        "several mm at rims and corners)",
+        choices=("exact", "mjx"),
     )
     backend: str = _f(
         "auto",

@@ -59,8 +59,10 @@ def mjx_sees(cfg, cell, fields, qpos: np.ndarray, pairs: list) -> list:
     import jax
     from mujoco import mjx
 
+    from rfusion_jax.world import narrowphase
     from rfusion_jax.world.scene import build_cell, scene_mjmodel
 
+    narrowphase.install(cell.convex_collision)
     uncapped = build_cell(
         cfg.replace(world=dc.replace(cfg.world, max_geom_pairs=-1, max_contact_points=-1))
     )
@@ -121,6 +123,7 @@ def main() -> None:
         "max_contact_points": w.max_contact_points,
         "solver_iterations": w.solver_iterations,
         "object_geoms": w.object_geoms,
+        "mjx_convex_collision": w.mjx_convex_collision,
         "overrides": list(args.overrides),
     }
     pairs = deepest_pairs(cell, fields, np.asarray(rm.qpos), geom)
@@ -138,6 +141,7 @@ def main() -> None:
         f"world-validity-n{args.n}"
         + (f"-caps{w.max_geom_pairs}" if w.max_geom_pairs != 64 else "")
         + ("-prim" if w.object_geoms == "primitives" else "")
+        + ("-mjxcol" if w.mjx_convex_collision == "mjx" else "")
     )
     ratios = {"settle_mjx_vs_mujoco_c": t_c / t_m}
     path = write_bench(name, figures, ratios, config, out_dir=args.out, extra=extra)

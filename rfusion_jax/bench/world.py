@@ -44,6 +44,7 @@ LEVERS = [  # MJX's own levers, each measured for rate and validity at the first
     dict(max_geom_pairs=96, max_contact_points=192),  # room for every pile contact?
     dict(object_geoms="primitives"),  # tape roll and cup from capsules: no mesh collisions
     dict(object_geoms="primitives", max_geom_pairs=48, max_contact_points=96),
+    dict(mjx_convex_collision="mjx"),  # MJX's own sphere/capsule-convex functions
 ]
 GEOMETRY_KEYS = ("object_geoms",)  # levers that change the bodies: C is re-measured on them
 VALIDITY_STEPS = 2000  # validity compares settled piles: ~97 % of C scenes rest by then
@@ -197,8 +198,10 @@ def stage_profile(cell: Any, fields: dict, qpos: np.ndarray, b: int, reps: int =
     import jax
     from mujoco import mjx
 
+    from rfusion_jax.world import narrowphase
     from rfusion_jax.world.piles import batched_model, mjx_model
 
+    narrowphase.install(cell.convex_collision)
     mx = mjx_model(cell)
     mb, in_axes = batched_model(mx, _tile_fields(fields, b))
     d0 = mjx.make_data(mx)

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from rfusion_jax.world import narrowphase
 from rfusion_jax.world.scene import SCENE_FIELDS, Cell
 from rfusion_jax.world.settle_c import SettleResult, chunk_speeds, slot_radius
 
@@ -83,6 +84,7 @@ def _settle_fn(cell_id: int, cell: Cell, chunk: int) -> Any:
         limit: jax.Array,
         rest_speed: jax.Array,
     ):
+        narrowphase.install(cell.convex_collision)  # at trace time: the collision it compiles
         d0 = mjx.make_data(mx)
 
         def n_steps(m, d):

@@ -96,6 +96,7 @@ class Cell:
     robot_base_m: np.ndarray
     damping_tau_s: tuple
     types: tuple
+    convex_collision: str  # world.mjx_convex_collision: MJX's sphere/capsule-convex functions
 
     @property
     def n_geoms(self) -> int:
@@ -307,6 +308,7 @@ def build_cell(cfg: Any) -> Cell:
         robot_base_m=ur5e.base_position(cfg),
         damping_tau_s=(float(w.damping_tau_lin_s), float(w.damping_tau_ang_s)),
         types=object_types(w.object_geoms),
+        convex_collision=w.mjx_convex_collision,
     )
 
 
