@@ -289,6 +289,8 @@ def main(cfg: Any, args: Any) -> int:
         "ls_iterations": w.ls_iterations,
         "timestep_s": w.timestep_s,
         "settle_steps": w.settle_steps,
+        "object_geoms": w.object_geoms,
+        "mjx_convex_collision": w.mjx_convex_collision,
     }
 
     def save(stage: str) -> Any:  # after every part: a run cut short keeps what it measured
