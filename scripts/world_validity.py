@@ -87,7 +87,7 @@ def mjx_sees(cfg, cell, fields, qpos: np.ndarray, pairs: list) -> list:
 
 
 def main() -> None:
-    from rfusion_jax.bench.world import VALIDITY_STEPS, _scenes, validity
+    from rfusion_jax.bench.world import VALIDITY_STEPS, _scenes, settle_control, validity
     from rfusion_jax.common import enable_compilation_cache, write_bench
     from rfusion_jax.config import load_config
     from rfusion_jax.world.piles import settle_mjx
@@ -96,6 +96,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=48, help="validity scenes")
     ap.add_argument("--out", default="bench/results", help="folder for the JSON")
+    ap.add_argument("--save-qpos", default="", help="also save both engines' settled qpos (.npz)")
     ap.add_argument("overrides", nargs="*", help="config overrides (world.max_geom_pairs=96 ...)")
     args = ap.parse_args()
     enable_compilation_cache()
@@ -110,7 +111,12 @@ def main() -> None:
     rm = settle_mjx(cell, fields, q, init.active, init.obj_scale, w)
     t_m = time.perf_counter() - t0
     geom, _ = penetration_c(cell, fields, np.asarray(rm.qpos), init.active)
-    v = validity(cell, init, rm, rc, fields, pen_geom=geom)
+    if args.save_qpos:
+        np.savez_compressed(
+            args.save_qpos, qpos0=q, mjx=rm.qpos, c=rc.qpos, active=init.active, type=cell.slot_type
+        )
+    ctrl = settle_control(cell, fields, q, init, w)
+    v = validity(cell, init, rm, rc, fields, pen_geom=geom, res_control=ctrl)
     worst = v.pop("worst_scenes")
     figures = {f"validity_{k}": val for k, val in v.items()}
     figures["c_settle_scenes_per_s"] = args.n / t_c

@@ -90,3 +90,24 @@ def test_mjx_declutter_resettles(tiny, settled):
     assert np.isfinite(out.obj_pos).all() and out.at_rest.all()
     z = out.obj_pos[:, 1:, 2]
     assert (z > 0).all() and (z < 0.2).all()
+
+
+def test_validity_control_is_c_against_itself(tiny, settled):
+    """The control settles the same drops, each object nudged on its own (a common shift is a
+    symmetry of the plane and would change nothing), and feeds ``valid_control``."""
+    from rfusion_jax.bench.world import settle_control, validity
+    from rfusion_jax.world.settle_c import settle_c
+
+    cfg, cell, init, fields, q0 = tiny
+    rm, rc = settled
+    ctrl = settle_control(cell, fields, q0, init, cfg.world)
+    again = settle_control(cell, fields, q0, init, cfg.world)
+    np.testing.assert_array_equal(ctrl.qpos, again.qpos)  # fixed seed
+    assert np.abs(ctrl.qpos - rc.qpos).max() > 0.0  # the nudge reached C
+    v = validity(cell, init, rm, rc, fields, res_control=ctrl)
+    assert v["off_table_control_not_c"] >= 0 and v["valid_control"] in (0.0, 1.0)
+    # C against its own unnudged settle: nothing differs
+    rc2 = settle_c(cell, fields, q0, init.active, init.obj_scale, cfg.world)
+    v2 = validity(cell, init, rc2, rc, fields, res_control=rc2)
+    assert v2["off_table_mjx_not_c"] == 0 and v2["off_table_control_not_c"] == 0
+    assert v2["height_mean_diff_mm"] == 0.0

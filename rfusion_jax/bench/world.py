@@ -83,6 +83,7 @@ def validity(
     res_c: Any,
     fields: dict | None = None,
     pen_geom: np.ndarray | None = None,
+    res_control: Any = None,
 ) -> dict:
     """MJX vs MuJoCo C on the same initial states: height stats (m), contacts, penetration.
 
@@ -92,6 +93,11 @@ def validity(
     (``penetration_max_mm_mjx``, only the pairs its caps kept, from its own narrow phase) stay
     a diagnostic. Without ``fields`` the pass falls back on MJX's own depths. ``pen_geom``
     (S,) m: that per-scene measure, when the caller has it already (``penetration_c``).
+
+    ``res_control``: MuJoCo C settling the same initial states nudged by :data:`CONTROL_NUDGE_M`
+    (:func:`settle_control`). Which object rolls off a pile is chaotic, so C differs from
+    itself there too; ``valid_control`` accepts MJX's objects-off-not-in-C up to the control's
+    own count plus three standard deviations of it.
     """
     from rfusion_jax.world.build import poses_from_qpos
     from rfusion_jax.world.settle_c import penetration_c
@@ -102,7 +108,7 @@ def validity(
         pos, _ = poses_from_qpos(cell, r.qpos)
         zs.append((pos[..., 2] - cell.table_height_m)[init.active])
     off = []
-    for r in (res_mjx, res_c):
+    for r in (res_mjx, res_c) + ((res_control,) if res_control is not None else ()):
         pos, _ = poses_from_qpos(cell, r.qpos)
         o = (np.abs(pos[..., :2] - cell.table_center_xy_m) > cell.table_half_xy_m).any(-1)
         off.append(o & init.active)
@@ -156,7 +162,31 @@ def validity(
     # more objects than C plus three standard deviations of its count
     n_c = out["off_table_c"]
     out["valid_counts"] = float(agree and out["off_table_mjx"] <= n_c + 3.0 * np.sqrt(n_c))
+    if res_control is not None:  # C against itself: the floor for "the same objects"
+        n_cc = float((off[2] & ~off[1]).sum())
+        out["off_table_control_not_c"] = n_cc
+        out["valid_control"] = float(
+            agree and out["off_table_mjx_not_c"] <= n_cc + 3.0 * np.sqrt(max(n_cc, 1.0))
+        )
     return out
+
+
+CONTROL_NUDGE_M = 1e-6  # the control's initial positions: C's own, each object moved ~1 µm
+
+
+def settle_control(cell: Any, fields: dict, qpos0: np.ndarray, init: Any, wcfg: Any, nthread=None):
+    """MuJoCo C settling ``qpos0`` with every object's drop position moved by its own random
+    offset (normal, :data:`CONTROL_NUDGE_M` per axis, fixed seed; a common offset would be a
+    symmetry): how far C's settled piles differ from themselves
+    (``validity(..., res_control=)``)."""
+    from rfusion_jax.world.settle_c import settle_c
+
+    q = np.array(qpos0, np.float64)
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        adr = cell.slot_qpos_adr + k
+        q[:, adr] += rng.normal(0.0, CONTROL_NUDGE_M, q[:, adr].shape)
+    return settle_c(cell, fields, q, init.active, init.obj_scale, wcfg, nthread)
 
 
 def _is_oom(e: Exception) -> bool:
@@ -338,7 +368,8 @@ def main(cfg: Any, args: Any) -> int:
         rm = settle_mjx(cell_v, fields_v, q_v, init_v.active, init_v.obj_scale, wv)
         figures["settle_scenes_per_s"] = n_valid / (time.perf_counter() - t0)
         figures["settle_steps_mean_mjx"] = float(np.mean(rm.steps))
-        val = validity(cell_v, init_v, rm, rc, fields_v)
+        ctrl = settle_control(cell_v, fields_v, q_v, init_v, wv, nthread)
+        val = validity(cell_v, init_v, rm, rc, fields_v, res_control=ctrl)
         extra["validity_worst_scenes"] = val.pop("worst_scenes")  # not a figure: lists
         figures.update({f"validity_{k}": v for k, v in val.items()})
         save("validity")
