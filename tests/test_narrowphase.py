@@ -105,9 +105,24 @@ def _mjx_depths(m, qpos: np.ndarray, mode: str) -> np.ndarray:
 def test_exact_contacts_match_mujoco_c(poses):
     """Where C finds an overlap of 1-15 mm, the exact functions find it too, and within 0.5 mm
     (C's own capsule-mesh depth is off by more on ~1 % of poses: brute force on the segment
-    agrees with ours there, hence the 3 % allowance)."""
+    agrees with ours there, hence the 3 % allowance). MJX's own functions, on the same poses,
+    are never closer to C, and miss some of the sphere-tape roll overlaps outright."""
     m, q, c = poses
     exact = _mjx_depths(m, q, "exact")
+    own = _mjx_depths(m, q, "mjx")
+    worse = []
+    for i, (convex, core) in enumerate(PAIRS):
+        sel = (c[:, i] < -0.001) & (c[:, i] > -0.015)
+        off_x = (np.abs(exact[sel, i] - c[sel, i]) > 5e-4).sum()
+        off_m = (np.abs(own[sel, i] - c[sel, i]) > 5e-4).sum()
+        assert off_x <= off_m, (convex, core, off_x, off_m)
+        worse.append(off_m > off_x)
+    # MJX 4.1: worse on every pair but sphere-box, and sphere-tape roll overlaps missed; if
+    # this fails after an MJX upgrade, MJX's own functions may have been fixed: re-measure
+    # before keeping world.mjx_convex_collision=exact as the default
+    fixed = "MJX's own convex functions now match C: is world/narrowphase.py still needed?"
+    assert sum(worse) >= 3, (fixed, worse)
+    assert (own[:, 0][(c[:, 0] < -0.001)] >= 0).any(), fixed
     for i, (convex, core) in enumerate(PAIRS):
         sel = (c[:, i] < -0.001) & (c[:, i] > -0.015)
         assert sel.sum() >= 20, (convex, core, sel.sum())
