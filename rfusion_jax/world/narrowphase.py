@@ -24,35 +24,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from mujoco.mjx._src import math as mjx_math
 
 _AGREE_M = 5e-4  # MJX's capsule manifold is kept when its depth is within this of the exact one
-
-
-def _segment_closest(a: jax.Array, b: jax.Array, p: jax.Array) -> jax.Array:
-    """Closest point to ``p`` on segment ``a``-``b`` (handles a zero-length segment)."""
-    ab = b - a
-    t = jnp.clip(jnp.dot(p - a, ab) / jnp.maximum(jnp.dot(ab, ab), 1e-18), 0.0, 1.0)
-    return a + t * ab
-
-
-def _segment_segment(p0, p1, q0, q1) -> tuple[jax.Array, jax.Array]:
-    """Closest points (on p0-p1, on q0-q1) of two segments (Ericson, Real-Time Collision
-    Detection, 5.1.9), robust to degenerate segments."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a, e, f = jnp.dot(d1, d1), jnp.dot(d2, d2), jnp.dot(d2, r)
-    c, b = jnp.dot(d1, r), jnp.dot(d1, d2)
-    denom = a * e - b * b
-    eps = 1e-18
-    s = jnp.where(denom > eps, jnp.clip((b * f - c * e) / jnp.maximum(denom, eps), 0.0, 1.0), 0.0)
-    t = (b * s + f) / jnp.maximum(e, eps)
-    # t out of range: clamp it and recompute s
-    t_c = jnp.clip(t, 0.0, 1.0)
-    s = jnp.where(t != t_c, jnp.clip((t_c * b - c) / jnp.maximum(a, eps), 0.0, 1.0), s)
-    t = t_c
-    s = jnp.where(a <= eps, 0.0, s)
-    t = jnp.where(e <= eps, 0.0, t)
-    t = jnp.where((a <= eps) & (e > eps), jnp.clip(f / jnp.maximum(e, eps), 0.0, 1.0), t)
-    return p0 + s * d1, q0 + t * d2
 
 
 def _edges(convex) -> jax.Array:
@@ -71,19 +45,13 @@ def _point_convex(p: jax.Array, convex, edges: jax.Array) -> tuple:
     side = jnp.cross(e1 - e0, normals[:, None, :])  # outward side normals (zero if degenerate)
     inside_face = jnp.all(jnp.einsum("fvj,fvj->fv", proj[:, None] - e0, side) <= 1e-9, axis=1)
     d_face = jnp.where(inside_face & (plane >= 0), plane, jnp.inf)
-    q_edge = jax.vmap(lambda e: _segment_closest(e[0], e[1], p))(edges)  # (E, 3)
+    q_edge = jax.vmap(lambda e: mjx_math.closest_segment_point(e[0], e[1], p))(edges)  # (E, 3)
     d_edge = jnp.linalg.norm(q_edge - p[None], axis=-1)
     i_f, i_e = jnp.argmin(d_face), jnp.argmin(d_edge)
     q_out = jnp.where(d_face[i_f] <= d_edge[i_e], proj[i_f], q_edge[i_e])
     best = jnp.argmax(plane)
     inside = plane[best] <= 0
     return jnp.where(inside, proj[best], q_out), plane[best], normals[best]
-
-
-def _frame(n: jax.Array) -> jax.Array:
-    from mujoco.mjx._src import math as mjx_math
-
-    return mjx_math.make_frame(n)
 
 
 def sphere_convex_exact(sphere, convex):
@@ -98,7 +66,7 @@ def sphere_convex_exact(sphere, convex):
     n = jnp.where(inside | (dq < 1e-9), -n_face, v / jnp.maximum(dq, 1e-12))
     dist = jnp.where(inside, plane - r, dq - r)
     pos = 0.5 * (q + p + n * r)
-    return dist, convex.mat @ pos + convex.pos, _frame(convex.mat @ n)
+    return dist, convex.mat @ pos + convex.pos, mjx_math.make_frame(convex.mat @ n)
 
 
 def _capsule_exact(cap, convex):
@@ -112,7 +80,7 @@ def _capsule_exact(cap, convex):
     # core outside: closest points are at a segment end versus the convex, or segment vs edge
     qa, _, _ = _point_convex(a, convex, edges)
     qb, _, _ = _point_convex(b, convex, edges)
-    pe, qe = jax.vmap(lambda e: _segment_segment(a, b, e[0], e[1]))(edges)
+    pe, qe = jax.vmap(lambda e: mjx_math.closest_segment_to_segment_points(a, b, e[0], e[1]))(edges)
     de = jnp.linalg.norm(pe - qe, axis=-1)
     ie = jnp.argmin(de)
     cand_p = jnp.stack([a, b, pe[ie]])
@@ -165,10 +133,10 @@ def capsule_convex_exact(cap, convex):
     dist = jnp.where(agree, d_m, jnp.stack([d_x, jnp.float32(1.0)]))
     pos = jnp.where(agree, pos_m, jnp.stack([pos_x, pos_x]))
     n = jnp.where(agree, n_m, jnp.stack([n_x, n_x]))
-    return dist, pos, jax.vmap(_frame)(n)
+    return dist, pos, jax.vmap(mjx_math.make_frame)(n)
 
 
-_ORIGINAL: dict = {}
+_TABLES: dict = {}  # mode -> {geom-type pair: collider}, filled on the first install
 
 
 def install(mode: str = "exact") -> None:
@@ -179,22 +147,20 @@ def install(mode: str = "exact") -> None:
     from mujoco.mjx._src.types import GeomType
 
     table = getattr(cd, "_COLLISION_FUNC", None)
-    keys = [(GeomType.SPHERE, t) for t in (GeomType.BOX, GeomType.MESH)]
-    keys += [(GeomType.CAPSULE, t) for t in (GeomType.BOX, GeomType.MESH)]
+    keys = [
+        (c, t) for c in (GeomType.SPHERE, GeomType.CAPSULE) for t in (GeomType.BOX, GeomType.MESH)
+    ]
     if table is None or any(k not in table for k in keys):
         raise RuntimeError(
             "world.mjx_convex_collision=exact needs MJX's collision table "
             "(mujoco.mjx._src.collision_driver._COLLISION_FUNC, MJX 3.3-4.1); this MJX has "
             "none: set world.mjx_convex_collision=mjx"
         )
-    if not _ORIGINAL:
-        _ORIGINAL.update({k: table[k] for k in keys})
-        _ORIGINAL["exact_sphere"] = collider(ncon=1)(sphere_convex_exact)
-        _ORIGINAL["exact_capsule"] = collider(ncon=2)(capsule_convex_exact)
-    for k in keys:
-        if mode == "mjx":
-            table[k] = _ORIGINAL[k]
-        elif k[0] == GeomType.SPHERE:
-            table[k] = _ORIGINAL["exact_sphere"]
-        else:
-            table[k] = _ORIGINAL["exact_capsule"]
+    if not _TABLES:
+        sphere, capsule = (
+            collider(ncon=1)(sphere_convex_exact),
+            collider(ncon=2)(capsule_convex_exact),
+        )
+        _TABLES["mjx"] = {k: table[k] for k in keys}
+        _TABLES["exact"] = {k: sphere if k[0] == GeomType.SPHERE else capsule for k in keys}
+    table.update(_TABLES[mode])
