@@ -15,6 +15,8 @@
 # 4. optional, with WORLD_LEVERS set (e.g. "7,8"): `rfusion bench world` for those LEVERS only,
 #    at 1024 worlds, in whatever is left of DEADLINE_S (default 585 s) -> $OUT/world-*.json
 #    (the bench saves after every lever, so a run cut short keeps the levers it finished)
+# 5. optional, with ENV_BENCH=1: `rfusion bench env` in the time left -> $OUT/env-*.json
+#    (it saves after every batch size)
 # Piles settle in MuJoCo C on the host's threads (world.backend=mujoco_c: 3.5x MJX's full
 # settle on an H200). Set RFUSION_COMMIT to the commit checked out.
 set -u
@@ -55,6 +57,14 @@ if [ -n "${WORLD_LEVERS:-}" ]; then
       RFUSION_BENCH_BUDGET_S=$(( left - 150 )) timeout "$left" \
       python3 -m rfusion_jax.cli bench world --out "$out" > "$out/world.log" 2>&1
     echo "rc=$?"; grep -v -i warning "$out/world.log" | tail -12
+  fi
+fi
+if [ -n "${ENV_BENCH:-}" ]; then
+  left=$(( ${DEADLINE_S:-585} - SECONDS ))
+  stage "bench env (${left}s left)"
+  if [ "$left" -gt 90 ]; then
+    timeout "$left" python3 -m rfusion_jax.cli bench env --out "$out" > "$out/env.log" 2>&1
+    echo "rc=$?"; grep -v -i warning "$out/env.log" | tail -12
   fi
 fi
 stage done
