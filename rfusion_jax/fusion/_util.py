@@ -36,6 +36,11 @@ def norm(xp: Any, v: Any, axis: int = -1) -> Any:
     return xp.sqrt(xp.sum(v * v, axis=axis) + EPS * EPS)
 
 
+def norm_xyz(xp: Any, v: tuple) -> Any:
+    """:func:`norm` of a vector given as coordinate arrays (x, y, z), each (...,)."""
+    return xp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS)
+
+
 def det3(xp: Any, m: Any) -> Any:
     """Determinant of (..., 3, 3)."""
     return (

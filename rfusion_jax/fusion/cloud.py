@@ -48,7 +48,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import f32, norm
+from rfusion_jax.fusion._util import f32, norm_xyz
 from rfusion_jax.fusion.plane import Plane
 from rfusion_jax.geometry import intrinsics_of, workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -166,6 +166,13 @@ def _spec(world: Any, camera: Any, tool: Any, rf: Any, fusion: Any) -> FusionSpe
     )
 
 
+def _columns(xp: Any, s: FusionSpec) -> tuple:
+    """The voxel centers as three (V,) coordinate arrays (x, y, z): per-voxel passes over
+    contiguous values instead of stride-3 rows (about 3x faster under XLA on a CPU)."""
+    c = f32(xp, s.centers)
+    return c[:, 0], c[:, 1], c[:, 2]
+
+
 def fusion_spec(cfg: Any) -> FusionSpec:
     """The static grid for ``cfg`` (cached; cheap to call inside traced code)."""
     return _spec(cfg.world, cfg.camera, cfg.tool, cfg.rf, cfg.fusion)
@@ -213,18 +220,17 @@ def observe(
     d = f32(xp, depth_m)
     d = xp.where(xp.isfinite(d) & (d > 0), d, xp.full(d.shape, _BIG, dtype=xp.float32))
     dmin = _min_filter(xp, d, s.filt_r).reshape(-1)
-    c = f32(xp, s.centers)
+    c = _columns(xp, s)
     rot = f32(xp, cam_rot)
-    rel = c - f32(xp, cam_pos_m)[None, :]
-    # Camera coordinates Rᵀ(c − o), written out: a K=3 matmul batched over envs would be
+    o = f32(xp, cam_pos_m)
+    rel = [c[j] - o[j] for j in range(3)]
+    # Camera coordinates Rᵀ(c − o), per coordinate: a K=3 matmul batched over envs would be
     # lowered to a GEMM with a (B, V, 3) output instead of one fused elementwise kernel.
-    q = [rel[:, 0] * rot[0, i] + rel[:, 1] * rot[1, i] + rel[:, 2] * rot[2, i] for i in range(3)]
-    q = xp.stack(q, axis=-1)
-    qz = q[:, 2]
+    qx, qy, qz = (rel[0] * rot[0, i] + rel[1] * rot[1, i] + rel[2] * rot[2, i] for i in range(3))
     front = qz > 1e-3
     qz_safe = xp.where(front, qz, xp.ones_like(qz))
-    u = fx * q[:, 0] / qz_safe + cx
-    v = fy * q[:, 1] / qz_safe + cy
+    u = fx * qx / qz_safe + cx
+    v = fy * qy / qz_safe + cy
     inside = front & (u >= 0) & (u < wid) & (v >= 0) & (v < hgt)
     iu = xp.clip(xp.astype(xp.floor(xp.where(inside, u, 0.0)), xp.int32), 0, wid - 1)
     iv = xp.clip(xp.astype(xp.floor(xp.where(inside, v, 0.0)), xp.int32), 0, hgt - 1)
@@ -236,7 +242,8 @@ def observe(
         nn, off = f32(xp, n), f32(xp, off)
     else:
         nn, off = f32(xp, plane.normal), f32(xp, plane.offset_m)
-    below = c @ nn - off < -0.5 * s.voxel_m * xp.sum(xp.abs(nn))
+    height = c[0] * nn[0] + c[1] * nn[1] + c[2] * nn[2] - off
+    below = height < -0.5 * s.voxel_m * xp.sum(xp.abs(nn))
     empty = empty | below
     new = xp.where(empty, VIS_EMPTY, xp.where(seen, VIS_DENSE, VIS_UNSEEN))
     vis_out = xp.maximum(vis, xp.astype(new, xp.uint8))
@@ -251,12 +258,13 @@ def ring_disagreement(tx_m: Any, rx_m: Any, range_m: Any, cfg: Any) -> tuple[Any
     """
     xp = xp_of(tx_m, rx_m, range_m)
     s = fusion_spec(cfg)
-    c = f32(xp, s.centers)
-    a, b = c - f32(xp, tx_m)[None, :], c - f32(xp, rx_m)[None, :]
-    na, nb = norm(xp, a), norm(xp, b)
+    c = _columns(xp, s)
+    t, x = f32(xp, tx_m), f32(xp, rx_m)
+    a = [c[j] - t[j] for j in range(3)]
+    b = [c[j] - x[j] for j in range(3)]
+    na, nb = norm_xyz(xp, a), norm_xyz(xp, b)
     r = xp.abs(na + nb - f32(xp, range_m))
-    g = a / na[:, None] + b / nb[:, None]
-    slack = 0.5 * s.voxel_m * xp.sum(xp.abs(g), axis=-1)
+    slack = 0.5 * s.voxel_m * sum(xp.abs(a[j] / na + b[j] / nb) for j in range(3))
     return r > s.tol_tight_m + slack, r > s.tol_wide_m + slack
 
 
