@@ -467,7 +467,7 @@ class FusionConfig:
         "k-means runs on at most this many of the subsampled candidates, evenly spaced in grid "
         "order (0: all); bounds its cost on accelerators",
         0,
-        1 << 20,
+        32768,
     )
     irls_iters: int = _f(10, "robust least-squares iterations", 1, 200)
     huber_m: float = _f(0.02, "robust loss scale (m)", 1e-4, 1.0)

@@ -207,6 +207,24 @@ def test_cap_points_even_and_same_in_jax(n_masked):
     assert same[0] is pts and same[1] is mask
 
 
+def test_cap_points_large_counts_do_not_overflow_int32():
+    """(j+1)·n reaches 2.4e9 here: the int32 JAX path must still keep NumPy's points."""
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion.clusters import cap_points
+
+    n, m = 60000, 40000
+    pts = np.arange(3 * n, dtype=np.float32).reshape(n, 3)
+    mask = np.ones(n, bool)
+    p, k = cap_points(pts, mask, m)
+    pj, kj = cap_points(jnp.asarray(pts), jnp.asarray(mask), m)
+    assert int(k.sum()) == m and np.all(np.diff(p[:, 0]) > 0)
+    np.testing.assert_array_equal(np.asarray(kj), k)
+    np.testing.assert_array_equal(np.asarray(pj), p)
+    with pytest.raises(ValueError, match="overflows"):
+        cap_points(np.zeros((50000, 3), np.float32), np.ones(50000, bool), 46341)
+
+
 def test_predicted_sigma_is_the_fit_dilution_and_gates_the_stop():
     """σ·sqrt(trace((JᵀJ)⁻¹)) exactly; a spread geometry predicts less than a clustered one;
     fewer than 3 inliers is undefined (finite); the stop rule waits for σ ≤ the gate."""

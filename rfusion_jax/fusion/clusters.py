@@ -16,6 +16,7 @@ from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
 
+_MAX_CAP = 46340  # cap_points' largest m: m² < 2³¹
 _QUANT = 255  # D² weight levels for the k-means++ picks (integer cumsum: exact in both)
 
 
@@ -98,10 +99,14 @@ def cap_points(points_m: Any, mask: Any, m: int) -> tuple[Any, Any]:
     n_pts = int(mask.shape[0])
     if m <= 0 or m >= n_pts:
         return points_m, mask
+    if m > _MAX_CAP:
+        raise ValueError(f"cap_points: m = {m} > {_MAX_CAP} overflows its int32 arithmetic")
     c = xp.cumsum(xp.astype(xp.asarray(mask, dtype=xp.bool), xp.int32))  # masked up to i
     n = c[-1]
     slots = xp.arange(m, dtype=c.dtype)
-    rank = xp.where(n > m, ((slots + 1) * n + (m - 1)) // m - 1, slots)
+    # ⌈(j+1)·n/m⌉ with n = a·m + b: (j+1)·a + ⌈(j+1)·b/m⌉, every product below m² < 2³¹
+    a, b = n // m, n % m
+    rank = xp.where(n > m, (slots + 1) * a + ((slots + 1) * b + (m - 1)) // m - 1, slots)
     idx = xp.clip(xp.searchsorted(c, rank, side="right"), 0, n_pts - 1)
     return xp.take(points_m, idx, axis=0), slots < xp.minimum(n, m)
 
