@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, solve3
+from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, norm_xyz, solve3
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec, voxel_index
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.geometry import workspace_bounds
@@ -82,12 +82,24 @@ def fit_sigma(pos_m: Any, tx_m: Any, rx_m: Any, range_m: Any, valid: Any, cfg: A
     return predicted_sigma(jac[0], inl, cfg)
 
 
+def _residuals_xyz(xp: Any, p: tuple, tx: tuple, rx: tuple, d: Any) -> tuple[Any, tuple]:
+    """:func:`_residuals` on coordinate arrays: p (x, y, z) each (S,), tx and rx each (T,)
+    per coordinate → r (S, T), J as (x, y, z) each (S, T). The IRLS loop runs on these (2x
+    faster per iteration under XLA on a CPU than on (S, T, 3) rows)."""
+    a = [p[k][:, None] - tx[k][None, :] for k in range(3)]
+    b = [p[k][:, None] - rx[k][None, :] for k in range(3)]
+    na, nb = norm_xyz(xp, a), norm_xyz(xp, b)
+    return na + nb - d[None, :], tuple(a[k] / na + b[k] / nb for k in range(3))
+
+
+def _xyz(a: Any) -> tuple:
+    return a[..., 0], a[..., 1], a[..., 2]
+
+
 def _residuals(xp: Any, p: Any, tx: Any, rx: Any, d: Any) -> tuple[Any, Any]:
     """p (S, 3); tx, rx (T, 3); d (T,) → r (S, T), J (S, T, 3)."""
-    a = p[:, None, :] - tx[None, :, :]
-    b = p[:, None, :] - rx[None, :, :]
-    na, nb = norm(xp, a), norm(xp, b)
-    return na + nb - d[None, :], a / na[..., None] + b / nb[..., None]
+    r, jac = _residuals_xyz(xp, _xyz(p), _xyz(tx), _xyz(rx), d)
+    return r, xp.stack(jac, axis=-1)
 
 
 def _huber(xp: Any, r: Any, c: float) -> Any:
@@ -168,31 +180,36 @@ def locate(
     eye = f32(xp, np.eye(3))
     half = n_iters // 2
 
+    txc, rxc = _xyz(tx), _xyz(rx)
+
     def body(i: Any, carry: Any) -> Any:
-        p, lam = carry
+        p, lam = carry  # p: (x, y, z) each (S,)
         late = i >= half
         trunc = xp.where(late, f32(xp, rej), f32(xp, _BIG))
-        r, jac = _residuals(xp, p, tx, rx, d)
+        r, jac = _residuals_xyz(xp, p, txc, rxc, d)
         ar = xp.abs(r)
         w = xp.where(ar <= c, 1.0, c / xp.maximum(ar, 1e-12)) * wv[None, :]
         w = xp.where(ar <= trunc, w, 0.0)
-        wj = jac * w[..., None]
-        h = xp.einsum("stk,stl->skl", wj, jac)
-        g = xp.einsum("stk,st->sk", wj, r)
-        diag = xp.einsum("skk->sk", h)
+        wj = [jk * w for jk in jac]
+        # JᵀWJ (S, 3, 3) and JᵀWr (S, 3), summed over the ranges per coordinate pair
+        h = xp.stack(
+            [xp.stack([xp.sum(wj[k] * jac[m], -1) for m in range(3)], -1) for k in range(3)], -2
+        )
+        g = xp.stack([xp.sum(wj[k] * r, -1) for k in range(3)], -1)
+        diag = xp.stack([h[:, k, k] for k in range(3)], -1)
         a = h + (lam[:, None, None] * (diag[:, :, None] + 1e-6)) * eye[None, :, :]
         step, _ = solve3(xp, a, -g)
-        pn = xp.clip(p + step, lo, hi)
-        rn, _ = _residuals(xp, pn, tx, rx, d)
-        better = (_cost(xp, rn, wv, c, trunc) <= _cost(xp, r, wv, c, trunc)) & xp.all(
-            xp.isfinite(pn), axis=-1
-        )
-        p = xp.where(better[:, None], pn, p)
+        pn = tuple(xp.clip(p[k] + step[:, k], lo[k], hi[k]) for k in range(3))
+        rn, _ = _residuals_xyz(xp, pn, txc, rxc, d)
+        fin = xp.isfinite(pn[0]) & xp.isfinite(pn[1]) & xp.isfinite(pn[2])
+        better = (_cost(xp, rn, wv, c, trunc) <= _cost(xp, r, wv, c, trunc)) & fin
+        p = tuple(xp.where(better, pn[k], p[k]) for k in range(3))
         lam = xp.clip(xp.where(better, lam * 0.3, lam * 10.0), 1e-6, 1e6)
         return p, lam
 
     lam0 = xp.full((p0.shape[0],), 1e-2, dtype=xp.float32)
-    p, _ = fori(xp, n_iters, body, (p0, lam0))
+    p, _ = fori(xp, n_iters, body, (_xyz(p0), lam0))
+    p = xp.stack(p, axis=-1)
     r, _ = _residuals(xp, p, tx, rx, d)
     cost = _cost(xp, r, wv, c, f32(xp, rej))
     if cand_mask is not None:
