@@ -36,6 +36,12 @@ def norm(xp: Any, v: Any, axis: int = -1) -> Any:
     return xp.sqrt(xp.sum(v * v, axis=axis) + EPS * EPS)
 
 
+def xyz(a: Any) -> tuple:
+    """The coordinate arrays (x, y, z) of points (..., 3): hot loops run on these rather than
+    on stride-3 rows (several times faster under XLA on a CPU)."""
+    return a[..., 0], a[..., 1], a[..., 2]
+
+
 def norm_xyz(xp: Any, v: tuple) -> Any:
     """:func:`norm` of a vector given as coordinate arrays (x, y, z), each (...,)."""
     return xp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS)

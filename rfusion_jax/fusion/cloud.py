@@ -48,7 +48,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import f32, norm_xyz
+from rfusion_jax.fusion._util import f32, norm_xyz, xyz
 from rfusion_jax.fusion.plane import Plane
 from rfusion_jax.geometry import intrinsics_of, workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -166,13 +166,6 @@ def _spec(world: Any, camera: Any, tool: Any, rf: Any, fusion: Any) -> FusionSpe
     )
 
 
-def _columns(xp: Any, s: FusionSpec) -> tuple:
-    """The voxel centers as three (V,) coordinate arrays (x, y, z): per-voxel passes over
-    contiguous values instead of stride-3 rows (about 3x faster under XLA on a CPU)."""
-    c = f32(xp, s.centers)
-    return c[:, 0], c[:, 1], c[:, 2]
-
-
 def fusion_spec(cfg: Any) -> FusionSpec:
     """The static grid for ``cfg`` (cached; cheap to call inside traced code)."""
     return _spec(cfg.world, cfg.camera, cfg.tool, cfg.rf, cfg.fusion)
@@ -220,7 +213,7 @@ def observe(
     d = f32(xp, depth_m)
     d = xp.where(xp.isfinite(d) & (d > 0), d, xp.full(d.shape, _BIG, dtype=xp.float32))
     dmin = _min_filter(xp, d, s.filt_r).reshape(-1)
-    c = _columns(xp, s)
+    c = xyz(f32(xp, s.centers))  # per coordinate: 3x faster passes on a CPU
     rot = f32(xp, cam_rot)
     o = f32(xp, cam_pos_m)
     rel = [c[j] - o[j] for j in range(3)]
@@ -258,7 +251,7 @@ def ring_disagreement(tx_m: Any, rx_m: Any, range_m: Any, cfg: Any) -> tuple[Any
     """
     xp = xp_of(tx_m, rx_m, range_m)
     s = fusion_spec(cfg)
-    c = _columns(xp, s)
+    c = xyz(f32(xp, s.centers))  # per coordinate: 3x faster passes on a CPU
     t, x = f32(xp, tx_m), f32(xp, rx_m)
     a = [c[j] - t[j] for j in range(3)]
     b = [c[j] - x[j] for j in range(3)]

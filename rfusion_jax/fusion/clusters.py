@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from rfusion_jax.fusion._util import f32, fori, pick_index
+from rfusion_jax.fusion._util import f32, fori, pick_index, xyz
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -42,7 +42,7 @@ def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any =
     """
     xp = xp_of(points_m, mask, draws)
     pm = f32(xp, points_m)
-    p = (pm[:, 0], pm[:, 1], pm[:, 2])
+    p = xyz(pm)
     m = xp.asarray(mask, dtype=xp.bool)
     k = int(draws.shape[0])
     mi = xp.astype(m, xp.int32)

@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, norm_xyz, solve3
+from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, norm_xyz, solve3, xyz
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec, voxel_index
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.geometry import workspace_bounds
@@ -92,13 +92,9 @@ def _residuals_xyz(xp: Any, p: tuple, tx: tuple, rx: tuple, d: Any) -> tuple[Any
     return na + nb - d[None, :], tuple(a[k] / na + b[k] / nb for k in range(3))
 
 
-def _xyz(a: Any) -> tuple:
-    return a[..., 0], a[..., 1], a[..., 2]
-
-
 def _residuals(xp: Any, p: Any, tx: Any, rx: Any, d: Any) -> tuple[Any, Any]:
     """p (S, 3); tx, rx (T, 3); d (T,) → r (S, T), J (S, T, 3)."""
-    r, jac = _residuals_xyz(xp, _xyz(p), _xyz(tx), _xyz(rx), d)
+    r, jac = _residuals_xyz(xp, xyz(p), xyz(tx), xyz(rx), d)
     return r, xp.stack(jac, axis=-1)
 
 
@@ -180,7 +176,7 @@ def locate(
     eye = f32(xp, np.eye(3))
     half = n_iters // 2
 
-    txc, rxc = _xyz(tx), _xyz(rx)
+    txc, rxc = xyz(tx), xyz(rx)
 
     def body(i: Any, carry: Any) -> Any:
         p, lam = carry  # p: (x, y, z) each (S,)
@@ -191,12 +187,13 @@ def locate(
         w = xp.where(ar <= c, 1.0, c / xp.maximum(ar, 1e-12)) * wv[None, :]
         w = xp.where(ar <= trunc, w, 0.0)
         wj = [jk * w for jk in jac]
-        # JᵀWJ (S, 3, 3) and JᵀWr (S, 3), summed over the ranges per coordinate pair
+        # JᵀWJ (S, 3, 3) from its 6 distinct sums over the ranges, and JᵀWr (S, 3)
+        hs = {(k, m): xp.sum(wj[k] * jac[m], -1) for k in range(3) for m in range(k, 3)}
         h = xp.stack(
-            [xp.stack([xp.sum(wj[k] * jac[m], -1) for m in range(3)], -1) for k in range(3)], -2
+            [xp.stack([hs[min(k, m), max(k, m)] for m in range(3)], -1) for k in range(3)], -2
         )
         g = xp.stack([xp.sum(wj[k] * r, -1) for k in range(3)], -1)
-        diag = xp.stack([h[:, k, k] for k in range(3)], -1)
+        diag = xp.stack([hs[k, k] for k in range(3)], -1)
         a = h + (lam[:, None, None] * (diag[:, :, None] + 1e-6)) * eye[None, :, :]
         step, _ = solve3(xp, a, -g)
         pn = tuple(xp.clip(p[k] + step[:, k], lo[k], hi[k]) for k in range(3))
@@ -208,7 +205,7 @@ def locate(
         return p, lam
 
     lam0 = xp.full((p0.shape[0],), 1e-2, dtype=xp.float32)
-    p, _ = fori(xp, n_iters, body, (_xyz(p0), lam0))
+    p, _ = fori(xp, n_iters, body, (xyz(p0), lam0))
     p = xp.stack(p, axis=-1)
     r, _ = _residuals(xp, p, tx, rx, d)
     cost = _cost(xp, r, wv, c, f32(xp, rej))
