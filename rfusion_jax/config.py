@@ -588,6 +588,11 @@ class TrainConfig:
         "train.eval_scenes scenes (seed eval.seed) into the run folder",
     )
     eval_scenes: int = _f(32, "evaluation scenes built when train.eval_bank is empty", 1, 1 << 20)
+    init_policy: str = _f(
+        "",
+        "policy .npz (from `rfusion train`) whose Q-network starts the online and target "
+        "networks (fine-tuning, e.g. under other stop gates); empty: random initialization",
+    )
     max_wall_s: float = _f(
         0.0,
         "stop after the chunk that passes this wall time (s), with a "

@@ -25,7 +25,7 @@ SCHEMA = "rfusion_jax.policy"
 SCHEMA_VERSION = 1
 
 
-def _layout_json(layout: Any) -> Any:
+def layout_json(layout: Any) -> Any:
     """The env's feature layout as JSON (slices become ``[start, stop]``; the rest as given)."""
     if layout is None:
         return None
@@ -71,7 +71,7 @@ def export_policy(
             f"params map {first.shape[0]} → {last.shape[1]} but the env has "
             f"obs_size={obs_size}, num_actions={num_actions}"
         )
-    layout = _layout_json(getattr(env, "feature_layout", None))
+    layout = layout_json(getattr(env, "feature_layout", None))
     mask = None if obs_mask is None else [float(x) for x in np.asarray(obs_mask).ravel()]
     meta = artifact_meta(
         cfg,

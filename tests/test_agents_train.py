@@ -124,6 +124,46 @@ def test_nan_guard_stops_at_last_good_checkpoint(cfg, env, tr1, tmp_path):
     assert all(np.isfinite(x).all() for x in _leaves(good.params))
 
 
+def test_warm_start_from_a_policy_file(cfg, env, tr1, tmp_path):
+    from types import SimpleNamespace
+
+    from rfusion_jax.agents.train_cli import warm_start
+    from rfusion_jax.export import export_policy
+    from rfusion_jax.runtime.policy import load_policy
+
+    donor = tr1.init(dqn.agent_keys(9, 1), tr1.default_hparams())
+    donor_params = jax.tree.map(lambda x: x[0], donor.params)
+    path = export_policy(tmp_path / "donor.npz", donor_params, cfg, env)
+    fresh = tr1.init(dqn.agent_keys(0, 1), tr1.default_hparams())
+    state = warm_start(fresh, path, tr1)
+    for i, (w, b) in enumerate(load_policy(path).weights):
+        for tree in (state.params, state.target_params):
+            layer = jax.device_get(tree["params"][f"Dense_{i}"])
+            np.testing.assert_array_equal(layer["kernel"][0], w)
+            np.testing.assert_array_equal(layer["bias"][0], b)
+    assert not np.array_equal(
+        fresh.params["params"]["Dense_0"]["kernel"], state.params["params"]["Dense_0"]["kernel"]
+    )
+    state, _ = tr1.run_chunk(state)  # the chunk donates its state: two distinct buffers
+    assert all(np.isfinite(x).all() for x in _leaves(state.params))
+    # wired through train.init_policy: the run's first chunk starts from the donor
+    tuned = load_config(overrides=[*TINY, f"train.init_policy={path}"])
+    run = run_training(tuned, env, tmp_path / "tuned", trainer=tr1, max_chunks=1)
+    assert "init_policy: " in (tmp_path / "tuned" / "config.yaml").read_text()
+    assert np.isfinite(run.records[0]["loss"])
+    # a policy of another network or feature mask is refused, naming what differs
+    other = SimpleNamespace(**{k: getattr(tr1, k) for k in ("obs_size", "num_actions", "env")})
+    other.cfg = load_config(overrides=[*TINY, "train.hidden=[16,16]"])
+    other.obs_mask = None
+    with pytest.raises(ValueError, match=r"hidden \[32, 32\] \(this run: \[16, 16\]\)"):
+        warm_start(fresh, path, other)
+    masked = export_policy(
+        tmp_path / "masked.npz", donor_params, cfg, env, obs_mask=np.ones(tr1.obs_size)
+    )
+    with pytest.raises(ValueError, match="feature mask"):
+        warm_start(fresh, masked, tr1)
+
+
 @pytest.mark.parametrize("n_dev", [2, 4])
 def test_sharded_over_devices_equals_one(cfg, env, tr1, n_dev):
     if len(jax.devices()) < n_dev:

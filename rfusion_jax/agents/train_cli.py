@@ -21,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from rfusion_jax.agents import checkpoint as ckpt
 from rfusion_jax.agents import dqn
@@ -105,6 +107,63 @@ def _keep_records(path: Path, upto_chunk: int) -> list[dict]:
     return recs
 
 
+def warm_start(state: Any, path: str | Path, tr: dqn.Trainer) -> Any:
+    """``state`` with every agent's online and target Q-network set to the policy at ``path``.
+
+    The policy must have this run's network (obs size, action count, hidden widths), feature
+    layout and feature mask; Adam's moments start at zero as in a fresh run.
+    """
+    from rfusion_jax.export import layout_json
+    from rfusion_jax.runtime.policy import load_policy
+
+    pol = load_policy(path)
+    meta = pol.meta
+    want = {
+        "obs_size": int(tr.obs_size),
+        "num_actions": int(tr.num_actions),
+        "hidden": [int(h) for h in tr.cfg.train.hidden],
+        "feature_layout": layout_json(getattr(tr.env, "feature_layout", None)),
+    }
+    have = {k: meta.get(k) for k in want}
+    have["hidden"] = [int(h) for h in have["hidden"] or []]
+
+    def shown(k: str, v: Any) -> Any:  # a layout by its version: the whole one is long
+        return v.get("version", "?") if k == "feature_layout" and isinstance(v, dict) else v
+
+    bad = [
+        f"{k} {shown(k, have[k])} (this run: {shown(k, want[k])})"
+        for k in want
+        if have[k] != want[k]
+    ]
+    run_mask = None if tr.obs_mask is None else np.asarray(tr.obs_mask)
+    if (pol.obs_mask is None) != (run_mask is None) or (
+        run_mask is not None and not np.array_equal(pol.obs_mask, run_mask)
+    ):
+        bad.append(
+            f"feature mask {meta.get('feature_mask')!r} (this run: {tr.cfg.train.feature_mask!r})"
+        )
+    if bad:
+        raise ValueError(
+            f"train.init_policy={path}: the policy does not fit this run: " + "; ".join(bad)
+        )
+    n = tr.n_agents
+    tree = {
+        "params": {
+            f"Dense_{i}": {
+                "kernel": jnp.broadcast_to(jnp.asarray(w), (n, *w.shape)),
+                "bias": jnp.broadcast_to(jnp.asarray(b), (n, *b.shape)),
+            }
+            for i, (w, b) in enumerate(pol.weights)
+        }
+    }
+    if jax.tree.structure(tree) != jax.tree.structure(state.params):
+        raise ValueError(f"train.init_policy={path}: parameter tree differs from this network's")
+    tree = jax.tree.map(lambda new, old: new.astype(old.dtype), tree, state.params)
+    tree = jax.device_put(tree, jax.tree.map(lambda x: x.sharding, state.params))
+    # two buffers: the chunk donates its state, and one buffer cannot be donated twice
+    return state.replace(params=tree, target_params=jax.tree.map(jnp.copy, tree))
+
+
 def run_training(
     cfg: Any,
     env: Any,
@@ -157,6 +216,8 @@ def run_training(
         hp = tr.default_hparams() if hparams is None else hparams
         keys = dqn.agent_keys(cfg.train.seed, tr.n_agents) if keys is None else keys
         state = tr.init(keys, hp)
+        if cfg.train.init_policy:
+            state = warm_start(state, cfg.train.init_policy, tr)
         start, records, last = 0, [], None
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(metrics_path, "")
