@@ -26,9 +26,11 @@ out=${OUT:-/tmp/out}
 source "$(dirname "$0")/gpu_setup.sh" || exit 1
 stage() { echo "=== $1 $(date -u +%T)"; }
 common="world.backend=mujoco_c train.checkpoint_every=1000"
+# INIT_POLICY=policies/h100/policy.npz: fine-tune RFusion from that policy (train.init_policy)
+init=${INIT_POLICY:+train.init_policy=$INIT_POLICY}
 stage "train rfusion (${train_n} steps)"
 timeout 300 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
-  $common train.total_steps="$train_n" train.out_dir=/tmp/pol \
+  $common $init train.total_steps="$train_n" train.out_dir=/tmp/pol \
   > /tmp/pol.log 2>&1; echo "rc=$?"; tail -12 /tmp/pol.log; cp /tmp/pol.log /tmp/pol/train.log
 tar czf "$out/pol.tgz" -C /tmp pol
 rf_pol=/tmp/polrf/policy.npz
