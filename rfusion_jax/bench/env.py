@@ -4,9 +4,11 @@ A full env step = a Q-network-sized MLP forward (obs → train.hidden → 75 Q-v
 action) + ``step`` (move, orientation module, RF, depth, fusion, k-means, localization,
 features, stop rule) + auto-reset of finished envs (``BatchedAutoReset``, what the trainer
 runs), ``lax.scan``-ned and jitted, at 1024, 4096, 16384 and 65536 envs (an out-of-memory size
-is recorded and skipped). Compile time is reported apart. The CPU reference
-(``env.cpu_reference``: ``mj_multiRay`` + NumPy fusion over all host threads, random actions,
-resets included) runs on the same host in the same run: ``ratios.vs_cpu_reference``.
+is recorded and skipped; on a CPU backend 64 envs, and ``RFUSION_ENV_BATCHES`` ("1024,4096")
+picks the sizes; either writes ``env-b64-DEVICE.json`` etc.). Compile time is reported apart.
+The CPU reference (``env.cpu_reference``: ``mj_multiRay`` + NumPy fusion over all host
+threads, random actions, resets included) runs on the same host in the same run:
+``ratios.vs_cpu_reference``.
 
 Per-stage cost at one batch (jit(vmap) of each stage on states of a rollout): RF with the
 orientation module, render, fuse (carve + rings), cluster (k-means), locate (+ features and
@@ -16,6 +18,7 @@ stop rule); and the cost per fused vantage point per env. Writes
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +29,7 @@ from rfusion_jax.common import device_name, print_table, write_bench
 
 BATCHES = (1024, 4096, 16384, 65536)
 QUICK_BATCHES = (64,)
+CPU_BATCHES = (64,)  # the full config on a CPU backend (1024 envs take ~5 s per step there)
 
 
 def bench_bank(cfg: Any, n: int, quick: bool) -> Any:
@@ -217,9 +221,19 @@ def main(cfg: Any, args: Any) -> int:
                 "fusion.voxel_m=0.05",
             ],
         )
-    batches = QUICK_BATCHES if quick else BATCHES
+    if quick:
+        batches = QUICK_BATCHES
+    elif jax.default_backend() == "cpu":  # the full cell at a CPU-sized batch
+        batches = CPU_BATCHES
+    else:
+        batches = BATCHES
+    name = "env"
+    if os.environ.get("RFUSION_ENV_BATCHES"):  # e.g. "1024,4096": these sizes only
+        batches = tuple(int(b) for b in os.environ["RFUSION_ENV_BATCHES"].split(","))
+    if not quick and batches != BATCHES:  # a partial full-config run: a file of its own
+        name = "env-b" + "-".join(str(b) for b in batches)
     n_steps = 3 if quick else 16
-    stage_batch = 64 if quick else 4096
+    stage_batch = 64 if quick else min(4096, max(batches))
     bank = bench_bank(cfg, 8 if quick else 64, quick)
     env = make_env(cfg, bank)
     hidden = [int(h) for h in cfg.train.hidden]
@@ -250,7 +264,7 @@ def main(cfg: Any, args: Any) -> int:
         if best and cpu:
             ratios["vs_cpu_reference"] = best / cpu
         return write_bench(
-            "env",
+            name,
             figures,
             ratios,
             config,
