@@ -42,12 +42,20 @@ class Estimate(NamedTuple):
     sigma_m: Any  # () predicted 3D std (m) of pos_m from its inliers' geometry (predicted_sigma)
 
 
+def _weighted_normal(xp: Any, jac: tuple, w: Any) -> tuple[Any, Any]:
+    """JᵀWJ (..., 3, 3) from its 6 distinct sums over the ranges (exactly symmetric) and WJ
+    as (x, y, z); ``jac`` (x, y, z) and ``w`` each (..., T)."""
+    wj = tuple(jk * w for jk in jac)
+    hs = {(k, m): xp.sum(wj[k] * jac[m], -1) for k in range(3) for m in range(k, 3)}
+    rows = [xp.stack([hs[min(k, m), max(k, m)] for m in range(3)], -1) for k in range(3)]
+    return xp.stack(rows, -2), wj
+
+
 def _normal_matrix(xp: Any, jac: Any, inliers: Any) -> tuple[Any, Any, Any]:
     """JᵀJ (3, 3) over the inlying rows of ``jac`` (T, 3), the inlier count, and whether the
     matrix is well-conditioned (the test :func:`locate`'s ``ok`` and the predicted σ share)."""
     w = xp.astype(xp.asarray(inliers, dtype=xp.bool), xp.float32)
-    j = f32(xp, jac)
-    h = xp.einsum("tk,tl->kl", j * w[:, None], j)
+    h, _ = _weighted_normal(xp, xyz(f32(xp, jac)), w)
     well = xp.abs(det3(xp, h)) > 1e-6 * xp.maximum(xp.sum(xp.abs(h)), 1e-12) ** 3 / 27.0
     return h, xp.sum(w), well
 
@@ -179,35 +187,34 @@ def locate(
     txc, rxc = xyz(tx), xyz(rx)
 
     def body(i: Any, carry: Any) -> Any:
-        p, lam = carry  # p: (x, y, z) each (S,)
+        # p: (x, y, z) each (S,); r (S, T) and jac (x, y, z) each (S, T): the residuals at p,
+        # carried from the step that accepted p (one residual evaluation per iteration)
+        p, r, jac, lam = carry
         late = i >= half
         trunc = xp.where(late, f32(xp, rej), f32(xp, _BIG))
-        r, jac = _residuals_xyz(xp, p, txc, rxc, d)
         ar = xp.abs(r)
         w = xp.where(ar <= c, 1.0, c / xp.maximum(ar, 1e-12)) * wv[None, :]
         w = xp.where(ar <= trunc, w, 0.0)
-        wj = [jk * w for jk in jac]
-        # JᵀWJ (S, 3, 3) from its 6 distinct sums over the ranges, and JᵀWr (S, 3)
-        hs = {(k, m): xp.sum(wj[k] * jac[m], -1) for k in range(3) for m in range(k, 3)}
-        h = xp.stack(
-            [xp.stack([hs[min(k, m), max(k, m)] for m in range(3)], -1) for k in range(3)], -2
-        )
-        g = xp.stack([xp.sum(wj[k] * r, -1) for k in range(3)], -1)
-        diag = xp.stack([hs[k, k] for k in range(3)], -1)
+        h, wj = _weighted_normal(xp, jac, w)  # JᵀWJ (S, 3, 3)
+        g = xp.stack([xp.sum(wj[k] * r, -1) for k in range(3)], -1)  # JᵀWr (S, 3)
+        diag = xp.stack([h[:, k, k] for k in range(3)], -1)
         a = h + (lam[:, None, None] * (diag[:, :, None] + 1e-6)) * eye[None, :, :]
         step, _ = solve3(xp, a, -g)
         pn = tuple(xp.clip(p[k] + step[:, k], lo[k], hi[k]) for k in range(3))
-        rn, _ = _residuals_xyz(xp, pn, txc, rxc, d)
+        rn, jn = _residuals_xyz(xp, pn, txc, rxc, d)
         fin = xp.isfinite(pn[0]) & xp.isfinite(pn[1]) & xp.isfinite(pn[2])
         better = (_cost(xp, rn, wv, c, trunc) <= _cost(xp, r, wv, c, trunc)) & fin
         p = tuple(xp.where(better, pn[k], p[k]) for k in range(3))
+        r = xp.where(better[:, None], rn, r)
+        jac = tuple(xp.where(better[:, None], jn[k], jac[k]) for k in range(3))
         lam = xp.clip(xp.where(better, lam * 0.3, lam * 10.0), 1e-6, 1e6)
-        return p, lam
+        return p, r, jac, lam
 
     lam0 = xp.full((p0.shape[0],), 1e-2, dtype=xp.float32)
-    p, _ = fori(xp, n_iters, body, (xyz(p0), lam0))
+    p0c = xyz(p0)
+    r0, j0 = _residuals_xyz(xp, p0c, txc, rxc, d)
+    p, r, _, _ = fori(xp, n_iters, body, (p0c, r0, j0, lam0))  # r: the residuals at p
     p = xp.stack(p, axis=-1)
-    r, _ = _residuals(xp, p, tx, rx, d)
     cost = _cost(xp, r, wv, c, f32(xp, rej))
     if cand_mask is not None:
         vi, inside = voxel_index(p, cfg)
