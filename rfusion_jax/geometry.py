@@ -113,3 +113,11 @@ def workspace_bounds(world_cfg: Any) -> tuple:
     lo = np.array([cx - sx / 2, cy - sy / 2, z0], np.float32)
     hi = np.array([cx + sx / 2, cy + sy / 2, z0 + sz], np.float32)
     return lo, hi
+
+
+def over_workspace(world_cfg: Any, pos_m: Any) -> np.ndarray:
+    """(...,) bool: points (..., 3) over the workspace footprint (x and y inside its box, any
+    height): where the fusion grid can place an estimate (NumPy)."""
+    lo, hi = workspace_bounds(world_cfg)
+    xy = np.asarray(pos_m)[..., :2]
+    return np.all((xy >= lo[:2]) & (xy <= hi[:2]), axis=-1)

@@ -5,8 +5,16 @@ import json
 import numpy as np
 import pytest
 
+from rfusion_jax.geometry import over_workspace
 from rfusion_jax.world import nlos
-from rfusion_jax.world.bank import BankError, declutter, load_bank, save_bank, tag_distance
+from rfusion_jax.world.bank import (
+    BankError,
+    bank_tag_pose,
+    declutter,
+    load_bank,
+    save_bank,
+    tag_distance,
+)
 from rfusion_jax.world.build import rng_from
 from rfusion_jax.world.sampling import NLOS_SCENARIOS, eval_scenes, training_scenes
 from rfusion_jax.world.scene import scene_model_fields
@@ -99,6 +107,28 @@ def test_every_scenario_type_has_its_visibility(small_cfg, small_cell, small_eva
     )
     for s in range(5):
         assert (vis[s] == 0) == (b.scenario[s] in NLOS_SCENARIOS), (s, vis[s])
+    tag, _, _ = bank_tag_pose(b, np.arange(5), b.target)
+    assert over_workspace(small_cfg.world, tag).all(), "a target settled off the workspace"
+
+
+def test_eval_scenes_resample_a_target_off_the_workspace(monkeypatch, small_cfg, small_cell):
+    """The §7 check refuses a scene whose target tag settled off the workspace footprint:
+    with every tag 'off' and no retries left, the build stops and names the check."""
+    import dataclasses
+
+    from rfusion_jax.world import build
+
+    calls = []
+
+    def nowhere(world_cfg, pos):
+        calls.append(np.shape(pos))
+        return np.zeros(np.shape(pos)[:-1], bool)
+
+    monkeypatch.setattr(build, "over_workspace", nowhere)
+    cfg = small_cfg.replace(world=dataclasses.replace(small_cfg.world, nlos_retries=0))
+    with pytest.raises(RuntimeError, match="target-over-the-workspace"):
+        build.build_bank(cfg, 1, seed=0, eval=True, progress=False, cell=small_cell)
+    assert calls == [(1, 3)]
 
 
 def test_eval_target_placement(small_cfg, small_cell):

@@ -36,7 +36,7 @@ from rfusion_jax.env.actions import (
     tool_box,
 )
 from rfusion_jax.env.core import EnvData, Scene, empty_data, scene_tops, visit
-from rfusion_jax.geometry import workspace_bounds
+from rfusion_jax.geometry import over_workspace
 from rfusion_jax.sensors.camera import geoms_from_cell, make_camera
 from rfusion_jax.sensors.rf import draw_noise
 from rfusion_jax.world.bank import world_tag_pose
@@ -89,12 +89,10 @@ def targetable(cfg: Any, bank: Any) -> np.ndarray:
     """(S, N) bool: active objects whose tag lies over the workspace footprint (an object that
     rolled off the workspace in settling cannot be localized by fusion, whose grid spans the
     workspace). A scene with none keeps all active objects."""
-    lo, hi = workspace_bounds(cfg.world)
     tag, _, _ = world_tag_pose(
         bank.obj_pos, bank.obj_quat, bank.tag_pos_local, bank.tag_axis_local, bank.tag_width_local
     )
-    inside = np.all((tag[..., :2] >= lo[:2]) & (tag[..., :2] <= hi[:2]), axis=-1)
-    ok = bank.active.astype(bool) & inside
+    ok = bank.active.astype(bool) & over_workspace(cfg.world, tag)
     return np.where(ok.any(axis=1, keepdims=True), ok, bank.active.astype(bool))
 
 

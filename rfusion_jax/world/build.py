@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from rfusion_jax.world.bank import PileBank, make_bank
+from rfusion_jax.geometry import over_workspace
+from rfusion_jax.world.bank import PileBank, make_bank, world_tag_pose
 from rfusion_jax.world.sampling import (
     NLOS_SCENARIOS,
     SCENARIOS,
@@ -214,6 +215,9 @@ def build_bank(
     return make_bank(**a)
 
 
+_TAG_FIELDS = ("obj_pos", "obj_quat", "tag_pos_local", "tag_axis_local", "tag_width_local")
+
+
 def _eval_batch(
     cell: Cell,
     cfg: Any,
@@ -222,7 +226,10 @@ def _eval_batch(
     backend: str,
     target_xy: np.ndarray | None,
 ) -> dict:
-    """Settle evaluation scenes; resample those whose LOS/NLOS property fails."""
+    """Settle evaluation scenes; resample those whose LOS/NLOS property fails or whose target
+    tag rolled off the workspace footprint in settling (the action space and the fusion grid
+    span the workspace, so such a target could be neither reached nor localized; training
+    draws its targets the same way, ``env.retrieval.targetable``)."""
     from rfusion_jax.world.nlos import target_visibility
 
     out: dict | None = None
@@ -234,7 +241,9 @@ def _eval_batch(
         a = _bank_arrays(cell, init, res)
         vis = target_visibility(cell, cfg, fields, res.qpos, init.target)
         want_hidden = np.isin(sc[todo], NLOS_SCENARIOS)
-        ok = np.where(want_hidden, vis == 0, vis > 0)
+        i = np.arange(len(todo))
+        tag, _, _ = world_tag_pose(*(a[k][i, init.target] for k in _TAG_FIELDS))
+        ok = np.where(want_hidden, vis == 0, vis > 0) & over_workspace(cfg.world, tag)
         if out is None:
             out = {
                 k: (v if k == "obj_type" else np.zeros((len(sc),) + v.shape[1:], v.dtype))
@@ -248,7 +257,8 @@ def _eval_batch(
             return out
     raise RuntimeError(
         f"{todo.size} evaluation scene(s) of types "
-        f"{sorted({SCENARIOS[i] for i in sc[todo]})} failed their LOS/NLOS check "
+        f"{sorted({SCENARIOS[i] for i in sc[todo]})} failed their LOS/NLOS or "
+        "target-over-the-workspace check "
         f"after {cfg.world.nlos_retries} resampling rounds; raise "
         "world.nlos_retries or use more distractors (world.eval_distractors)"
     )
