@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from rfusion_jax.geometry import over_workspace
-from rfusion_jax.world.bank import PileBank, make_bank, world_tag_pose
+from rfusion_jax.world.bank import PileBank, bank_tag_pose, make_bank
 from rfusion_jax.world.sampling import (
     NLOS_SCENARIOS,
     SCENARIOS,
@@ -215,9 +215,6 @@ def build_bank(
     return make_bank(**a)
 
 
-_TAG_FIELDS = ("obj_pos", "obj_quat", "tag_pos_local", "tag_axis_local", "tag_width_local")
-
-
 def _eval_batch(
     cell: Cell,
     cfg: Any,
@@ -241,8 +238,7 @@ def _eval_batch(
         a = _bank_arrays(cell, init, res)
         vis = target_visibility(cell, cfg, fields, res.qpos, init.target)
         want_hidden = np.isin(sc[todo], NLOS_SCENARIOS)
-        i = np.arange(len(todo))
-        tag, _, _ = world_tag_pose(*(a[k][i, init.target] for k in _TAG_FIELDS))
+        tag, _, _ = bank_tag_pose(make_bank(**a), np.arange(len(todo)), init.target)
         ok = np.where(want_hidden, vis == 0, vis > 0) & over_workspace(cfg.world, tag)
         if out is None:
             out = {
