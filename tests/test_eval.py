@@ -392,3 +392,16 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     ]
     assert main(c, SimpleNamespace(config=None)) == 0
     assert (out / "tables.json").read_text() == before
+
+    # the Fig. 8 note: only when 3 points are 2x or more off the paper's error, and it counts
+    # the trials whose first 3 points all read the tag from the raw 13-point run
+    from rfusion_jax.eval.cli import fig8_note
+
+    t = json.loads((out / "tables.json").read_text())
+    suite = {"raw": raw}
+    t["fig8"]["error_cm"][2]["median"] = 100.0
+    note = fig8_note(c, suite, t)
+    share = np.asarray(raw["fixed13"]["hist_valid"], bool)[:, :3].all(1).mean()
+    assert len(note) == 1 and f"Only {share:.0%} of trials" in note[0]
+    t["fig8"]["error_cm"][2]["median"] = 1.5  # under 2x the paper's 1.0 cm
+    assert fig8_note(c, suite, t) == []

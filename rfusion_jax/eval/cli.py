@@ -182,7 +182,45 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
         )
     if any(k.startswith("w/o rotation") for k in failed):
         notes.append(rotation_note(cfg, suite))
+    if cfg is not None:
+        notes += fig8_note(cfg, suite, t)
     return notes
+
+
+def fig8_note(cfg: Any, suite: dict, t: dict) -> list[str]:
+    """Why the error at 3 vantage points is far above the paper's (when it is, 2× or more):
+    how often the first 3 points all read the tag, and the error of the trials where they do."""
+    from rfusion_jax.eval.experiments import prefix_metrics
+    from rfusion_jax.eval.report import paper_results
+
+    f13 = suite["raw"].get("fixed13")
+    ref = paper_results().get("fig8_vantage_points", {}).get("median_error_cm", {}).get("3")
+    if f13 is None or ref is None or not t.get("fig8") or len(t["fig8"]["n"]) < 6:
+        return []
+    ours = t["fig8"]["error_cm"][2]["median"]
+    if not ours >= 2.0 * float(ref):
+        return []
+    valid = np.asarray(f13["hist_valid"], bool)
+    err = prefix_metrics(cfg, f13)["error_m"]
+    all3 = valid[:, :3].all(1)
+    clean = (
+        f" The {all3.sum()} trials whose first 3 points all read it reach a median of "
+        f"{np.median(err[all3, 2]) * 100:.2f} cm at 3 points (p90 "
+        f"{np.percentile(err[all3, 2], 90) * 100:.1f} cm: 3 ranges from close points, no spare "
+        "one to reject an outlier with)."
+        if all3.any()
+        else ""
+    )
+    return [
+        f"Fig. 8 at 3 vantage points: {ours:.2f} cm against the paper's {float(ref):g} cm. Only "
+        f"{all3.mean():.0%} of trials have a valid range at each of their first 3 points (the "
+        f"first reads the tag in {valid[:, 0].mean():.0%}, the third in "
+        f"{valid[:, 2].mean():.0%}): an episode starts from a random pose in the reachable box, "
+        "where a far, misaligned or covered tag stays below the "
+        f"{cfg.rf.snr_threshold_db:g} dB threshold after the orientation module's turns, and "
+        "fewer than 3 ranges leave the position undetermined." + clean + f" By 6 points the "
+        f"median is {t['fig8']['error_cm'][5]['median']:.2f} cm."
+    ]
 
 
 def _ceiling_note(t: dict) -> str:
