@@ -211,15 +211,21 @@ def fig8_note(cfg: Any, suite: dict, t: dict) -> list[str]:
         if all3.any()
         else ""
     )
+    rc = cfg.rf
+    # both legs at one range d: SNR = snr_ref - 20 n log10(d / ref) -> the threshold's d
+    reach = rc.ref_range_m * 10 ** ((rc.snr_ref_db - rc.snr_threshold_db) / (20 * rc.path_loss_exp))
+    d1 = np.linalg.norm(np.asarray(f13["hist_tx_m"])[:, 0] - np.asarray(f13["tag_pos_m"]), axis=-1)
     return [
         f"Fig. 8 at 3 vantage points: {ours:.2f} cm against the paper's {float(ref):g} cm. Only "
         f"{all3.mean():.0%} of trials have a valid range at each of their first 3 points (the "
         f"first reads the tag in {valid[:, 0].mean():.0%}, the third in "
         f"{valid[:, 2].mean():.0%}): an episode starts from a random pose in the reachable box, "
-        "where a far, misaligned or covered tag stays below the "
-        f"{cfg.rf.snr_threshold_db:g} dB threshold after the orientation module's turns, and "
-        "fewer than 3 ranges leave the position undetermined." + clean + f" By 6 points the "
-        f"median is {t['fig8']['error_cm'][5]['median']:.2f} cm."
+        f"a median {np.median(d1):.2f} m from the tag ({np.mean(d1 > reach):.0%} beyond the "
+        f"{reach:.2f} m at which an aligned, unoccluded tag falls to the "
+        f"{rc.snr_threshold_db:g} dB threshold), and a far, misaligned or covered tag stays "
+        "below it after the orientation module's turns; fewer than 3 ranges leave the position "
+        "undetermined." + clean + f" By 6 points the median is "
+        f"{t['fig8']['error_cm'][5]['median']:.2f} cm."
     ]
 
 
