@@ -393,6 +393,13 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     assert main(c, SimpleNamespace(config=None)) == 0
     assert (out / "tables.json").read_text() == before
 
+    # the error tail by tag tilt: every RFusion and array trial in exactly one bin
+    t = json.loads((out / "tables.json").read_text())
+    tail = t["tail_by_tilt"]
+    assert "Error tail by the tag's tilt" in md and set(tail) == {"rfusion", "array"}
+    for name in tail:
+        assert sum(r["trials"] for r in tail[name].values()) == len(raw["main"][name]["error_m"])
+
     # the Fig. 8 note: only when 3 points are 2x or more off the paper's error, and it counts
     # the trials whose first 3 points all read the tag from the raw 13-point run
     from rfusion_jax.eval.cli import fig8_note

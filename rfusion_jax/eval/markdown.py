@@ -200,6 +200,25 @@ def render_markdown(
         )
         L.append("## Fig. 11: localization error per axis (RFusion)\n")
         L.append(_table(["axis", "median (cm)", "paper", "p90 (cm)", "paper"], rows))
+    if "tail_by_tilt" in t:
+        tt = t["tail_by_tilt"]
+        names = list(tt)
+        bins = list(tt[names[0]])
+        rows = [
+            [f"{b}°", tt[names[0]][b]["trials"]]
+            + [
+                f"{100 * tt[n][b]['over_5cm_frac']:.1f}% ({tt[n][b]['valid_mean']:.1f} valid)"
+                for n in names
+            ]
+            for b in bins
+        ]
+        L.append("## Error tail by the tag's tilt from the table\n")
+        L.append(
+            "Share of trials ending more than 5 cm off (mean valid ranges) by the target "
+            "dipole's tilt from the table plane. A dipole near the tool axis is read only from "
+            "oblique views (the antenna's field is projected normal to the line of sight).\n"
+        )
+        L.append(_table(["tilt", "trials"] + [f"{n}: > 5 cm" for n in names], rows))
     if "fig13" in t:
         pm = p13["median_travel_m"]
         alias = {"array": "array_baseline"}

@@ -72,6 +72,9 @@ def tables(suite: dict, cfg: Any) -> dict:
         t["fig11"] = {ax: _stats(m[f"error_{ax}_m"], CM) for ax in "xyz"}
         t["fig11"]["3d"] = _stats(m["error_m"], CM)
         t["fig11"]["3d_center"] = _stats(m["error_center_m"], CM)
+    t_tilt = tilt_tail(main)
+    if t_tilt:
+        t["tail_by_tilt"] = t_tilt
     for name, m in main.items():
         t.setdefault("fig13", {})[name] = {
             "travel_m": _stats(m["travel_m"]),
@@ -144,6 +147,35 @@ def tables(suite: dict, cfg: Any) -> dict:
             }
         t["table1"] = rows
     return t
+
+
+TILT_BINS_DEG = (0.0, 30.0, 60.0, 90.0)  # the tag dipole's tilt from the table plane
+
+
+def tilt_tail(main: dict) -> dict:
+    """The error tail by the target tag's tilt from the table (dipole elevation, degrees),
+    per policy of the main run: trials, share ending more than 5 cm off, mean valid ranges.
+    A dipole near the tool axis is read only from oblique views (the antenna's field is
+    projected normal to the line of sight), so the tail gathers there."""
+    out: dict = {}
+    for name in ("rfusion", "array"):
+        m = main.get(name)
+        if m is None or "tag_axis" not in m:
+            continue
+        ax = np.asarray(m["tag_axis"], np.float64)
+        tilt = np.degrees(np.arcsin(np.clip(np.abs(ax[:, 2]) / np.linalg.norm(ax, axis=1), 0, 1)))
+        off = np.asarray(m["error_m"]) > 0.05
+        valid = np.asarray(m["valid_measurements"], np.float64)
+        rows = {}
+        for lo, hi in zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:], strict=True):
+            sel = (tilt >= lo) & ((tilt < hi) | (hi == TILT_BINS_DEG[-1]))
+            rows[f"{lo:g}-{hi:g}"] = {
+                "trials": int(sel.sum()),
+                "over_5cm_frac": float(off[sel].mean()) if sel.any() else float("nan"),
+                "valid_mean": float(valid[sel].mean()) if sel.any() else float("nan"),
+            }
+        out[name] = rows
+    return out
 
 
 def _success_row(r: dict, sel: np.ndarray) -> dict:
