@@ -410,5 +410,8 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     note = fig8_note(c, suite, t)
     share = np.asarray(raw["fixed13"]["hist_valid"], bool)[:, :3].all(1).mean()
     assert len(note) == 1 and f"Only {share:.0%} of trials" in note[0]
+    f13 = raw["fixed13"]
+    d1 = np.linalg.norm(f13["hist_tool_m"][:, 0] - f13["tag_pos_m"], axis=-1)
+    assert f"a median {np.median(d1):.2f} m from the tag" in note[0]
     t["fig8"]["error_cm"][2]["median"] = 1.5  # under 2x the paper's 1.0 cm
     assert fig8_note(c, suite, t) == []

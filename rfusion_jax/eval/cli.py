@@ -83,12 +83,19 @@ def snr_below(cfg: Any, d_m: float, angle_deg: float = 0.0) -> float:
     return float(snr_db(np.zeros(3), dipole, tx, rx, x, 0, cfg.rf))
 
 
+def reach_m(cfg: Any) -> float:
+    """The farthest tool height (m, to 1 cm, up to 2 m) at which an aligned, unoccluded tag
+    straight below still reaches the SNR threshold (:func:`snr_below`); 0 if none does."""
+    ds = np.arange(0.3, 2.0, 0.01)
+    ok = [d for d in ds if snr_below(cfg, d) >= cfg.rf.snr_threshold_db]
+    return float(max(ok, default=0.0))
+
+
 def link_budget_note(cfg: Any, arr: dict) -> str:
     """Why the array baseline (and everything else) localizes badly: too few valid ranges.
     Reports the array's valid measurements and the aligned, unoccluded SNR vs range."""
-    snr = {d: snr_below(cfg, d) for d in (0.45, 0.55, 0.65, 0.8, *np.arange(0.3, 2.0, 0.01))}
-    d_lim = max([d for d, v in snr.items() if v >= cfg.rf.snr_threshold_db], default=0.0)
-    snr = {d: snr[d] for d in (0.45, 0.55, 0.65, 0.8)}
+    snr = {d: snr_below(cfg, d) for d in (0.45, 0.55, 0.65, 0.8)}
+    d_lim = reach_m(cfg)
     by_sc = ", ".join(
         f"{SCENARIOS[i]} {np.mean(arr['valid_measurements'][arr['scenario_id'] == i]):.1f}"
         for i in range(len(SCENARIOS))
@@ -212,9 +219,9 @@ def fig8_note(cfg: Any, suite: dict, t: dict) -> list[str]:
         else ""
     )
     rc = cfg.rf
-    # both legs at one range d: SNR = snr_ref - 20 n log10(d / ref) -> the threshold's d
-    reach = rc.ref_range_m * 10 ** ((rc.snr_ref_db - rc.snr_threshold_db) / (20 * rc.path_loss_exp))
-    d1 = np.linalg.norm(np.asarray(f13["hist_tx_m"])[:, 0] - np.asarray(f13["tag_pos_m"]), axis=-1)
+    reach = reach_m(cfg)
+    tool0 = np.asarray(f13["hist_tool_m"])[:, 0]
+    d1 = np.linalg.norm(tool0 - np.asarray(f13["tag_pos_m"]), axis=-1)
     return [
         f"Fig. 8 at 3 vantage points: {ours:.2f} cm against the paper's {float(ref):g} cm. Only "
         f"{all3.mean():.0%} of trials have a valid range at each of their first 3 points (the "
