@@ -196,43 +196,42 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
 
 def fig8_note(cfg: Any, suite: dict, t: dict) -> list[str]:
     """Why the error at 3 vantage points is far above the paper's (when it is, 2× or more):
-    how often the first 3 points all read the tag, and the error of the trials where they do."""
-    from rfusion_jax.eval.experiments import prefix_metrics
+    how often the first 3 points all read the tag (``t["fig8"]["first3"]``), the error of the
+    trials where they do, and how far the episode's first pose is against the link budget."""
     from rfusion_jax.eval.report import paper_results
 
-    f13 = suite["raw"].get("fixed13")
     ref = paper_results().get("fig8_vantage_points", {}).get("median_error_cm", {}).get("3")
-    if f13 is None or ref is None or not t.get("fig8") or len(t["fig8"]["n"]) < 6:
+    f8 = t.get("fig8") or {}
+    f3 = f8.get("first3")
+    if ref is None or f3 is None or len(f8["n"]) < 6:
         return []
-    ours = t["fig8"]["error_cm"][2]["median"]
+    ours = f8["error_cm"][2]["median"]
     if not ours >= 2.0 * float(ref):
         return []
-    valid = np.asarray(f13["hist_valid"], bool)
-    err = prefix_metrics(cfg, f13)["error_m"]
-    all3 = valid[:, :3].all(1)
-    clean = (
-        f" The {all3.sum()} trials whose first 3 points all read it reach a median of "
-        f"{np.median(err[all3, 2]) * 100:.2f} cm at 3 points (p90 "
-        f"{np.percentile(err[all3, 2], 90) * 100:.1f} cm: 3 ranges from close points, no spare "
-        "one to reject an outlier with)."
-        if all3.any()
+    clean = f3["all_valid_error_cm"]
+    clean_txt = (
+        f" The {clean['n']} trials whose first 3 points all read it reach a median of "
+        f"{clean['median']:.2f} cm at 3 points (p90 {clean['p90']:.1f} cm: 3 ranges from close "
+        "points, no spare one to reject an outlier with)."
+        if clean["n"]
         else ""
     )
     rc = cfg.rf
     reach = reach_m(cfg)
-    tool0 = np.asarray(f13["hist_tool_m"])[:, 0]
-    d1 = np.linalg.norm(tool0 - np.asarray(f13["tag_pos_m"]), axis=-1)
+    f13 = suite["raw"]["fixed13"]  # the first pose's distance to the tag vs the budget's reach
+    d1 = np.linalg.norm(np.asarray(f13["hist_tool_m"])[:, 0] - f13["tag_pos_m"], axis=-1)
+    v1, _, v3 = f3["valid_frac_by_point"]
     return [
         f"Fig. 8 at 3 vantage points: {ours:.2f} cm against the paper's {float(ref):g} cm. Only "
-        f"{all3.mean():.0%} of trials have a valid range at each of their first 3 points (the "
-        f"first reads the tag in {valid[:, 0].mean():.0%}, the third in "
-        f"{valid[:, 2].mean():.0%}): an episode starts from a random pose in the reachable box, "
-        f"a median {np.median(d1):.2f} m from the tag ({np.mean(d1 > reach):.0%} beyond the "
-        f"{reach:.2f} m at which an aligned, unoccluded tag falls to the "
+        f"{f3['all_valid_frac']:.0%} of trials have a valid range at each of their first 3 "
+        f"points (the first reads the tag in {v1:.0%}, the third in {v3:.0%}): an episode "
+        "starts from a random pose in the reachable box, a median "
+        f"{np.median(d1):.2f} m from the tag ({np.mean(d1 > reach):.0%} "
+        f"beyond the {reach:.2f} m at which an aligned, unoccluded tag falls to the "
         f"{rc.snr_threshold_db:g} dB threshold), and a far, misaligned or covered tag stays "
         "below it after the orientation module's turns; fewer than 3 ranges leave the position "
-        "undetermined." + clean + f" By 6 points the median is "
-        f"{t['fig8']['error_cm'][5]['median']:.2f} cm."
+        "undetermined." + clean_txt + f" By 6 points the median is "
+        f"{f8['error_cm'][5]['median']:.2f} cm."
     ]
 
 

@@ -56,6 +56,15 @@ def tables(suite: dict, cfg: Any) -> dict:
             "error_cm": [_stats(pm["error_m"][:, i], CM) for i in range(ns.size)],
             "travel_m": [_stats(pm["travel_m"][:, i]) for i in range(ns.size)],
         }
+        f13 = raw["fixed13"]
+        if ns.size >= 3 and "hist_valid" in f13:  # who reads the tag at the first 3 points
+            valid = np.asarray(f13["hist_valid"], bool)
+            all3 = valid[:, :3].all(1)
+            t["fig8"]["first3"] = {
+                "all_valid_frac": float(all3.mean()),
+                "valid_frac_by_point": [float(v) for v in valid[:, :3].mean(0)],
+                "all_valid_error_cm": _stats(pm["error_m"][all3, 2], CM),
+            }
         rows = {}
         rr = np.arange(pm["error_m"].shape[0])
         for k in cfg.eval.stop_counts:
