@@ -28,7 +28,7 @@ MAX_SIGMA_M = (0.0, 0.03, 0.02)  # the precision gate (fusion.stop_max_sigma_m);
 def main() -> None:
     from rfusion_jax.config import load_config
     from rfusion_jax.eval.experiments import prefix_metrics, stop_holds
-    from rfusion_jax.eval.report import load_raw
+    from rfusion_jax.eval.report import OFF_5CM_M, load_raw
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--report", default="reports/paper", help="a report folder with results.npz")
@@ -60,7 +60,7 @@ def main() -> None:
                     "p90_error_cm_xyz": [
                         float(np.percentile(ax[:, j], 90) * 100) for j in range(3)
                     ],
-                    "over_5cm_frac": float(np.mean(err > 0.05)),
+                    "over_5cm_frac": float(np.mean(err > OFF_5CM_M)),
                     "median_travel_m": float(np.median(trav)),
                     "travel_ratio_vs_array": float(np.median(trav) / array_travel),
                     "median_points": float(np.median(stop)),

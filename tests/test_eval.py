@@ -404,7 +404,6 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     # the trials whose first 3 points all read the tag from the raw 13-point run
     from rfusion_jax.eval.cli import fig8_note
 
-    t = json.loads((out / "tables.json").read_text())
     suite = {"raw": raw}
     t["fig8"]["error_cm"][2]["median"] = 100.0
     note = fig8_note(c, suite, t)

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from rfusion_jax.eval.report import OFF_5CM_M
 from rfusion_jax.world.sampling import SCENARIOS
 
 
@@ -146,7 +147,7 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
     failed = {c["check"] for c in ch if c["pass"] is False}
     rf = main.get("rfusion")
     if rf is not None and any(k.startswith(("median 3D", "p90 error")) for k in failed):
-        bad = rf["error_m"] > 0.05
+        bad = rf["error_m"] > OFF_5CM_M
         notes.append(
             f"Localization error above target: {bad.mean():.0%} of RFusion trials end more than "
             f"5 cm off (their mean valid ranges {rf['valid_measurements'][bad].mean():.1f} vs "
@@ -179,7 +180,7 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
             )
     if any(k.startswith("success") for k in failed) and "retrieval" in suite["raw"]:
         r = suite["raw"]["retrieval"]
-        far = rf["error_m"] > 0.05 if rf is not None else np.zeros_like(r["success"])
+        far = rf["error_m"] > OFF_5CM_M if rf is not None else np.zeros_like(r["success"])
         notes.append(
             f"Success below target: {r['aborted'].mean():.0%} of trials aborted (3 failed grasps "
             f"in a row), {(~r['success'] & ~r['aborted']).mean():.0%} ran out of picks; among "
@@ -259,7 +260,7 @@ def _geometry_note(t: dict, arr: dict | None) -> str:
     out = ""
     if arr is not None:
         e = np.asarray(arr["error_m"])
-        bad = e > 0.05
+        bad = e > OFF_5CM_M
         few = np.asarray(arr["valid_measurements"]) < 3
         out += (
             f" The 9-point array (55 × 40 cm) reaches a median of {np.median(e) * 100:.2f} cm "

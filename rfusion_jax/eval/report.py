@@ -159,6 +159,7 @@ def tables(suite: dict, cfg: Any) -> dict:
 
 
 TILT_BINS_DEG = (0.0, 30.0, 60.0, 90.0)  # the tag dipole's tilt from the table plane
+OFF_5CM_M = 0.05  # "more than 5 cm off": the error-tail threshold of the report's notes
 
 
 def tilt_tail(main: dict) -> dict:
@@ -173,7 +174,7 @@ def tilt_tail(main: dict) -> dict:
             continue
         ax = np.asarray(m["tag_axis"], np.float64)
         tilt = np.degrees(np.arcsin(np.clip(np.abs(ax[:, 2]) / np.linalg.norm(ax, axis=1), 0, 1)))
-        off = np.asarray(m["error_m"]) > 0.05
+        off = np.asarray(m["error_m"]) > OFF_5CM_M
         valid = np.asarray(m["valid_measurements"], np.float64)
         rows = {}
         for lo, hi in zip(TILT_BINS_DEG[:-1], TILT_BINS_DEG[1:], strict=True):
