@@ -356,6 +356,10 @@ def main(cfg: Any, args: Any) -> int:
         best = max(best, rate)
         figures["mjx_world_steps_per_s_best"] = best
         save(f"mjx b{b}: {rate:.4g} world-steps/s")
+    # what bounds the MJX rate (before validity: a call cut short by its limit keeps it)
+    if (os.environ.get("RFUSION_WORLD_PROFILE") or quick) and not levers_only:
+        figures.update(stage_profile(cell, fields, piles, batches[0]))
+        save("profile")
     # validity: MJX vs C from the same initial states, a full drop-and-settle in both at the
     # first batch size (its program is compiled already); it also gives the settle throughput
     # (up to VALIDITY_STEPS: at 800 steps most piles still creep, in both engines)
@@ -373,10 +377,6 @@ def main(cfg: Any, args: Any) -> int:
         extra["validity_worst_scenes"] = val.pop("worst_scenes")  # not a figure: lists
         figures.update({f"validity_{k}": v for k, v in val.items()})
         save("validity")
-    # what bounds the MJX rate
-    if (os.environ.get("RFUSION_WORLD_PROFILE") or quick) and not levers_only:
-        figures.update(stage_profile(cell, fields, piles, batches[0]))
-        save("profile")
     # levers: each setting's MJX rate at the smallest batch and its validity against the same
     # MuJoCo C reference as above (default solver, the same initial states and settle steps):
     # one compile each, and what a lever costs is measured against C as it should be settled
