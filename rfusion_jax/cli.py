@@ -52,6 +52,11 @@ COMMANDS: dict[str, _Cmd] = {
     ),
     "train": ("rfusion_jax.agents.train_cli", "train the DQN policy", _train_args),
     "eval": ("rfusion_jax.eval.cli", "run the paper's experiments, write a report", _no_args),
+    "run": (
+        "rfusion_jax.runtime.cli",
+        "run an exported policy on the MuJoCo digital twin (NumPy runtime, no JAX)",
+        lambda p: importlib.import_module("rfusion_jax.runtime.cli").add_args(p),
+    ),
     "sweep": (
         "rfusion_jax.agents.sweep_cli",
         "run a config sweep (vmapped variants, jobs, Ray)",

@@ -94,8 +94,8 @@ def run_trial(env, scene, rng: np.random.Generator, cfg) -> dict:
 
 @pytest.fixture(scope="module")
 def pile_trials(small_cfg, small_cell, small_bank, small_eval_bank):
+    from rfusion_jax.env.core import pick_scene
     from rfusion_jax.env.cpu_reference import CpuReferenceEnv
-    from rfusion_jax.env.retrieval import pick_scene
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)

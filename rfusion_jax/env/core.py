@@ -10,26 +10,30 @@ orientation module (measure at yaws ``yaw + k·rotation_step`` for k = 0..max_ro
 once, and keep the first valid one; none valid: move on with the last, invalid, measurement),
 the depth image at the final yaw, fusion, k-means, localization, features, the stop rule,
 then reward and per-episode metrics.
+
+``Scene`` and ``EnvData`` are NamedTuples: JAX treats them as pytrees without a registration,
+so this module imports no JAX and the NumPy runtime (``rfusion_jax.runtime``) steps the same
+``visit`` as the jitted env.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
-import flax.struct
 import numpy as np
 
 from rfusion_jax import fusion
-from rfusion_jax.geometry import camera_pose
+from rfusion_jax.config import ConfigError
+from rfusion_jax.geometry import camera_pose, over_workspace
 from rfusion_jax.sensors.rf import RangeDraws, measure
+from rfusion_jax.world.bank import world_tag_pose
 from rfusion_jax.world.objects import TAG_LENGTH_M, TAG_WIDTH_M
 from rfusion_jax.xp import at_set
 
 
-@flax.struct.dataclass
-class Scene:
+class Scene(NamedTuple):
     """One env's scene (gathered from the bank at reset; constant during an episode).
 
     obj_pos (N, 3) m, obj_quat (N, 4) wxyz, active (N,) bool, obj_radius_m (N,) bounding
@@ -50,9 +54,11 @@ class Scene:
     scenario: Any
     pile_top_m: Any
 
+    def replace(self, **changes: Any) -> Scene:
+        return self._replace(**changes)
 
-@flax.struct.dataclass
-class EnvData:
+
+class EnvData(NamedTuple):
     """Everything an episode carries besides the observation. T = env.max_vantage_points.
 
     key: PRNG key (JAX env; split every step) or a placeholder (CPU reference).
@@ -83,6 +89,9 @@ class EnvData:
     estimate_m: Any
     estimate_ok: Any
     n_distinct: Any
+
+    def replace(self, **changes: Any) -> EnvData:
+        return self._replace(**changes)
 
 
 METRIC_NAMES = (
@@ -204,15 +213,49 @@ def visit(
     ``allow_stop`` gates the stop rule; ``force_stop`` ends the episode after this point.
     Returns (data, obs (F,), reward (), done (), metrics dict of () float32).
     """
+    pos = xp.asarray(target_pos_m, dtype=xp.float32)
+    tx, rx, rng, valid, _, yaw, k_rot = sense_rf(
+        cfg, data.scene, pos, data.tool_yaw_rad, rf_draws, xp
+    )
+    depth = render(cam_noise, data.scene, pos, yaw)
+    data, obs, done = assimilate(
+        cfg, data, pos, yaw, k_rot, tx, rx, rng, valid, depth, km_draws, xp, allow_stop, force_stop
+    )
+    reward, metrics = outcome(cfg, data, done, xp)
+    return data, obs, reward, done, metrics
+
+
+def assimilate(
+    cfg: Any,
+    data: EnvData,
+    pos_m: Any,
+    yaw_rad: Any,
+    rotations: Any,
+    tx_m: Any,
+    rx_m: Any,
+    range_m: Any,
+    valid: Any,
+    depth: Any,
+    km_draws: Any,
+    xp: Any,
+    allow_stop: Any = True,
+    force_stop: Any = False,
+) -> tuple:
+    """Everything a vantage point does after sensing, on measurements from any source (the
+    simulated sensors of :func:`visit`, or a robot's radios and camera in the runtime).
+
+    pos_m (3,) tool position and yaw_rad () final yaw where the measurement and the depth image
+    (H, W) were taken; rotations () orientation-module rotations it took; tx_m, rx_m (3,),
+    range_m (), valid () the RF measurement; km_draws (k,) k-means uniforms. ``data.scene`` is
+    not read. Returns (data, obs (F,), done ()).
+    """
     ec, f32 = cfg.env, xp.float32
     t_cap = int(ec.max_vantage_points)
-    scene = data.scene
-    pos = xp.asarray(target_pos_m, dtype=f32)
+    pos, yaw, k_rot = xp.asarray(pos_m, dtype=f32), xp.asarray(yaw_rad, dtype=f32), rotations
+    tx, rx, rng = xp.asarray(tx_m, dtype=f32), xp.asarray(rx_m, dtype=f32), range_m
     travel = data.travel_m + xp.where(
         data.n_vantage > 0, xp.sqrt(xp.sum((pos - data.tool_pos_m) ** 2)), f32(0.0)
     )
-    tx, rx, rng, valid, _, yaw, k_rot = sense_rf(cfg, scene, pos, data.tool_yaw_rad, rf_draws, xp)
-    depth = render(cam_noise, scene, pos, yaw)
     cam_pos, cam_rot = camera_pose(pos, yaw, cfg.tool, xp)
     fstate = fusion.fuse(data.fusion, depth, cam_pos, cam_rot, tx, rx, rng, valid, cfg)
     i = xp.minimum(data.n_vantage, t_cap - 1)
@@ -272,8 +315,7 @@ def visit(
         estimate_ok=est.ok,
         n_distinct=xp.astype(n_distinct, xp.int32),
     )
-    reward, metrics = outcome(cfg, data, done, xp)
-    return data, obs, reward, done, metrics
+    return data, obs, done
 
 
 def grasp_point(cfg: Any, estimate_m: Any, xp: Any) -> Any:
@@ -340,6 +382,74 @@ def scene_tops(
     return np.where(np.isfinite(top), top, float(cell.table_height_m)).astype(np.float32)
 
 
+def bank_tables(cfg: Any, bank: Any, cell: Any) -> dict:
+    """Per-scene arrays the env gathers from at reset (NumPy, computed once per bank)."""
+    from rfusion_jax.world.settle_c import slot_radius
+
+    if bank.n_slots != cfg.world.n_slots:
+        raise ConfigError(
+            f"the pile bank has {bank.n_slots} slots but world.n_slots="
+            f"{cfg.world.n_slots}; use the bank's config or rebuild the bank"
+        )
+    if bank.geom_size.shape[1] != cell.n_geoms:
+        raise ConfigError(
+            f"the pile bank has {bank.geom_size.shape[1]} geoms per scene, the "
+            f"cell {cell.n_geoms}: it was built for another world config"
+        )
+    if bank.n_scenes < 1 or not np.any(bank.active, axis=1).all():
+        raise ConfigError("every scene of the pile bank needs at least one active object")
+    return {
+        "obj_pos": bank.obj_pos.astype(np.float32),
+        "obj_quat": bank.obj_quat.astype(np.float32),
+        "active": bank.active.astype(bool),
+        "obj_radius_m": slot_radius(cell, bank.obj_scale).astype(np.float32),
+        "geom_size": bank.geom_size.astype(np.float32),
+        "tag_pos_local": bank.tag_pos_local.astype(np.float32),
+        "tag_axis_local": bank.tag_axis_local.astype(np.float32),
+        "tag_width_local": bank.tag_width_local.astype(np.float32),
+        "target": bank.target.astype(np.int32),
+        "scenario": bank.scenario.astype(np.int32),
+        "pile_top_m": scene_tops(cell, bank.obj_pos, bank.obj_quat, bank.geom_size, bank.active),
+        "targetable": targetable(cfg, bank),
+    }
+
+
+def targetable(cfg: Any, bank: Any) -> np.ndarray:
+    """(S, N) bool: active objects whose tag lies over the workspace footprint (an object that
+    rolled off the workspace in settling cannot be localized by fusion, whose grid spans the
+    workspace). A scene with none keeps all active objects."""
+    tag, _, _ = world_tag_pose(
+        bank.obj_pos, bank.obj_quat, bank.tag_pos_local, bank.tag_axis_local, bank.tag_width_local
+    )
+    ok = bank.active.astype(bool) & over_workspace(cfg.world, tag)
+    return np.where(ok.any(axis=1, keepdims=True), ok, bank.active.astype(bool))
+
+
+def pick_scene(tables: dict, idx: Any, target: Any, xp: Any) -> Scene:
+    """The Scene of bank scene ``idx`` with tagged slot ``target`` (Array API)."""
+    g = {k: v[idx] for k, v in tables.items()}
+    tp, ta, tw = world_tag_pose(
+        g["obj_pos"][target],
+        g["obj_quat"][target],
+        g["tag_pos_local"][target],
+        g["tag_axis_local"][target],
+        g["tag_width_local"][target],
+    )
+    return Scene(
+        obj_pos=g["obj_pos"],
+        obj_quat=g["obj_quat"],
+        active=g["active"],
+        obj_radius_m=g["obj_radius_m"],
+        geom_size=g["geom_size"],
+        target=xp.astype(xp.asarray(target), xp.int32),
+        tag_pos_m=tp,
+        tag_axis=ta,
+        tag_width_axis=tw,
+        scenario=g["scenario"],
+        pile_top_m=g["pile_top_m"],
+    )
+
+
 __all__ = [
     "Scene",
     "EnvData",
@@ -349,7 +459,11 @@ __all__ = [
     "orientation_yaws",
     "sense_rf",
     "visit",
+    "assimilate",
     "grasp_point",
     "outcome",
     "scene_tops",
+    "bank_tables",
+    "targetable",
+    "pick_scene",
 ]

@@ -64,7 +64,7 @@ class CpuReferenceEnv:
     """The retrieval env on MuJoCo C + NumPy, for the benchmark ratio and parity tests."""
 
     def __init__(self, cfg: Any, bank: Any, cell: Any = None, n_threads: int | None = None):
-        from rfusion_jax.env.retrieval import bank_tables
+        from rfusion_jax.env.core import bank_tables
         from rfusion_jax.world.scene import build_cell
 
         self.cfg = cfg
@@ -220,7 +220,7 @@ class CpuReferenceEnv:
 
     def reset(self, rng: np.random.Generator) -> tuple:
         """A fresh episode (random scene, target and initial pose), like the JAX env."""
-        from rfusion_jax.env.retrieval import pick_scene
+        from rfusion_jax.env.core import pick_scene
 
         idx = int(rng.integers(self.n_scenes))
         fixed = int(self.tables["target"][idx])

@@ -35,11 +35,9 @@ from rfusion_jax.env.actions import (
     num_actions,
     tool_box,
 )
-from rfusion_jax.env.core import EnvData, Scene, empty_data, scene_tops, visit
-from rfusion_jax.geometry import over_workspace
+from rfusion_jax.env.core import EnvData, Scene, bank_tables, empty_data, pick_scene, visit
 from rfusion_jax.sensors.camera import geoms_from_cell, make_camera
 from rfusion_jax.sensors.rf import draw_noise
-from rfusion_jax.world.bank import world_tag_pose
 from rfusion_jax.world.scene import geom_poses
 
 
@@ -53,49 +51,6 @@ class State:
     info: dict
 
 
-def bank_tables(cfg: Any, bank: Any, cell: Any) -> dict:
-    """Per-scene arrays the env gathers from at reset (NumPy, computed once per bank)."""
-    from rfusion_jax.world.settle_c import slot_radius
-
-    if bank.n_slots != cfg.world.n_slots:
-        raise ConfigError(
-            f"the pile bank has {bank.n_slots} slots but world.n_slots="
-            f"{cfg.world.n_slots}; use the bank's config or rebuild the bank"
-        )
-    if bank.geom_size.shape[1] != cell.n_geoms:
-        raise ConfigError(
-            f"the pile bank has {bank.geom_size.shape[1]} geoms per scene, the "
-            f"cell {cell.n_geoms}: it was built for another world config"
-        )
-    if bank.n_scenes < 1 or not np.any(bank.active, axis=1).all():
-        raise ConfigError("every scene of the pile bank needs at least one active object")
-    return {
-        "obj_pos": bank.obj_pos.astype(np.float32),
-        "obj_quat": bank.obj_quat.astype(np.float32),
-        "active": bank.active.astype(bool),
-        "obj_radius_m": slot_radius(cell, bank.obj_scale).astype(np.float32),
-        "geom_size": bank.geom_size.astype(np.float32),
-        "tag_pos_local": bank.tag_pos_local.astype(np.float32),
-        "tag_axis_local": bank.tag_axis_local.astype(np.float32),
-        "tag_width_local": bank.tag_width_local.astype(np.float32),
-        "target": bank.target.astype(np.int32),
-        "scenario": bank.scenario.astype(np.int32),
-        "pile_top_m": scene_tops(cell, bank.obj_pos, bank.obj_quat, bank.geom_size, bank.active),
-        "targetable": targetable(cfg, bank),
-    }
-
-
-def targetable(cfg: Any, bank: Any) -> np.ndarray:
-    """(S, N) bool: active objects whose tag lies over the workspace footprint (an object that
-    rolled off the workspace in settling cannot be localized by fusion, whose grid spans the
-    workspace). A scene with none keeps all active objects."""
-    tag, _, _ = world_tag_pose(
-        bank.obj_pos, bank.obj_quat, bank.tag_pos_local, bank.tag_axis_local, bank.tag_width_local
-    )
-    ok = bank.active.astype(bool) & over_workspace(cfg.world, tag)
-    return np.where(ok.any(axis=1, keepdims=True), ok, bank.active.astype(bool))
-
-
 def visit_draws(cfg: Any, key: jax.Array) -> tuple:
     """The random inputs of one vantage point from the episode key: (next key, RF draws
     (K + 1,) for the orientation module's yaws, k-means uniforms (k,), camera-noise key).
@@ -104,31 +59,6 @@ def visit_draws(cfg: Any, key: jax.Array) -> tuple:
     rf_draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
     km = jax.random.uniform(k_km, (int(cfg.fusion.n_clusters),))
     return key, rf_draws, km, k_cam
-
-
-def pick_scene(tables: dict, idx: Any, target: Any, xp: Any) -> Scene:
-    """The Scene of bank scene ``idx`` with tagged slot ``target`` (Array API)."""
-    g = {k: v[idx] for k, v in tables.items()}
-    tp, ta, tw = world_tag_pose(
-        g["obj_pos"][target],
-        g["obj_quat"][target],
-        g["tag_pos_local"][target],
-        g["tag_axis_local"][target],
-        g["tag_width_local"][target],
-    )
-    return Scene(
-        obj_pos=g["obj_pos"],
-        obj_quat=g["obj_quat"],
-        active=g["active"],
-        obj_radius_m=g["obj_radius_m"],
-        geom_size=g["geom_size"],
-        target=xp.astype(xp.asarray(target), xp.int32),
-        tag_pos_m=tp,
-        tag_axis=ta,
-        tag_width_axis=tw,
-        scenario=g["scenario"],
-        pile_top_m=g["pile_top_m"],
-    )
 
 
 class RetrievalEnv:

@@ -95,7 +95,7 @@ def take_keys(keys: jax.Array, rows: np.ndarray) -> jax.Array:
 
 
 def _tables(ctx: Context, bank: PileBank) -> dict:
-    from rfusion_jax.env.retrieval import bank_tables
+    from rfusion_jax.env.core import bank_tables
 
     return bank_tables(ctx.cfg, bank, ctx.cell)
 

@@ -213,9 +213,9 @@ def act(
 
 def gather_scenes(tables: dict, idx: np.ndarray, target: np.ndarray) -> Any:
     """A batch (B,) of env ``Scene``s (NumPy leaves) of bank-table rows ``idx`` with tagged
-    slots ``target`` (B,) (``env.retrieval.bank_tables`` of any bank): the env's own
-    :func:`~rfusion_jax.env.retrieval.pick_scene`, row by row, stacked."""
-    from rfusion_jax.env.retrieval import pick_scene
+    slots ``target`` (B,) (``env.core.bank_tables`` of any bank): the env's own
+    :func:`~rfusion_jax.env.core.pick_scene`, row by row, stacked."""
+    from rfusion_jax.env.core import pick_scene
 
     rows = [
         pick_scene(tables, int(i), int(t), np)

@@ -118,7 +118,7 @@ def retrieve(
     """
     import jax
 
-    from rfusion_jax.env.retrieval import bank_tables
+    from rfusion_jax.env.core import bank_tables
 
     ec = cfg.eval
     b = bank.n_scenes

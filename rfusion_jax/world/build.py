@@ -226,7 +226,7 @@ def _eval_batch(
     """Settle evaluation scenes; resample those whose LOS/NLOS property fails or whose target
     tag rolled off the workspace footprint in settling (the action space and the fusion grid
     span the workspace, so such a target could be neither reached nor localized; training
-    draws its targets the same way, ``env.retrieval.targetable``)."""
+    draws its targets the same way, ``env.core.targetable``)."""
     from rfusion_jax.world.nlos import target_visibility
 
     out: dict | None = None

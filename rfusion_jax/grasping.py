@@ -1,0 +1,124 @@
+"""RF-attention grasp choice from depth alone (§5), Array API: the evaluation's jitted grasp
+(``eval/grasp.py``) and the NumPy runtime (``runtime/loop.py``) choose the same grasp.
+
+Every pixel gets an analytic quality computed from **depth only** (a real camera gives no
+segmentation, and no pretrained GG-CNN is available here):
+
+* *clearance*: the pixel's surface stands above the surface under both fingers (±``eval.
+  finger_half_open_m`` across the pixel, at four closing angles; the best angle wins), scaled
+  by ``eval.grasp_clearance_m`` and clipped to 1 — something the fingers can close around;
+* *flatness*: exp(−(height range of the 3 × 3 neighbourhood) / ``eval.grasp_flat_m``) — a
+  suction-free parallel gripper wants a locally smooth top, not an edge.
+
+The attention mask (§6.3) keeps the pixels whose world point lies within ``eval.
+mask_radius_m`` (a radius, DESIGN) of the estimate in x-y; the best-quality pixel in the mask
+is the grasp. No JAX import here.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from rfusion_jax import fusion
+from rfusion_jax.geometry import intrinsics_of
+from rfusion_jax.xp import xp_of
+
+
+class Grasp(NamedTuple):
+    """The chosen grasp: ``pixel`` () int flat index into the image (valid iff ``mask_px`` >
+    0), ``quality`` () in [0, 1], ``grasp_m`` (3,) its world point (the estimate when the mask
+    is empty), ``mask_px`` () pixels in the attention mask."""
+
+    pixel: Any
+    quality: Any
+    grasp_m: Any
+    mask_px: Any
+
+
+def finger_offset_px(cfg: Any) -> int:
+    """Finger offset (pixels) at the nominal grasp-view range (pile clearance + pregrasp): a
+    static shift, so the quality map is a few shifted copies of the height image."""
+    fx, _, _, _ = intrinsics_of(cfg.camera)
+    nominal_m = float(cfg.env.pile_clearance_m) + float(cfg.env.pregrasp_height_m)
+    return max(1, int(round(float(cfg.eval.finger_half_open_m) * fx / nominal_m)))
+
+
+def _shift(xp: Any, a: Any, di: int, dj: int) -> Any:
+    """``a`` (H, W) shifted so out[i, j] = a[i + di, j + dj], edges replicated."""
+    p = max(abs(di), abs(dj))
+    ap = xp.pad(a, p, mode="edge")
+    h, w = a.shape
+    return ap[p + di : p + di + h, p + dj : p + dj + w]
+
+
+def grasp_quality(
+    height_m: Any, valid: Any, offset_px: int, clearance_m: float, flat_m: float
+) -> Any:
+    """Depth-only grasp quality (H, W) in [0, 1] from a height image (H, W) m (world z of
+    each pixel's surface point) and its valid mask (H, W); missing pixels score 0."""
+    xp = xp_of(height_m, valid)
+    z = xp.where(valid, height_m, 0.0)
+    o, od = offset_px, max(1, int(round(offset_px / math.sqrt(2.0))))
+    best = xp.zeros_like(z)
+    for di, dj in ((0, o), (o, 0), (od, od), (od, -od)):
+        zp, zm = _shift(xp, z, di, dj), _shift(xp, z, -di, -dj)
+        vp, vm = _shift(xp, valid, di, dj), _shift(xp, valid, -di, -dj)
+        side = xp.maximum(xp.where(vp, zp, z), xp.where(vm, zm, z))
+        clear = xp.clip((z - side) / clearance_m, 0.0, 1.0) * (vp & vm)
+        best = xp.maximum(best, clear)
+    nb = xp.stack(
+        [
+            xp.where(_shift(xp, valid, a, b), _shift(xp, z, a, b), z)
+            for a in (-1, 0, 1)
+            for b in (-1, 0, 1)
+        ]
+    )
+    rng = xp.max(nb, axis=0) - xp.min(nb, axis=0)
+    return xp.where(valid, best * xp.exp(-rng / flat_m), 0.0)
+
+
+def choose_grasp(cfg: Any, depth: Any, cam_pos: Any, cam_rot: Any, estimate_m: Any) -> Grasp:
+    """The best-quality pixel of the depth image (H, W) taken from ``cam_pos``/``cam_rot``
+    inside the attention mask around ``estimate_m`` (3,)."""
+    xp = xp_of(depth, cam_pos, cam_rot, estimate_m)
+    ec = cfg.eval
+    h, w = int(cfg.camera.height), int(cfg.camera.width)
+    pts, ok = fusion.backproject(depth, cam_pos, cam_rot, cfg)
+    q = xp.reshape(
+        grasp_quality(
+            xp.reshape(pts[:, 2], (h, w)),
+            xp.reshape(ok, (h, w)),
+            finger_offset_px(cfg),
+            float(ec.grasp_clearance_m),
+            float(ec.grasp_flat_m),
+        ),
+        (-1,),
+    )
+    in_mask = ok & (
+        xp.sum((pts[:, :2] - estimate_m[:2]) ** 2, axis=-1) <= float(ec.mask_radius_m) ** 2
+    )
+    i = xp.argmax(xp.where(in_mask, q, -1.0))
+    any_px = xp.any(in_mask)
+    return Grasp(
+        pixel=i,
+        quality=xp.where(any_px, q[i], 0.0),
+        grasp_m=xp.where(any_px, pts[i], estimate_m),
+        mask_px=xp.sum(xp.astype(in_mask, xp.int32)),
+    )
+
+
+def fail_probability(quality: Any, cfg: Any) -> np.ndarray:
+    """Chance (...,) that a grasp of quality ``quality`` (...,) in [0, 1] holds nothing:
+    ``fail_min + (fail_max - fail_min) * (1 - quality) ** fail_power`` (``eval.grasp_*``)."""
+    ec = cfg.eval
+    q = np.clip(np.asarray(quality, np.float64), 0.0, 1.0)
+    return (
+        ec.grasp_fail_min
+        + (ec.grasp_fail_max - ec.grasp_fail_min) * (1.0 - q) ** ec.grasp_fail_power
+    )
+
+
+__all__ = ["Grasp", "finger_offset_px", "grasp_quality", "choose_grasp", "fail_probability"]

@@ -1,0 +1,171 @@
+"""The MuJoCo digital twin of the cell: one settled pile scene behind the runtime's Protocols.
+
+* **Arm**: kinematic tool moves (the poses are clipped to reach by the loop; the twin checks
+  them against the reachable box and refuses one outside it).
+* **DepthCamera**: MuJoCo C ``mj_multiRay`` through the CPU reference's renderer, with the
+  D415 noise model (``camera.noise``).
+* **Ranger**: the RF model of ``sensors/rf.py`` (round trip, calibrated noise, polarization,
+  occlusion) on NumPy draws, for the target tag at the current tool pose.
+* **Gripper**: the grasp closes on the topmost object under the grasp point (a vertical ray);
+  it holds nothing when it closed on the table or the quality-dependent failure draw of
+  ``grasping.fail_probability`` says so. A held item lifts with the tool; ``set_aside`` parks
+  it and re-settles the rest of the pile with MuJoCo C (``world.build.declutter``): the target
+  may move.
+
+No JAX import (the CPU reference, the fusion and the RF code are NumPy / Array API).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from rfusion_jax.env.actions import tool_box
+from rfusion_jax.env.core import bank_tables, pick_scene
+from rfusion_jax.env.cpu_reference import CpuReferenceEnv
+from rfusion_jax.grasping import fail_probability
+from rfusion_jax.runtime.backends import FINGERTIP_M, RangeReading
+from rfusion_jax.sensors.rf import draw_noise, measure
+from rfusion_jax.world.scene import GEOM_GROUP_OBJECTS
+
+
+class Twin:
+    """One scene (row ``scene`` of ``bank``, tagged slot ``target``: the bank's, or a random
+    targetable one) as an ``Arm``, ``DepthCamera``, ``Ranger`` and ``Gripper`` at once."""
+
+    def __init__(
+        self,
+        cfg: Any,
+        bank: Any,
+        scene: int = 0,
+        target: int | None = None,
+        seed: int = 0,
+        cell: Any = None,
+        start_m: Any = None,
+    ):
+        self.cfg = cfg
+        self.rng = np.random.default_rng([int(seed), 0x7A11])
+        self.bank = bank.take(np.array([int(scene)]))
+        self.ref = CpuReferenceEnv(cfg, self.bank, cell, n_threads=1)
+        self.cell = self.ref.cell
+        tables = bank_tables(cfg, self.bank, self.cell)
+        fixed = int(tables["target"][0])
+        if target is None:
+            choices = np.flatnonzero(tables["targetable"][0])
+            target = fixed if fixed >= 0 else int(self.rng.choice(choices))
+        self.target = int(target)
+        self.scene = pick_scene(tables, 0, self.target, np)
+        lo, hi = tool_box(cfg)
+        self.pos = np.asarray((lo + hi) / 2 if start_m is None else start_m, np.float32)
+        self.yaw = 0.0
+        self.held: int | None = None  # slot in the gripper
+        self._lift = np.zeros(3, np.float32)  # how far the held item moved with the tool
+        self.moves = 0
+        self.set_aside_targets: list[bool] = []  # per set-aside item: was it the target?
+
+    # ------------------------------------------------------------------------ Arm
+    def pose(self) -> tuple[np.ndarray, float]:
+        return self.pos.copy(), float(self.yaw)
+
+    def move_to(self, pos_m: Any, yaw_rad: float) -> None:
+        pos = np.asarray(pos_m, np.float32)
+        lo, hi = tool_box(self.cfg)
+        if np.any(pos < lo - 1e-4) or np.any(pos > hi + 1e-4):
+            raise ValueError(f"tool target {pos.round(3).tolist()} is outside the reachable box")
+        if self.held is not None:
+            self._lift = self._lift + (pos - self.pos)
+        self.pos, self.yaw = pos, float(yaw_rad)
+        self.moves += 1
+
+    # ---------------------------------------------------------------- DepthCamera
+    def depth(self) -> np.ndarray:
+        return self.ref.render(self.rng, self._visible_scene(), self.pos, np.float32(self.yaw))
+
+    def _visible_scene(self) -> Any:
+        """The scene as the camera sees it: a held item hangs below the tool, so it leaves
+        the pile (it is drawn nowhere; the camera looks past the fingers)."""
+        if self.held is None:
+            return self.scene
+        active = np.array(self.scene.active, copy=True)
+        active[self.held] = False
+        return self.scene.replace(active=active)
+
+    # --------------------------------------------------------------------- Ranger
+    def tag_m(self) -> np.ndarray:
+        """The target tag's center now (it moves with the gripper while held)."""
+        tag = np.asarray(self.scene.tag_pos_m, np.float32)
+        return tag + self._lift if self.held == self.target else tag
+
+    def measure(self) -> RangeReading:
+        s = self._visible_scene()
+        active = np.array(s.active, copy=True)
+        active[self.target] = True  # the tag's own object never blocks it
+        m = measure(
+            self.tag_m()[None],
+            np.asarray(self.scene.tag_axis)[None],
+            self.pos[None],
+            np.array([self.yaw], np.float32),
+            np.asarray(s.obj_pos)[None],
+            np.asarray(s.obj_radius_m)[None],
+            active[None],
+            np.array([self.target]),
+            draw_noise(self.rng, (1,), self.cfg),
+            self.cfg,
+        )
+        return RangeReading(
+            np.asarray(m.tx_m[0], np.float32),
+            np.asarray(m.rx_m[0], np.float32),
+            np.float32(m.range_m[0]),
+            float(m.snr_db[0]),
+            bool(m.valid[0]),
+        )
+
+    # -------------------------------------------------------------------- Gripper
+    def slot_under(self, point_m: Any) -> int:
+        """Slot of the topmost object whose surface a vertical ray through ``point_m`` meets
+        first (-1: the table or nothing)."""
+        m, d = self.ref._mj().model, self.ref._mj().data
+        self.ref._write_scene(m, d, self._visible_scene())
+        group = np.zeros(6, np.uint8)
+        group[GEOM_GROUP_OBJECTS] = 1
+        geom = np.zeros(1, np.int32)
+        start = np.array([point_m[0], point_m[1], self.pos[2] + 0.5], np.float64)
+        dist = mujoco.mj_ray(m, d, start, np.array([0.0, 0.0, -1.0]), group, 1, -1, geom)
+        if dist < 0 or geom[0] < 0:
+            return -1
+        return int(self.cell.geom_slot[geom[0]])
+
+    def pick(self, grasp: Any, lift_to_m: Any) -> bool:
+        if self.held is not None:
+            raise RuntimeError("the gripper already holds an item: set it aside first")
+        g = np.asarray(grasp.grasp_m, np.float32)
+        # the descent: fingertips at the grasp point (below the vantage-point box; contact
+        # with the pile is not simulated)
+        self.pos = np.array([g[0], g[1], g[2] + FINGERTIP_M], np.float32)
+        self.moves += 1
+        slot = self.slot_under(g)
+        fails = self.rng.uniform() < float(fail_probability(float(grasp.quality), self.cfg))
+        if slot >= 0 and not fails:
+            self.held, self._lift = slot, np.zeros(3, np.float32)
+        self.move_to(lift_to_m, self.yaw)
+        return self.held is not None
+
+    def set_aside(self) -> None:
+        if self.held is None:
+            return
+        from rfusion_jax.world.build import declutter
+
+        slot, self.held, self._lift = self.held, None, np.zeros(3, np.float32)
+        self.set_aside_targets.append(slot == self.target)
+        if slot == self.target:  # retrieved: the item leaves the cell with its tag
+            active = np.array(self.scene.active, copy=True)
+            active[slot] = False
+            self.scene = self.scene.replace(active=active)
+            return
+        self.bank = declutter(self.cfg, self.bank, [0], [slot], cell=self.cell, backend="mujoco_c")
+        self.scene = pick_scene(bank_tables(self.cfg, self.bank, self.cell), 0, self.target, np)
+
+
+__all__ = ["Twin"]

@@ -1,0 +1,175 @@
+"""``rfusion run``: an exported policy on the MuJoCo digital twin, with the NumPy runtime.
+
+``rfusion run --policy runs/default/policy.npz [--bank FILE] [--trials N] [--out DIR]``
+
+The config is the policy's own (from its metadata), with the command line's dotted overrides
+on top; the scenes are the evaluation bank beside the policy (``bank-eval.npz``, which
+``rfusion train`` writes) unless ``--bank`` names another. Each trial takes one scene of the
+bank (in order), a random start pose and runs :func:`rfusion_jax.runtime.loop.retrieve`.
+The output folder gets ``log.jsonl`` (every vantage point, grasp and RFID check),
+``summary.json`` (per-trial results and totals, with the config) and ``paths.png``. No JAX
+import anywhere on this path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rfusion_jax.common import artifact_meta, atomic_write, progress
+from rfusion_jax.config import ConfigError, load_config
+
+
+def add_args(p: Any) -> None:
+    p.add_argument("--policy", default="runs/default/policy.npz", help="exported policy (.npz)")
+    p.add_argument("--bank", default=None, help="pile bank (default: bank-eval.npz beside it)")
+    p.add_argument("--trials", type=int, default=4, help="retrievals to run (one per scene)")
+    p.add_argument("--seed", type=int, default=0, help="start poses and sensor noise")
+    p.add_argument("--out", default=None, help="output folder (default: <policy dir>/runtime)")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray) or isinstance(x, np.generic):
+        return x.tolist()
+    return x
+
+
+def plot_paths(twins: list, results: list, path: Path) -> None:
+    """Top view of the first trials: the vantage points in order (one line per localization),
+    the estimates (x) and the true tag (*), over the objects at the start."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rfusion_jax.geometry import workspace_bounds
+
+    n = min(len(results), 8)  # the first 8 trials, 4 to a row
+    cols = min(n, 4)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.4 * rows), squeeze=False)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    for ax, tw, res in zip(axes.ravel()[:n], twins[:n], results[:n], strict=True):
+        lo, hi = workspace_bounds(tw.cfg.world)
+        ax.add_patch(plt.Rectangle(lo[:2], *(hi - lo)[:2], fill=False, ls="--", color="0.6"))
+        s = tw.scene_at_start
+        act = np.asarray(s.active, bool)
+        ax.scatter(*np.asarray(s.obj_pos)[act, :2].T, s=8, c="0.75", label="objects")
+        for loc in res["localizations"]:
+            p = loc["path_m"]
+            ax.plot(p[:, 0], p[:, 1], "-o", ms=3, lw=1)
+            ax.plot(*loc["estimate_m"][:2], "x", c="C3", ms=8, mew=2)
+        ax.plot(*np.asarray(s.tag_pos_m)[:2], "*", c="k", ms=10, label="tag")
+        loc = res["localizations"][0]
+        ax.set_title(
+            f"{res['outcome']}: {loc['vantage_points']} VP, {100 * res['error_m']:.1f} cm",
+            fontsize=9,
+        )
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("y (m)")
+    axes[0, 0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(cfg: Any, args: Any) -> int:
+    from rfusion_jax.env.core import tag_offset
+    from rfusion_jax.runtime.backends.sim import Twin
+    from rfusion_jax.runtime.loop import retrieve
+    from rfusion_jax.runtime.policy import load_policy
+    from rfusion_jax.world.bank import load_bank
+
+    policy = load_policy(args.policy)
+    if "config" not in policy.meta:
+        raise ConfigError(f"{args.policy} carries no config: re-export it with `rfusion train`")
+    cfg = load_config(data=policy.meta["config"], overrides=list(args.overrides or []))
+    cfg = cfg.replace(world=dataclasses.replace(cfg.world, backend="mujoco_c"))
+    bank_path = Path(args.bank) if args.bank else Path(args.policy).parent / "bank-eval.npz"
+    if not bank_path.exists():
+        raise FileNotFoundError(
+            f"no pile bank at {bank_path}: pass --bank, or build one with `rfusion scenes --eval`"
+        )
+    bank, _ = load_bank(bank_path, cfg)
+    out = Path(args.out) if args.out else Path(args.policy).parent / "runtime"
+    out.mkdir(parents=True, exist_ok=True)
+    events: list[str] = []
+    twins, results = [], []
+    rng = np.random.default_rng([int(args.seed), 0xC0DE])
+    from rfusion_jax.env.actions import tool_box
+
+    lo, hi = tool_box(cfg)
+    for t in progress(range(int(args.trials)), total=int(args.trials), desc="retrieve"):
+        start = (lo + rng.random(3) * (hi - lo)).astype(np.float32)
+        tw = Twin(cfg, bank, scene=t % bank.n_scenes, seed=int(args.seed) * 1000 + t, start_m=start)
+        tw.scene_at_start = tw.scene
+        log = lambda e, t=t: events.append(json.dumps(_jsonable({"trial": t, **e})))  # noqa: E731
+        res = retrieve(cfg, policy, tw, seed=int(args.seed) * 1000 + t, log=log)
+        s = tw.scene_at_start
+        est = res["localizations"][0]["estimate_m"]
+        off = tag_offset(est, s.tag_pos_m, s.tag_axis, s.tag_width_axis, np)
+        res["error_m"] = float(np.linalg.norm(off))
+        # the twin knows what each set-aside item was: how often the RFID check was right
+        checks = [json.loads(e) for e in events if '"rfid_check"' in e]
+        judged = [c["target"] for c in checks if c["trial"] == t]
+        res["rfid_checks_right"] = int(
+            sum(j == truth for j, truth in zip(judged, tw.set_aside_targets, strict=True))
+        )
+        res["rfid_checks"] = len(judged)
+        twins.append(tw)
+        results.append(res)
+    atomic_write(out / "log.jsonl", "\n".join(events) + "\n")
+    rows = [
+        {
+            "trial": i,
+            "scenario": int(tw.scene_at_start.scenario),
+            "outcome": r["outcome"],
+            "error_m": r["error_m"],
+            "vantage_points": r["localizations"][0]["vantage_points"],
+            "travel_m": r["localizations"][0]["travel_m"],
+            "picks": r["picks"],
+            "failed_grasps": r["failed_grasps"],
+            "relocalizations": r["relocalizations"],
+            "rfid_checks": r["rfid_checks"],
+            "rfid_checks_right": r["rfid_checks_right"],
+            "wall_s": r["wall_s"],
+        }
+        for i, (tw, r) in enumerate(zip(twins, results, strict=True))
+    ]
+    summary = artifact_meta(
+        cfg,
+        policy=str(args.policy),
+        bank=str(bank_path),
+        backend="twin",
+        trials=rows,
+        success_rate=float(np.mean([r["outcome"] == "success" for r in rows])),
+        median_error_m=float(np.median([r["error_m"] for r in rows])),
+        rfid_check_accuracy=float(
+            sum(r["rfid_checks_right"] for r in rows) / max(1, sum(r["rfid_checks"] for r in rows))
+        ),
+    )
+    atomic_write(out / "summary.json", json.dumps(_jsonable(summary), indent=1))
+    plot_paths(twins, results, out / "paths.png")
+    for r in rows:
+        print(
+            f"trial {r['trial']}: {r['outcome']:8s} error {100 * r['error_m']:5.2f} cm, "
+            f"{r['vantage_points']} vantage points, {r['travel_m']:.2f} m, "
+            f"{r['picks']} picks, {r['failed_grasps']} empty grasps ({r['wall_s']:.1f} s)"
+        )
+    print(
+        f"success {summary['success_rate']:.0%}, median error "
+        f"{100 * summary['median_error_m']:.2f} cm, RFID checks right "
+        f"{summary['rfid_check_accuracy']:.0%}; log, summary and paths.png in {out}/"
+    )
+    return 0

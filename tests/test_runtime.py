@@ -1,0 +1,148 @@
+"""runtime/: the NumPy robot loop on the MuJoCo digital twin (no JAX import), its orientation
+module and RFID check, the twin's gripper, and ``rfusion run`` end to end with the shipped
+policy on the committed paper-suite bank."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rfusion_jax.runtime.backends import FINGERTIP_M, RangeReading
+from rfusion_jax.runtime.loop import holds_target, orient_and_measure
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = ROOT / "policies" / "h100" / "policy.npz"
+BANK = ROOT / "reports" / "paper" / "bank-eval.npz"
+
+
+def _reading(valid: bool, range_m: float = 1.0) -> RangeReading:
+    z = np.zeros(3, np.float32)
+    return RangeReading(z, z, np.float32(range_m), 10.0 if valid else -5.0, valid)
+
+
+class _FakeArm:
+    """Valid only at yaws listed in ``good`` (rotation index k)."""
+
+    def __init__(self, good: set):
+        self.good, self.k, self.moves = good, 0, []
+
+    def pose(self):
+        return np.zeros(3, np.float32), 0.0
+
+    def move_to(self, pos, yaw):
+        self.moves.append(yaw)
+        self.k += 1
+
+    def measure(self):
+        return _reading(self.k in self.good)
+
+
+def test_orientation_module_rotates_until_valid_then_gives_up():
+    cfg = SimpleNamespace(env=SimpleNamespace(rotation_step_deg=30.0, max_rotations=6))
+    arm = _FakeArm({3})
+    r, k = orient_and_measure(cfg, arm)
+    assert r.valid and k == 3
+    np.testing.assert_allclose(arm.moves, np.radians([30, 60, 90]), atol=1e-6)
+    arm = _FakeArm(set())
+    r, k = orient_and_measure(cfg, arm)
+    assert not r.valid and k == 6 and len(arm.moves) == 6  # moves on with the last reading
+    r, k = orient_and_measure(cfg, _FakeArm({0}))
+    assert r.valid and k == 0
+
+
+def test_rfid_check_tells_a_tag_in_the_gripper_from_one_in_the_pile():
+    tool = np.array([0.5, 0.0, 0.65], np.float32)
+    tx, rx = tool + [0.05, -0.04, 0.0], tool + [-0.05, -0.04, 0.0]
+    est = np.array([0.52, 0.03, 0.05], np.float32)
+    fingers = tool - [0.0, 0.0, FINGERTIP_M]
+    rt = lambda p: np.linalg.norm(p - tx) + np.linalg.norm(p - rx)  # noqa: E731
+    for noise in (-0.035, 0.0, 0.035):  # δ: the paper's p90 round-trip error
+        held = RangeReading(tx, rx, rt(fingers + [0.03, 0.02, -0.04]) + noise, 20.0, True)
+        pile = RangeReading(tx, rx, rt(est) + noise, 5.0, True)
+        assert holds_target(held, tool, est)
+        assert not holds_target(pile, tool, est)
+
+
+@pytest.fixture(scope="module")
+def paper_twin_parts():
+    from rfusion_jax.config import load_config
+    from rfusion_jax.runtime.policy import load_policy
+    from rfusion_jax.world.bank import load_bank
+    from rfusion_jax.world.scene import build_cell
+
+    policy = load_policy(POLICY)
+    cfg = load_config(data=policy.meta["config"], overrides=["world.backend=mujoco_c"])
+    bank, _ = load_bank(BANK, cfg)
+    return cfg, bank, build_cell(cfg)
+
+
+def test_twin_pick_lifts_what_it_holds_and_set_aside_resettles(paper_twin_parts):
+    from rfusion_jax.grasping import Grasp
+    from rfusion_jax.runtime.backends.sim import Twin
+
+    cfg, bank, cell = paper_twin_parts
+    tw = Twin(cfg, bank, scene=0, seed=3, cell=cell)
+    tag0 = tw.tag_m()
+    lift = np.array([0.5, 0.0, cfg.world.table_height_m + 0.65], np.float32)
+    # an item far from the target: it is not the target, and the tag stays where it was
+    act = np.flatnonzero(np.asarray(tw.scene.active))
+    far = act[np.argmax(np.linalg.norm(np.asarray(tw.scene.obj_pos)[act] - tag0, axis=1))]
+    top = np.asarray(tw.scene.obj_pos[far], np.float32)
+    slot = tw.slot_under(top)
+    assert slot >= 0 and slot != tw.target
+    assert tw.pick(Grasp(0, 1.0, top, 1), lift)
+    assert tw.held == slot and np.allclose(tw.pose()[0], lift)
+    np.testing.assert_allclose(tw.tag_m(), tag0)
+    assert not bool(tw._visible_scene().active[slot])  # the held item left the pile
+    tw.set_aside()
+    assert tw.held is None and not bool(tw.scene.active[slot]) and tw.set_aside_targets == [False]
+    assert bool(tw.scene.active[tw.target])
+    # grasping on the table holds nothing
+    lo_x = float(cfg.world.workspace_center_xy_m[0] - cfg.world.workspace_m[0] / 2)
+    empty = np.array([lo_x + 0.005, -0.49, cfg.world.table_height_m], np.float32)
+    if tw.slot_under(empty) < 0:
+        assert not tw.pick(Grasp(0, 1.0, empty, 1), lift)
+
+
+def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):
+    code = (
+        "import sys\n"
+        "from rfusion_jax.cli import main\n"
+        f"rc = main(['run', '--policy', {str(POLICY)!r}, '--bank', {str(BANK)!r}, "
+        f"'--trials', '6', '--out', {str(tmp_path)!r}])\n"
+        "assert 'jax' not in sys.modules, 'the runtime imported JAX'\n"
+        "sys.exit(rc)\n"
+    )
+    env = {**os.environ, "RFUSION_NO_PROGRESS": "1"}
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "success" in r.stdout
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["backend"] == "twin" and s["config"]["world"]["backend"] == "mujoco_c"
+    assert len(s["trials"]) == 6
+    errs = np.array([t["error_m"] for t in s["trials"]])
+    # the shipped policy localizes on the twin as in the paper suite (median 0.78 cm there)
+    assert np.median(errs) < 0.02, errs
+    assert s["success_rate"] >= 0.5, s["trials"]
+    assert s["rfid_check_accuracy"] >= 0.9
+    assert all(3 <= t["vantage_points"] <= 13 for t in s["trials"])
+    events = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    kinds = {e["event"] for e in events}
+    assert {"vantage_point", "grasp", "rfid_check"} <= kinds
+    vps = [e for e in events if e["event"] == "vantage_point" and e["trial"] == 0]
+    assert [e["n"] for e in vps] == list(range(1, len(vps) + 1))
+    assert (tmp_path / "paths.png").stat().st_size > 5000
+
+
+def test_run_cli_errors_clearly_without_a_bank(tmp_path):
+    from rfusion_jax.cli import main
+
+    rc = main(["run", "--policy", str(POLICY), "--bank", str(tmp_path / "none.npz")])
+    assert rc == 1
