@@ -173,6 +173,19 @@ class CpuReferenceEnv:
             cos = np.abs(np.sum(nrm * vec, -1)).reshape(self.hw)
         return numpy_d415_noise(rng, depth, seg, cos, cc)
 
+    def slot_below(self, scene: Scene, point_m: Any) -> int:
+        """Slot of the object a vertical ray down through ``point_m`` (3,) meets first, from
+        0.5 m above it (-1: the table or nothing): what a top-down grasp there closes on."""
+        loc = self._mj()
+        m, d = loc.model, loc.data
+        self._write_scene(m, d, scene)
+        group = np.zeros(6, np.uint8)
+        group[GEOM_GROUP_OBJECTS] = 1
+        geom = np.zeros(1, np.int32)
+        start = np.asarray(point_m, np.float64) + (0.0, 0.0, 0.5)
+        dist = mujoco.mj_ray(m, d, start, np.array([0.0, 0.0, -1.0]), group, 1, -1, geom)
+        return int(self.cell.geom_slot[geom[0]]) if dist >= 0 and geom[0] >= 0 else -1
+
     # ---------------------------------------------------------------- episodes
     def draws(self, rng: np.random.Generator) -> tuple:
         """NumPy draws of one vantage point: (RF draws (K + 1,), k-means uniforms, camera rng)."""

@@ -61,7 +61,7 @@ def plot_paths(twins: list, results: list, path: Path) -> None:
     for ax, tw, res in zip(axes.ravel()[:n], twins[:n], results[:n], strict=True):
         lo, hi = workspace_bounds(tw.cfg.world)
         ax.add_patch(plt.Rectangle(lo[:2], *(hi - lo)[:2], fill=False, ls="--", color="0.6"))
-        s = tw.scene_at_start
+        s = tw.scene_start
         act = np.asarray(s.active, bool)
         ax.scatter(*np.asarray(s.obj_pos)[act, :2].T, s=8, c="0.75", label="objects")
         for loc in res["localizations"]:
@@ -113,10 +113,9 @@ def main(cfg: Any, args: Any) -> int:
     for t in progress(range(int(args.trials)), total=int(args.trials), desc="retrieve"):
         start = (lo + rng.random(3) * (hi - lo)).astype(np.float32)
         tw = Twin(cfg, bank, scene=t % bank.n_scenes, seed=int(args.seed) * 1000 + t, start_m=start)
-        tw.scene_at_start = tw.scene
         log = lambda e, t=t: events.append(json.dumps(_jsonable({"trial": t, **e})))  # noqa: E731
         res = retrieve(cfg, policy, tw, seed=int(args.seed) * 1000 + t, log=log)
-        s = tw.scene_at_start
+        s = tw.scene_start
         est = res["localizations"][0]["estimate_m"]
         off = tag_offset(est, s.tag_pos_m, s.tag_axis, s.tag_width_axis, np)
         res["error_m"] = float(np.linalg.norm(off))
@@ -133,7 +132,7 @@ def main(cfg: Any, args: Any) -> int:
     rows = [
         {
             "trial": i,
-            "scenario": int(tw.scene_at_start.scenario),
+            "scenario": int(tw.scene_start.scenario),
             "outcome": r["outcome"],
             "error_m": r["error_m"],
             "vantage_points": r["localizations"][0]["vantage_points"],

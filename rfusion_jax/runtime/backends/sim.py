@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from rfusion_jax.env.actions import tool_box
@@ -28,7 +27,6 @@ from rfusion_jax.env.cpu_reference import CpuReferenceEnv
 from rfusion_jax.grasping import fail_probability
 from rfusion_jax.runtime.backends import FINGERTIP_M, RangeReading
 from rfusion_jax.sensors.rf import draw_noise, measure
-from rfusion_jax.world.scene import GEOM_GROUP_OBJECTS
 
 
 class Twin:
@@ -57,6 +55,7 @@ class Twin:
             target = fixed if fixed >= 0 else int(self.rng.choice(choices))
         self.target = int(target)
         self.scene = pick_scene(tables, 0, self.target, np)
+        self.scene_start = self.scene  # as it was before any pick
         lo, hi = tool_box(cfg)
         self.pos = np.asarray((lo + hi) / 2 if start_m is None else start_m, np.float32)
         self.yaw = 0.0
@@ -124,18 +123,9 @@ class Twin:
 
     # -------------------------------------------------------------------- Gripper
     def slot_under(self, point_m: Any) -> int:
-        """Slot of the topmost object whose surface a vertical ray through ``point_m`` meets
-        first (-1: the table or nothing)."""
-        m, d = self.ref._mj().model, self.ref._mj().data
-        self.ref._write_scene(m, d, self._visible_scene())
-        group = np.zeros(6, np.uint8)
-        group[GEOM_GROUP_OBJECTS] = 1
-        geom = np.zeros(1, np.int32)
-        start = np.array([point_m[0], point_m[1], self.pos[2] + 0.5], np.float64)
-        dist = mujoco.mj_ray(m, d, start, np.array([0.0, 0.0, -1.0]), group, 1, -1, geom)
-        if dist < 0 or geom[0] < 0:
-            return -1
-        return int(self.cell.geom_slot[geom[0]])
+        """Slot of the topmost object under ``point_m`` (3,), by a vertical ray (-1: the
+        table or nothing)."""
+        return self.ref.slot_below(self._visible_scene(), point_m)
 
     def pick(self, grasp: Any, lift_to_m: Any) -> bool:
         if self.held is not None:
