@@ -1,6 +1,6 @@
 """runtime/: the NumPy robot loop on the MuJoCo digital twin (no JAX import), its orientation
 module and RFID check, the twin's gripper, and ``rfusion run`` end to end with the shipped
-policy on the committed paper-suite bank."""
+policy on new §7 evaluation scenes of its world."""
 
 import json
 import os
@@ -17,7 +17,6 @@ from rfusion_jax.runtime.loop import holds_target, orient_and_measure
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "policies" / "h100" / "policy.npz"
-BANK = ROOT / "reports" / "paper" / "bank-eval.npz"
 
 
 def _reading(valid: bool, range_m: float = 1.0) -> RangeReading:
@@ -72,13 +71,13 @@ def test_rfid_check_tells_a_tag_in_the_gripper_from_one_in_the_pile():
 def paper_twin_parts():
     from rfusion_jax.config import load_config
     from rfusion_jax.runtime.policy import load_policy
-    from rfusion_jax.world.bank import load_bank
+    from rfusion_jax.world.build import build_bank
     from rfusion_jax.world.scene import build_cell
 
     policy = load_policy(POLICY)
     cfg = load_config(data=policy.meta["config"], overrides=["world.backend=mujoco_c"])
-    bank, _ = load_bank(BANK, cfg)
-    return cfg, bank, build_cell(cfg)
+    cell = build_cell(cfg)
+    return cfg, build_bank(cfg, 1, seed=5, eval=True, progress=False, cell=cell), cell
 
 
 def test_twin_pick_lifts_what_it_holds_and_set_aside_resettles(paper_twin_parts):
@@ -113,8 +112,8 @@ def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):
     code = (
         "import sys\n"
         "from rfusion_jax.cli import main\n"
-        f"rc = main(['run', '--policy', {str(POLICY)!r}, '--bank', {str(BANK)!r}, "
-        f"'--trials', '6', '--out', {str(tmp_path)!r}])\n"
+        f"rc = main(['run', '--policy', {str(POLICY)!r}, '--trials', '6', "
+        f"'--out', {str(tmp_path)!r}])\n"
         "assert 'jax' not in sys.modules, 'the runtime imported JAX'\n"
         "sys.exit(rc)\n"
     )
@@ -126,7 +125,7 @@ def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):
     assert "success" in r.stdout
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["backend"] == "twin" and s["config"]["world"]["backend"] == "mujoco_c"
-    assert len(s["trials"]) == 6
+    assert len(s["trials"]) == 6 and (tmp_path / "bank-eval.npz").exists()  # built for the run
     errs = np.array([t["error_m"] for t in s["trials"]])
     # the shipped policy localizes on the twin as in the paper suite (median 0.78 cm there)
     assert np.median(errs) < 0.02, errs

@@ -3,9 +3,11 @@
 ``rfusion run --policy runs/default/policy.npz [--bank FILE] [--trials N] [--out DIR]``
 
 The config is the policy's own (from its metadata), with the command line's dotted overrides
-on top; the scenes are the evaluation bank beside the policy (``bank-eval.npz``, which
-``rfusion train`` writes) unless ``--bank`` names another. Each trial takes one scene of the
-bank (in order), a random start pose and runs :func:`rfusion_jax.runtime.loop.retrieve`.
+on top; the scenes are ``--bank``, else the evaluation bank beside the policy
+(``bank-eval.npz``, which ``rfusion train`` writes), else ``--trials`` new §7 evaluation scenes
+built for the policy's world with MuJoCo C (saved in the output folder). Each trial takes one
+scene of the bank (in order), a random start pose and runs
+:func:`rfusion_jax.runtime.loop.retrieve`.
 The output folder gets ``log.jsonl`` (every vantage point, grasp and RFID check),
 ``summary.json`` (per-trial results and totals, with the config) and ``paths.png``. No JAX
 import anywhere on this path.
@@ -26,7 +28,11 @@ from rfusion_jax.config import ConfigError, load_config
 
 def add_args(p: Any) -> None:
     p.add_argument("--policy", default="runs/default/policy.npz", help="exported policy (.npz)")
-    p.add_argument("--bank", default=None, help="pile bank (default: bank-eval.npz beside it)")
+    p.add_argument(
+        "--bank",
+        default=None,
+        help="pile bank (default: bank-eval.npz beside the policy, else N new §7 scenes)",
+    )
     p.add_argument("--trials", type=int, default=4, help="retrievals to run (one per scene)")
     p.add_argument("--seed", type=int, default=0, help="start poses and sensor noise")
     p.add_argument("--out", default=None, help="output folder (default: <policy dir>/runtime)")
@@ -96,14 +102,25 @@ def main(cfg: Any, args: Any) -> int:
         raise ConfigError(f"{args.policy} carries no config: re-export it with `rfusion train`")
     cfg = load_config(data=policy.meta["config"], overrides=list(args.overrides or []))
     cfg = cfg.replace(world=dataclasses.replace(cfg.world, backend="mujoco_c"))
-    bank_path = Path(args.bank) if args.bank else Path(args.policy).parent / "bank-eval.npz"
-    if not bank_path.exists():
-        raise FileNotFoundError(
-            f"no pile bank at {bank_path}: pass --bank, or build one with `rfusion scenes --eval`"
-        )
-    bank, _ = load_bank(bank_path, cfg)
     out = Path(args.out) if args.out else Path(args.policy).parent / "runtime"
     out.mkdir(parents=True, exist_ok=True)
+    beside = Path(args.policy).parent / "bank-eval.npz"
+    if args.bank:
+        bank_path = Path(args.bank)
+        if not bank_path.exists():
+            raise FileNotFoundError(f"no pile bank at {bank_path} (`rfusion scenes --eval`)")
+        bank, _ = load_bank(bank_path, cfg)
+    elif beside.exists():
+        bank_path = beside
+        bank, _ = load_bank(bank_path, cfg)
+    else:  # §7 evaluation scenes for this policy's world, settled in MuJoCo C
+        from rfusion_jax.world.bank import save_bank
+        from rfusion_jax.world.build import build_bank
+
+        n = int(args.trials)
+        print(f"rfusion run: no bank beside {args.policy}: building {n} evaluation scenes")
+        bank = build_bank(cfg, n, seed=int(args.seed) + 1, eval=True, progress=True)
+        bank_path = save_bank(out / "bank-eval", bank, cfg)
     events: list[str] = []
     twins, results = [], []
     rng = np.random.default_rng([int(args.seed), 0xC0DE])
