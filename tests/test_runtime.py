@@ -138,6 +138,9 @@ def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):
     vps = [e for e in events if e["event"] == "vantage_point" and e["trial"] == 0]
     assert [e["n"] for e in vps] == list(range(1, len(vps) + 1))
     assert (tmp_path / "paths.png").stat().st_size > 5000
+    from rfusion_jax.runtime.log import read_mcap
+
+    assert read_mcap(tmp_path / "log.mcap") == events  # the same events, one channel per kind
 
 
 def test_run_cli_errors_clearly_without_a_bank(tmp_path):

@@ -8,7 +8,8 @@ on top; the scenes are ``--bank``, else the evaluation bank beside the policy
 built for the policy's world with MuJoCo C (saved in the output folder). Each trial takes one
 scene of the bank (in order), a random start pose and runs
 :func:`rfusion_jax.runtime.loop.retrieve`.
-The output folder gets ``log.jsonl`` (every vantage point, grasp and RFID check),
+The output folder gets ``log.jsonl`` and ``log.mcap`` (every vantage point, grasp and RFID
+check, one MCAP channel per kind),
 ``summary.json`` (per-trial results and totals, with the config) and ``paths.png``. No JAX
 import anywhere on this path.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +95,7 @@ def plot_paths(twins: list, results: list, path: Path) -> None:
 def main(cfg: Any, args: Any) -> int:
     from rfusion_jax.env.core import tag_offset
     from rfusion_jax.runtime.backends.sim import Twin
+    from rfusion_jax.runtime.log import write_mcap
     from rfusion_jax.runtime.loop import retrieve
     from rfusion_jax.runtime.policy import load_policy
     from rfusion_jax.world.bank import load_bank
@@ -130,7 +133,10 @@ def main(cfg: Any, args: Any) -> int:
     for t in progress(range(int(args.trials)), total=int(args.trials), desc="retrieve"):
         start = (lo + rng.random(3) * (hi - lo)).astype(np.float32)
         tw = Twin(cfg, bank, scene=t % bank.n_scenes, seed=int(args.seed) * 1000 + t, start_m=start)
-        log = lambda e, t=t: events.append(json.dumps(_jsonable({"trial": t, **e})))  # noqa: E731
+
+        def log(e: dict, t: int = t) -> None:
+            events.append(json.dumps(_jsonable({"trial": t, "time_ns": time.time_ns(), **e})))
+
         res = retrieve(cfg, policy, tw, seed=int(args.seed) * 1000 + t, log=log)
         s = tw.scene_start
         est = res["localizations"][0]["estimate_m"]
@@ -146,6 +152,7 @@ def main(cfg: Any, args: Any) -> int:
         twins.append(tw)
         results.append(res)
     atomic_write(out / "log.jsonl", "\n".join(events) + "\n")
+    write_mcap(out / "log.mcap", [json.loads(e) for e in events])
     rows = [
         {
             "trial": i,

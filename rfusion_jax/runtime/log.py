@@ -1,0 +1,52 @@
+"""The runtime's trial log as MCAP (the robotics log container):
+one channel per event kind (``/vantage_point``, ``/grasp``, ``/rfid_check``, ``/relocalize``),
+JSON messages stamped with the wall time they were logged. No JAX import."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+SCHEMA = {"type": "object", "description": "rfusion_jax runtime event (see runtime/loop.py)"}
+
+
+def write_mcap(path: str | Path, events: list[dict]) -> Path:
+    """Write ``events`` (dicts with ``event`` and ``time_ns``) to ``path`` (.mcap)."""
+    from mcap.writer import Writer
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="rfusion_jax")
+        schema = w.register_schema(
+            name="rfusion_jax.Event", encoding="jsonschema", data=json.dumps(SCHEMA).encode()
+        )
+        channels: dict[str, int] = {}
+        for seq, e in enumerate(events):
+            topic = "/" + str(e["event"])
+            if topic not in channels:
+                channels[topic] = w.register_channel(
+                    topic=topic, message_encoding="json", schema_id=schema
+                )
+            t = int(e["time_ns"])
+            w.add_message(
+                channel_id=channels[topic],
+                log_time=t,
+                publish_time=t,
+                sequence=seq,
+                data=json.dumps(e).encode(),
+            )
+        w.finish()
+    return path
+
+
+def read_mcap(path: str | Path) -> list[dict]:
+    """The events of an MCAP file written by :func:`write_mcap`, in log order."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(log_time_order=True)]
+
+
+__all__ = ["write_mcap", "read_mcap"]
