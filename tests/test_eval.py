@@ -102,7 +102,7 @@ def test_no_rl_vision_square_corners_diagonal_and_side():
 
 
 def test_grasp_quality_prefers_a_raised_flat_top():
-    from rfusion_jax.eval.grasp import grasp_quality
+    from rfusion_jax.grasping import grasp_quality
 
     z = np.zeros((20, 32), np.float32)
     z[8:13, 12:20] = 0.05  # a 5 cm block on the table
@@ -248,7 +248,7 @@ def test_abort_after_three_empty_grasps_wrong_item_is_a_pick(cfg, small_eval_ban
 
 
 def test_fail_probability_is_monotone(cfg):
-    from rfusion_jax.eval.grasp import fail_probability
+    from rfusion_jax.grasping import fail_probability
 
     p = fail_probability(np.linspace(0, 1, 5), cfg)
     assert np.all(np.diff(p) < 0)

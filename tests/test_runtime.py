@@ -12,16 +12,17 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from rfusion_jax.runtime.backends import FINGERTIP_M, RangeReading
+from rfusion_jax.runtime.backends import FINGERTIP_M
 from rfusion_jax.runtime.loop import holds_target, orient_and_measure
+from rfusion_jax.sensors.rf import Measurement
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "policies" / "h100" / "policy.npz"
 
 
-def _reading(valid: bool, range_m: float = 1.0) -> RangeReading:
+def _reading(valid: bool, range_m: float = 1.0) -> Measurement:
     z = np.zeros(3, np.float32)
-    return RangeReading(z, z, np.float32(range_m), 10.0 if valid else -5.0, valid)
+    return Measurement(z, z, np.float32(range_m), 10.0 if valid else -5.0, valid)
 
 
 class _FakeArm:
@@ -61,8 +62,8 @@ def test_rfid_check_tells_a_tag_in_the_gripper_from_one_in_the_pile():
     fingers = tool - [0.0, 0.0, FINGERTIP_M]
     rt = lambda p: np.linalg.norm(p - tx) + np.linalg.norm(p - rx)  # noqa: E731
     for noise in (-0.035, 0.0, 0.035):  # δ: the paper's p90 round-trip error
-        held = RangeReading(tx, rx, rt(fingers + [0.03, 0.02, -0.04]) + noise, 20.0, True)
-        pile = RangeReading(tx, rx, rt(est) + noise, 5.0, True)
+        held = Measurement(tx, rx, rt(fingers + [0.03, 0.02, -0.04]) + noise, 20.0, True)
+        pile = Measurement(tx, rx, rt(est) + noise, 5.0, True)
         assert holds_target(held, tool, est)
         assert not holds_target(pile, tool, est)
 

@@ -23,7 +23,7 @@ import numpy as np
 from rfusion_jax.env.actions import clip_to_reach, min_tool_height
 from rfusion_jax.env.core import grasp_point, sense_rf
 from rfusion_jax.geometry import camera_pose
-from rfusion_jax.grasping import choose_grasp, fail_probability, finger_offset_px, grasp_quality
+from rfusion_jax.grasping import choose_grasp
 from rfusion_jax.world.scene import geom_poses
 
 
@@ -74,10 +74,4 @@ def run_grasp(fn: Any, scenes: Any, estimate_m: np.ndarray, keys: Any) -> dict:
     return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
 
 
-__all__ = [
-    "finger_offset_px",
-    "grasp_quality",
-    "make_grasp",
-    "run_grasp",
-    "fail_probability",
-]
+__all__ = ["make_grasp", "run_grasp"]

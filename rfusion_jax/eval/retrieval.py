@@ -36,8 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from rfusion_jax.eval.grasp import fail_probability, run_grasp
+from rfusion_jax.eval.grasp import run_grasp
 from rfusion_jax.eval.policies import gather_scenes
+from rfusion_jax.grasping import fail_probability
 from rfusion_jax.world.bank import PileBank, bank_tag_pose, declutter
 from rfusion_jax.world.build import resolve_backend
 

@@ -124,7 +124,7 @@ def main(cfg: Any, args: Any) -> int:
         print(f"rfusion run: no bank beside {args.policy}: building {n} evaluation scenes")
         bank = build_bank(cfg, n, seed=int(args.seed) + 1, eval=True, progress=True)
         bank_path = save_bank(out / "bank-eval", bank, cfg)
-    events: list[str] = []
+    events: list[dict] = []  # JSON-ready: the log lines
     twins, results = [], []
     rng = np.random.default_rng([int(args.seed), 0xC0DE])
     from rfusion_jax.env.actions import tool_box
@@ -135,7 +135,7 @@ def main(cfg: Any, args: Any) -> int:
         tw = Twin(cfg, bank, scene=t % bank.n_scenes, seed=int(args.seed) * 1000 + t, start_m=start)
 
         def log(e: dict, t: int = t) -> None:
-            events.append(json.dumps(_jsonable({"trial": t, "time_ns": time.time_ns(), **e})))
+            events.append(_jsonable({"trial": t, "time_ns": time.time_ns(), **e}))
 
         res = retrieve(cfg, policy, tw, seed=int(args.seed) * 1000 + t, log=log)
         s = tw.scene_start
@@ -143,16 +143,15 @@ def main(cfg: Any, args: Any) -> int:
         off = tag_offset(est, s.tag_pos_m, s.tag_axis, s.tag_width_axis, np)
         res["error_m"] = float(np.linalg.norm(off))
         # the twin knows what each set-aside item was: how often the RFID check was right
-        checks = [json.loads(e) for e in events if '"rfid_check"' in e]
-        judged = [c["target"] for c in checks if c["trial"] == t]
+        judged = [e["target"] for e in events if e["event"] == "rfid_check" and e["trial"] == t]
         res["rfid_checks_right"] = int(
             sum(j == truth for j, truth in zip(judged, tw.set_aside_targets, strict=True))
         )
         res["rfid_checks"] = len(judged)
         twins.append(tw)
         results.append(res)
-    atomic_write(out / "log.jsonl", "\n".join(events) + "\n")
-    write_mcap(out / "log.mcap", [json.loads(e) for e in events])
+    atomic_write(out / "log.jsonl", "".join(json.dumps(e) + "\n" for e in events))
+    write_mcap(out / "log.mcap", events)
     rows = [
         {
             "trial": i,

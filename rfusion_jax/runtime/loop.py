@@ -22,7 +22,6 @@ No JAX import.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -31,11 +30,17 @@ import numpy as np
 
 from rfusion_jax import fusion
 from rfusion_jax.env.actions import action_offsets, apply_action, clip_to_reach, min_tool_height
-from rfusion_jax.env.core import assimilate, empty_data, grasp_point, wrap_angle
+from rfusion_jax.env.core import (
+    assimilate,
+    empty_data,
+    grasp_point,
+    orientation_yaws,
+    wrap_angle,
+)
 from rfusion_jax.geometry import camera_pose, over_workspace
 from rfusion_jax.grasping import choose_grasp
-from rfusion_jax.runtime.backends import FINGERTIP_M, RangeReading
-from rfusion_jax.sensors.rf import round_trip_m
+from rfusion_jax.runtime.backends import FINGERTIP_M
+from rfusion_jax.sensors.rf import Measurement, round_trip_m
 
 Log = Callable[[dict], None]
 
@@ -44,18 +49,19 @@ def _no_log(event: dict) -> None:
     return None
 
 
-def orient_and_measure(cfg: Any, robot: Any) -> tuple[RangeReading, int]:
-    """The orientation module: (the first valid reading, or the last one, rotations taken)."""
+def orient_and_measure(cfg: Any, robot: Any) -> tuple[Measurement, int]:
+    """The orientation module, one yaw at a time (the env tries the same
+    :func:`~rfusion_jax.env.core.orientation_yaws` at once): (the first valid reading, or the
+    last one, rotations taken)."""
     pos, yaw = robot.pose()
-    step = math.radians(float(cfg.env.rotation_step_deg))
-    k_max = int(cfg.env.max_rotations)
-    for k in range(k_max + 1):
+    yaws = wrap_angle(orientation_yaws(cfg, np.float32(yaw), np), np)
+    for k, y in enumerate(yaws):
         if k:
-            robot.move_to(pos, float(wrap_angle(np.float32(yaw + k * step), np)))
+            robot.move_to(pos, float(y))
         r = robot.measure()
         if r.valid:
             return r, k
-    return r, k_max
+    return r, len(yaws) - 1
 
 
 def pile_top_m(cfg: Any, depth: Any, pos_m: Any, yaw_rad: float) -> float:
@@ -143,7 +149,7 @@ def localize(
     }
 
 
-def holds_target(reading: RangeReading, tool_m: Any, estimate_m: Any) -> bool:
+def holds_target(reading: Measurement, tool_m: Any, estimate_m: Any) -> bool:
     """The RFID check: is the measured round trip closer to a tag between the fingers
     (``FINGERTIP_M`` below the tool) than to a tag still at the estimate?"""
     fingers = np.asarray(tool_m, np.float32) - np.array([0.0, 0.0, FINGERTIP_M], np.float32)

@@ -9,20 +9,11 @@ checks reach with the UR5e IK (``rfusion_jax.world.ur5e``). No JAX import here.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Protocol
+
+from rfusion_jax.sensors.rf import Measurement
 
 FINGERTIP_M = 0.15  # fingertips below the tool origin (m): a UR5e flange + a 2F-85-like gripper
-
-
-class RangeReading(NamedTuple):
-    """One RF round-trip measurement: antenna phase centers tx_m, rx_m (3,) m, the measured
-    round trip range_m () m, snr_db () and valid () (SNR at or above the threshold)."""
-
-    tx_m: Any
-    rx_m: Any
-    range_m: Any
-    snr_db: Any
-    valid: Any
 
 
 class Arm(Protocol):
@@ -42,8 +33,9 @@ class DepthCamera(Protocol):
 
 
 class Ranger(Protocol):
-    def measure(self) -> RangeReading:
-        """One round-trip measurement of the target tag from the current tool pose."""
+    def measure(self) -> Measurement:
+        """One round-trip measurement of the target tag from the current tool pose (the
+        sensors' ``Measurement``: tx_m, rx_m (3,), range_m (), snr_db (), valid ())."""
         ...
 
 
@@ -58,4 +50,4 @@ class Gripper(Protocol):
         ...
 
 
-__all__ = ["FINGERTIP_M", "RangeReading", "Arm", "DepthCamera", "Ranger", "Gripper"]
+__all__ = ["FINGERTIP_M", "Arm", "DepthCamera", "Ranger", "Gripper"]

@@ -25,8 +25,8 @@ from rfusion_jax.env.actions import tool_box
 from rfusion_jax.env.core import bank_tables, pick_scene
 from rfusion_jax.env.cpu_reference import CpuReferenceEnv
 from rfusion_jax.grasping import fail_probability
-from rfusion_jax.runtime.backends import FINGERTIP_M, RangeReading
-from rfusion_jax.sensors.rf import draw_noise, measure
+from rfusion_jax.runtime.backends import FINGERTIP_M
+from rfusion_jax.sensors.rf import Measurement, draw_noise, measure
 
 
 class Twin:
@@ -97,7 +97,7 @@ class Twin:
         tag = np.asarray(self.scene.tag_pos_m, np.float32)
         return tag + self._lift if self.held == self.target else tag
 
-    def measure(self) -> RangeReading:
+    def measure(self) -> Measurement:
         s = self._visible_scene()
         active = np.array(s.active, copy=True)
         active[self.target] = True  # the tag's own object never blocks it
@@ -113,7 +113,7 @@ class Twin:
             draw_noise(self.rng, (1,), self.cfg),
             self.cfg,
         )
-        return RangeReading(
+        return Measurement(
             np.asarray(m.tx_m[0], np.float32),
             np.asarray(m.rx_m[0], np.float32),
             np.float32(m.range_m[0]),
