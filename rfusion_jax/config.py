@@ -222,6 +222,12 @@ class CameraConfig:
         0.15, "pixels whose |cos(incidence)| is below this go missing", 0.0, 1.0
     )
     edge_dropout: float = _f(0.3, "probability an object-edge pixel goes missing", 0.0, 1.0)
+    cast: str = _f(
+        "auto",
+        "ray-cast form (the same image): broadcast (each type's geoms at once: accelerators), "
+        "loop (one geom at a time: CPUs), auto (loop on a CPU backend)",
+        choices=("auto", "broadcast", "loop"),
+    )
 
     def validate(self) -> None:
         if self.min_range_m >= self.max_range_m:

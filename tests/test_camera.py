@@ -285,3 +285,61 @@ def test_unsupported_geom_type_is_refused():
     )
     with pytest.raises(ValueError, match="cylinder"):
         geoms_from_model(m, np.full(m.ngeom, -1))
+
+
+def test_cast_forms_agree_and_normals_lie_on_the_hit_face():
+    """``camera.cast`` loop (one geom at a time, the CPU form) = broadcast (each type's geoms at
+    once, the GPU form), every castable type; each hit's normal is outward and, for a convex
+    mesh, the normal of a face that contains the hit point."""
+    from rfusion_jax.sensors.raycast import MESH, _camera_frame, hit_normals, nearest_hits
+
+    cfg = load_config()
+    m, slot = testmodel.pile_model(12, seed=1)
+    g = geoms_from_model(m, slot)
+    assert g.counts[-1] > 0  # convex meshes present
+    rays = jnp.asarray(geo.pixel_rays_of(cfg.camera, normalize=True)).reshape(-1, 3)
+    rng = np.random.default_rng(3)
+    frame = jax.jit(lambda *a: _camera_frame(g, *a))
+    act = jnp.ones(len(g.ids), bool)
+    for _ in range(20):  # a scene whose image shows a convex mesh well
+        _, xpos, xmat, size = testmodel.scene_arrays(m, testmodel.random_qpos(m, rng))
+        cp, cr = geo.camera_pose(np.array([0.55, 0.0, 0.4]), rng.uniform(-3, 3), cfg.tool)
+        c, ax, s = frame(*(jnp.asarray(a, jnp.float32) for a in (xpos, xmat, size, cp, cr)))
+        _, w = nearest_hits(g, c, ax, s, act, rays)
+        if np.sum(np.asarray(g.gtype)[np.asarray(w)] == MESH) > 200:
+            break
+
+    def hits(loop):
+        f = jax.jit(lambda *a: nearest_hits(g, *a, loop=loop))
+        return map(np.asarray, f(c, ax, s, act, rays))
+
+    t_b, w_b = hits(False)
+    t_l, w_l = hits(True)
+    fin = np.isfinite(t_b)
+    assert fin.mean() > 0.9 and np.array_equal(fin, np.isfinite(t_l))
+    assert np.mean(w_b == w_l) > 0.999
+    np.testing.assert_allclose(t_l[fin], t_b[fin], atol=1e-4, rtol=0)
+    t0 = jnp.asarray(np.where(fin, t_b, 0.0))
+    n = np.asarray(jax.jit(lambda *a: hit_normals(g, *a))(c, ax, s, rays, t0, jnp.asarray(w_b)))
+    r = np.asarray(rays)
+    np.testing.assert_allclose(np.linalg.norm(n[fin], axis=-1), 1.0, atol=1e-4)
+    assert np.all(np.sum(n[fin] * r[fin], -1) < 1e-4)  # outward: against the ray
+    gt = np.asarray(g.gtype)[w_b]
+    mesh_px = np.nonzero(fin & (gt == MESH))[0]
+    assert mesh_px.size > 50
+    first = len(g.ids) - g.counts[-1]
+    cn, an = np.asarray(c), np.asarray(ax)
+    for p in mesh_px:
+        j = w_b[p]
+        loc = an[j].T @ (r[p] * t_b[p] - cn[j])  # hit point, mesh frame
+        n_loc = an[j].T @ n[p]
+        pl = g.mesh_planes[j - first]
+        face = np.linalg.norm(pl[:, :3] - n_loc, axis=1) < 1e-4
+        assert face.any() and np.min(np.abs(pl[face, :3] @ loc - pl[face, 3])) < 1e-4
+    # the config key reaches the camera: auto is the loop form on this CPU backend
+    from rfusion_jax.sensors.camera import cast_loop
+
+    assert cast_loop(cfg.camera) == (jax.default_backend() == "cpu")
+    assert not cast_loop(load_config(overrides=["camera.cast=broadcast"]).camera)
+    with pytest.raises(ConfigError, match="camera.cast"):
+        load_config(overrides=["camera.cast=fast"])

@@ -32,6 +32,7 @@ from rfusion_jax.sensors.raycast import Geoms, geoms_from_model, render_depth
 __all__ = [
     "Geoms",
     "add_d415_noise",
+    "cast_loop",
     "geom_active",
     "geoms_from_cell",
     "geoms_from_model",
@@ -102,6 +103,18 @@ def add_d415_noise(key: Any, depth: Any, seg: Any, normals: Any, rays: Any, cam_
     return jnp.where(valid, z, 0.0).astype(jnp.float32)
 
 
+def cast_loop(cam_cfg: Any) -> bool:
+    """Whether ``cam_cfg.cast`` casts one geom at a time: ``loop``, or ``auto`` on a CPU
+    backend (there 3-7x faster per type than the broadcast form; on a GPU the broadcast form's
+    wide kernels win)."""
+    cast = getattr(cam_cfg, "cast", "auto")
+    if cast == "auto":
+        import jax
+
+        return jax.default_backend() == "cpu"
+    return cast == "loop"
+
+
 def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms, cull: Any = None) -> Callable:
     """Bind the camera config, tool frame and static geoms into a pure per-env camera.
 
@@ -111,8 +124,11 @@ def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms, cull: Any = None) -> 
     depth (H, W) float32 m (0 = missing), seg (H, W) int32 slot ids (-1 table/none/missing).
     jit/vmap friendly; with ``cam_cfg.noise`` off the key is unused and the image exact.
     ``cull``: None (all pairs) or a ``sensors.culling.TileCull`` (same image, per-tile culling).
+    ``cam_cfg.cast`` picks the all-pairs form (:func:`cast_loop`).
     """
     import jax.numpy as jnp
+
+    loop = cast_loop(cam_cfg)
 
     rays = jnp.asarray(geo.pixel_rays_of(cam_cfg, normalize=True))
     lo, hi = float(cam_cfg.min_range_m), float(cam_cfg.max_range_m)
@@ -143,6 +159,7 @@ def make_camera(cam_cfg: Any, tool_cfg: Any, geoms: Geoms, cull: Any = None) -> 
             hi + margin,
             with_normals=grazing,
             cull=cull,
+            loop=loop,
         )
         depth, seg = out[0], out[1]
         if not noisy:

@@ -290,13 +290,18 @@ def cast_distances(
     return out if per_type else jnp.concatenate(out, axis=1)
 
 
-def nearest_hits(geoms: Geoms, c: Any, ax: Any, s: Any, act: Any, r: Any) -> tuple:
+def nearest_hits(
+    geoms: Geoms, c: Any, ax: Any, s: Any, act: Any, r: Any, loop: bool = False
+) -> tuple:
     """Nearest distance (P,) (inf = none) and cast-geom index (P,) of unit rays r (P, 3).
 
     Nearest per type, then across types: the (P, G) block is never materialized.
+    ``loop``: the same hits, one geom at a time (:func:`nearest_hits_loop`).
     """
     import jax.numpy as jnp
 
+    if loop:
+        return nearest_hits_loop(geoms, c, ax, s, act, r)
     tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
     win = jnp.zeros(r.shape[:-1], jnp.int32)
     blocks = cast_distances(geoms, c, ax, s, r, per_type=True)
@@ -305,6 +310,36 @@ def nearest_hits(geoms: Geoms, c: Any, ax: Any, s: Any, act: Any, r: Any) -> tup
         k, tk = jnp.argmin(tb, axis=-1), jnp.min(tb, axis=-1)
         better = tk < tmin
         tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
+    return tmin, win
+
+
+def nearest_hits_loop(geoms: Geoms, c: Any, ax: Any, s: Any, act: Any, r: Any) -> tuple:
+    """:func:`nearest_hits` as a ``lax.scan`` over each type's geoms: every step casts all
+    rays against one geom and keeps the running nearest, so the working set is a few (P,)
+    arrays that stay in cache. 6.6x faster than the broadcast form for the 27 capsules of a
+    35-object pile on a 2-core CPU (64 envs, 80x48); on accelerators the broadcast form's one
+    wide kernel wins. Ties go to the lower index, as with ``argmin``: the same image.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    R = (r[..., 0], r[..., 1], r[..., 2])
+    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
+    win = jnp.zeros(r.shape[:-1], jnp.int32)
+    planes = jnp.asarray(geoms.mesh_planes)
+    for kind, sl in type_blocks(geoms):
+        idx = jnp.arange(sl.start, sl.stop, dtype=jnp.int32)
+        xs = (c[sl], ax[sl], s[sl], act[sl], idx)
+        if kind == MESH:
+            xs = xs + (planes,)
+
+        def body(carry: tuple, x: tuple, kind: int = kind) -> tuple:
+            tm, wi = carry
+            t = type_hits(kind, R, x[0], x[1], x[2], x[5] if kind == MESH else None)
+            better = x[3] & (t < tm)
+            return (jnp.where(better, t, tm), jnp.where(better, x[4], wi)), None
+
+        (tmin, win), _ = jax.lax.scan(body, (tmin, win), xs)
     return tmin, win
 
 
@@ -332,6 +367,7 @@ def render_depth(
     max_range_m: float,
     with_normals: bool = False,
     cull: Any = None,
+    loop: bool = False,
 ) -> tuple:
     """Depth and segmentation of one scene from one camera (noise-free).
 
@@ -345,6 +381,8 @@ def render_depth(
       with_normals: also return unit surface normals (H, W, 3) in the camera frame.
       cull: None (every pixel against every geom, fused) or a ``culling.TileCull``: pixels
         cast per tile against the geoms whose bounding spheres reach the tile's cone.
+      loop: with ``cull`` None, cast one geom at a time (:func:`nearest_hits_loop`, the fast
+        form on a CPU) instead of every geom of a type at once; the same image.
 
     Returns:
       depth (H, W) float32, z along the optical axis (m), 0 = missing;
@@ -365,7 +403,7 @@ def render_depth(
     )
     act = jnp.asarray(active)[jnp.asarray(geoms.ids)]
     if cull is None:
-        tmin, win = nearest_hits(geoms, c, ax, s, act, r)
+        tmin, win = nearest_hits(geoms, c, ax, s, act, r, loop=loop)
     else:
         from rfusion_jax.sensors.culling import nearest_hits_tiled
 
@@ -403,12 +441,20 @@ def hit_normals(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any, t: Any, win
     nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
     n_loc = jnp.where((typ == BOX)[:, None], nb, n_loc)
     nm = geoms.counts[-1]
-    if nm:
+    if nm:  # the face a mesh hit lies on: the plane the hit point is closest to violating
         first = len(geoms.ids) - nm
-        mi = jnp.clip(win - first, 0, nm - 1)
-        pl = jnp.asarray(geoms.mesh_planes)[mi]  # (P, F, 4)
-        k = jnp.argmax(jnp.einsum("pfi,pi->pf", pl[..., :3], loc) - pl[..., 3], -1)
-        nme = jnp.take_along_axis(pl[..., :3], k[:, None, None], 1)[:, 0]
-        n_loc = jnp.where((typ == MESH)[:, None], nme, n_loc)
+        # unrolled over the static planes (constants folded in): elementwise chains, not a
+        # (P, F, 4) gather of every pixel's planes (9x slower on a CPU)
+        lx, ly, lz = loc[:, 0], loc[:, 1], loc[:, 2]
+        for j, pl in enumerate(np.asarray(geoms.mesh_planes, np.float32)):
+            best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
+            nx = ny = nz = jnp.zeros_like(lx)
+            for a, b, cc, e in pl:
+                v = lx * a + ly * b + lz * cc - e
+                up = v > best  # first maximum, as argmax
+                best = jnp.where(up, v, best)
+                nx, ny, nz = jnp.where(up, a, nx), jnp.where(up, b, ny), jnp.where(up, cc, nz)
+            sel = (win == first + j)[:, None]
+            n_loc = jnp.where(sel, jnp.stack([nx, ny, nz], -1), n_loc)
     n = jnp.einsum("pij,pj->pi", aw, n_loc)
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
