@@ -142,3 +142,28 @@ def test_fusion_keeps_true_tag_99(cfg, per_kind):
     n_vox = F.fusion_spec(CFG).centers.shape[0]
     assert np.median(counts[:, -1]) < 0.03 * n_vox, np.median(counts, axis=0)
     assert np.median(counts[:, 0]) > 3 * np.median(counts[:, -1])
+
+
+def test_candidate_bounds_are_the_masked_extremes():
+    """``candidate_bounds`` (axis projections of the grid) = a masked min/max over the voxel
+    centers, in NumPy and JAX, from one voxel to half the grid; an empty mask says so."""
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion.cloud import candidate_bounds
+
+    s = F.fusion_spec(CFG)
+    n_vox = s.centers.shape[0]
+    rng = np.random.default_rng(0)
+    masks = [np.zeros(n_vox, bool)]
+    for k in (1, 3, 40):
+        m = np.zeros(n_vox, bool)
+        m[rng.integers(0, n_vox, k)] = True
+        masks.append(m)
+    masks += [rng.random(n_vox) < 0.5, np.ones(n_vox, bool)]
+    for m in masks:
+        for arr in (m, jnp.asarray(m)):
+            lo, hi, anyc = candidate_bounds(arr, CFG)
+            assert bool(anyc) == m.any()
+            if m.any():
+                assert np.array_equal(np.asarray(lo), s.centers[m].min(0))
+                assert np.array_equal(np.asarray(hi), s.centers[m].max(0))

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from rfusion_jax.fusion._util import adj3, det3, f32
-from rfusion_jax.fusion.cloud import FusionState, candidates
+from rfusion_jax.fusion.cloud import FusionState, candidate_bounds, candidates
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.fusion.locate import Estimate
 from rfusion_jax.geometry import workspace_bounds
@@ -107,10 +107,8 @@ def rf_dop(ant_m: Any, range_m: Any, valid: Any, x_u_m: Any, cap: float) -> tupl
 def bbox_extent(state: FusionState, cfg: Any) -> tuple[Any, Any]:
     """(ΔX, ΔY, ΔZ) (3,) m spanned by the candidate voxel centers (+ one voxel), and any ()."""
     xp = xp_of(state.vis)
-    pts, mask = candidates(state, cfg)
-    anyc = xp.any(mask)
-    lo = xp.min(xp.where(mask[:, None], pts, 1e9), axis=0)
-    hi = xp.max(xp.where(mask[:, None], pts, -1e9), axis=0)
+    _, mask = candidates(state, cfg)
+    lo, hi, anyc = candidate_bounds(mask, cfg)
     ext = hi - lo + cfg.fusion.voxel_m
     return xp.where(anyc, ext, xp.zeros_like(ext)), anyc
 

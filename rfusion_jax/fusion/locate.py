@@ -23,7 +23,13 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, norm_xyz, solve3, xyz
-from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec, voxel_index
+from rfusion_jax.fusion.cloud import (
+    FusionState,
+    candidate_bounds,
+    candidates,
+    fusion_spec,
+    voxel_index,
+)
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -252,11 +258,10 @@ def candidate_box(state: FusionState, cfg: Any) -> tuple[Any, Any, Any]:
     any ()). No candidates: the workspace box."""
     xp = xp_of(state.vis)
     s = fusion_spec(cfg)
-    pts, mask = candidates(state, cfg)
+    _, mask = candidates(state, cfg)
     wlo, whi = workspace_bounds(cfg.world)
-    anyc = xp.any(mask)
-    lo = xp.min(xp.where(mask[:, None], pts, _BIG), axis=0) - 0.5 * s.voxel_m
-    hi = xp.max(xp.where(mask[:, None], pts, -_BIG), axis=0) + 0.5 * s.voxel_m
+    lo, hi, anyc = candidate_bounds(mask, cfg)
+    lo, hi = lo - 0.5 * s.voxel_m, hi + 0.5 * s.voxel_m
     return xp.where(anyc, lo, f32(xp, wlo)), xp.where(anyc, hi, f32(xp, whi)), anyc
 
 
