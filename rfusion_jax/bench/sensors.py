@@ -3,10 +3,15 @@
 One function per section (``bench_depth`` here; the RF model may add its own); ``main`` runs
 them and writes ``bench/results/sensors-DEVICE.json`` with ``ratios.proxy_vs_mjx_ray`` at
 4096 envs (the largest batch in ``--quick`` mode), per-batch figures and compile times.
+``RFUSION_SENSORS_BATCHES`` ("64") picks the batch sizes of a full run (a CPU-sized one is
+written as ``sensors-b64-DEVICE.json``). The proxy runs in each of its forms: ``proxy`` (all
+pairs, each type's geoms at once), ``proxy_loop`` (one geom at a time, ``camera.cast=loop``)
+and ``proxy_tiles`` (per-tile culling).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -55,10 +60,11 @@ def _scene_batch(cfg: Any, n_envs: int, n_distinct: int, seed: int = 0) -> tuple
     )
 
 
-def proxy_renderer(cfg: Any, cell: Any, cull: Any = None) -> Any:
+def proxy_renderer(cfg: Any, cell: Any, cull: Any = None, loop: bool = False) -> Any:
     """jit(vmap) proxy: (xpos, xmat, cam_pos, cam_rot) batched → (depth, seg) (B, H, W).
 
-    ``cull``: None (all pairs, fused) or a ``sensors.culling.TileCull``.
+    ``cull``: None (all pairs, fused) or a ``sensors.culling.TileCull``; ``loop``: all pairs
+    one geom at a time (``camera.cast=loop``, what a CPU backend runs by default).
     """
     import jax
     import jax.numpy as jnp
@@ -86,6 +92,7 @@ def proxy_renderer(cfg: Any, cell: Any, cull: Any = None) -> Any:
             c.min_range_m,
             c.max_range_m,
             cull=cull,
+            loop=loop,
         )
 
     return jax.jit(jax.vmap(one))
@@ -151,6 +158,8 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
     import jax.numpy as jnp
 
     batches = (8,) if quick else (1024, 4096)
+    if not quick and os.environ.get("RFUSION_SENSORS_BATCHES"):
+        batches = tuple(int(b) for b in os.environ["RFUSION_SENSORS_BATCHES"].split(","))
     reps = 2 if quick else 5
     cell, xpos, xmat, cp, cr = _scene_batch(cfg, max(batches), 16 if quick else 256)
     from rfusion_jax.sensors.culling import TileCull
@@ -158,6 +167,7 @@ def bench_depth(cfg: Any, quick: bool) -> tuple:
     renderers = {
         "proxy": proxy_renderer(cfg, cell),  # the default: all pairs, one fused computation
         "proxy_tiles": proxy_renderer(cfg, cell, TileCull()),
+        "proxy_loop": proxy_renderer(cfg, cell, loop=True),  # camera.cast=loop
         "mjx_ray": mjx_ray_renderer(cfg, cell),
     }
     fig: dict = {}
@@ -218,8 +228,11 @@ def main(cfg: Any, args: Any) -> int:
     fig, ratios, conf = bench_depth(cfg, quick)
     rows = [(k, f"{v:,.4g}") for k, v in {**fig, **ratios}.items()]
     print_table("sensors: depth proxy vs mjx.ray" + (" (quick)" if quick else ""), rows)
+    name = "sensors"
+    if not quick and os.environ.get("RFUSION_SENSORS_BATCHES"):
+        name += "-b" + os.environ["RFUSION_SENSORS_BATCHES"].replace(",", "-")
     path = write_bench(
-        "sensors",
+        name,
         fig,
         ratios,
         {"depth": conf, "quick": quick},
