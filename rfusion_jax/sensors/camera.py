@@ -105,9 +105,9 @@ def add_d415_noise(key: Any, depth: Any, seg: Any, normals: Any, rays: Any, cam_
 
 def cast_loop(cam_cfg: Any) -> bool:
     """Whether ``cam_cfg.cast`` casts one geom at a time: ``loop``, or ``auto`` on a CPU
-    backend (there 3-7x faster per type than the broadcast form; on a GPU the broadcast form's
-    wide kernels win)."""
-    cast = getattr(cam_cfg, "cast", "auto")
+    backend (there 2.9x the broadcast form's images/s at 64 envs, ``sensors-b64-cpu2.json``;
+    on a GPU the broadcast form's wide kernels won, ``sensors-h200.json``)."""
+    cast = cam_cfg.cast
     if cast == "auto":
         import jax
 

@@ -316,9 +316,9 @@ def nearest_hits(
 def nearest_hits_loop(geoms: Geoms, c: Any, ax: Any, s: Any, act: Any, r: Any) -> tuple:
     """:func:`nearest_hits` as a ``lax.scan`` over each type's geoms: every step casts all
     rays against one geom and keeps the running nearest, so the working set is a few (P,)
-    arrays that stay in cache. 6.6x faster than the broadcast form for the 27 capsules of a
-    35-object pile on a 2-core CPU (64 envs, 80x48); on accelerators the broadcast form's one
-    wide kernel wins. Ties go to the lower index, as with ``argmin``: the same image.
+    arrays that stay in cache: on a 2-core CPU 2.9x the broadcast form's images/s at 64 envs
+    (``rfusion bench sensors``, ``proxy_loop``), on accelerators the broadcast form's one wide
+    kernel per type is the fast one. Ties go to the lower index, as with ``argmin``.
     """
     import jax
     import jax.numpy as jnp
