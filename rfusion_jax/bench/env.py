@@ -12,7 +12,9 @@ threads, random actions, resets included) runs on the same host in the same run:
 
 Per-stage cost at one batch (jit(vmap) of each stage on states of a rollout): RF with the
 orientation module, render, fuse (carve + rings), cluster (k-means), locate (+ features and
-stop rule); and the cost per fused vantage point per env. Writes
+stop rule), and the cluster stage in its two parts (cluster_cap: candidates thinned and capped
+to ``fusion.kmeans_points``; cluster_kmeans: k-means++ and Lloyd on those); and the cost per
+fused vantage point per env. Writes
 ``bench/results/env-DEVICE.json``.
 """
 
@@ -130,6 +132,7 @@ def stage_costs(env: Any, state: Any, reps: int = 3) -> dict:
     from rfusion_jax import fusion
     from rfusion_jax.env.core import sense_rf
     from rfusion_jax.env.retrieval import visit_draws
+    from rfusion_jax.fusion.clusters import capped_candidates, kmeans
     from rfusion_jax.geometry import camera_pose
 
     cfg = env.cfg
@@ -166,6 +169,10 @@ def stage_costs(env: Any, state: Any, reps: int = 3) -> dict:
     )
     timed("fuse", fuse, d.fusion, depth, pos, yaw, tx, rx, rng, val)
     cl = timed("cluster", lambda fs, k: fusion.cluster_candidates(fs, cfg, k), d.fusion, km)
+    # the cluster stage's two parts: the candidate mask thinned and capped to
+    # fusion.kmeans_points (a prefix count and a sorted search), then k-means on those points
+    kp, kmask = timed("cluster_cap", lambda fs: capped_candidates(fs, cfg), d.fusion)
+    timed("cluster_kmeans", lambda p, m, k: kmeans(p, m, k, cfg.fusion.kmeans_iters), kp, kmask, km)
 
     def locate(a, b, r, v, fs, c, pm, po, tool, yw, n):
         est = fusion.locate_fused(a, b, r, v, fs, c, cfg, pm, po)

@@ -111,6 +111,21 @@ def cap_points(points_m: Any, mask: Any, m: int) -> tuple[Any, Any]:
     return xp.take(points_m, idx, axis=0), slots < xp.minimum(n, m)
 
 
+def capped_candidates(
+    state: FusionState, cfg: Any, pts: Any = None, mask: Any = None
+) -> tuple[Any, Any]:
+    """The points k-means clusters: the candidates on the static ``fusion.keep_frac``
+    thinning, capped to ``fusion.kmeans_points`` (:func:`cap_points`) → ((m, 3), (m,) mask).
+    ``pts``, ``mask``: :func:`candidates` of ``state`` when the caller has them already."""
+    xp = xp_of(state.vis)
+    if pts is None or mask is None:
+        pts, mask = candidates(state, cfg)
+    thin = xp.asarray(fusion_spec(cfg).thin_idx)
+    return cap_points(
+        xp.take(pts, thin, axis=0), xp.take(mask, thin, axis=0), int(cfg.fusion.kmeans_points)
+    )
+
+
 def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
     """k-means over the candidates of ``state``, on the static ``keep_frac`` thinning.
 
@@ -119,14 +134,10 @@ def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
     candidates (one cluster). No candidates: the workspace center, ``ok`` False.
     """
     xp = xp_of(state.vis, draws)
-    s = fusion_spec(cfg)
     pts, mask = candidates(state, cfg)
     lo, hi = workspace_bounds(cfg.world)
     fb = f32(xp, (lo + hi) / 2.0)
-    thin = xp.asarray(s.thin_idx)
-    kp, km = cap_points(
-        xp.take(pts, thin, axis=0), xp.take(mask, thin, axis=0), int(cfg.fusion.kmeans_points)
-    )
+    kp, km = capped_candidates(state, cfg, pts, mask)
     cl = kmeans(kp, km, draws, cfg.fusion.kmeans_iters, fb)
     mf = xp.astype(mask, xp.float32)
     n_all = xp.sum(mf)
@@ -142,4 +153,4 @@ def cluster_candidates(state: FusionState, cfg: Any, draws: Any) -> Clusters:
     )
 
 
-__all__ = ["Clusters", "kmeans", "cap_points", "cluster_candidates"]
+__all__ = ["Clusters", "kmeans", "cap_points", "capped_candidates", "cluster_candidates"]
