@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from rfusion_jax.xp import is_jax_namespace
 
 EPS = 1e-9
@@ -25,6 +27,21 @@ def fori(xp: Any, n: int, body: Callable[[Any, Any], Any], init: Any) -> Any:
     for i in range(int(n)):
         carry = body(i, carry)
     return carry
+
+
+def unfused(xp: Any, a: Any) -> Any:
+    """``a`` (..., n) float32, computed once where XLA would recompute it: on a CPU backend
+    XLA fuses an elementwise producer into a gather that reads it, so the producer runs again
+    for every gathered element (``lax.optimization_barrier`` does not stop that there). An
+    identity matmul at full precision is exact (every other term is 0 · finite) and is not
+    fused. Identity in NumPy and on accelerators. ``a`` must be finite."""
+    if not is_jax_namespace(xp):
+        return a
+    jax = sys.modules["jax"]
+    if jax.default_backend() != "cpu":
+        return a
+    eye = np.eye(a.shape[-1], dtype=np.float32)
+    return jax.numpy.matmul(a, eye, precision=jax.lax.Precision.HIGHEST)
 
 
 def f32(xp: Any, a: Any) -> Any:

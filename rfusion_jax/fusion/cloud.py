@@ -48,7 +48,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import f32, norm_xyz, xyz
+from rfusion_jax.fusion._util import f32, norm_xyz, unfused, xyz
 from rfusion_jax.fusion.plane import Plane
 from rfusion_jax.geometry import intrinsics_of, workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -212,7 +212,8 @@ def observe(
     hgt, wid = s.image_hw
     d = f32(xp, depth_m)
     d = xp.where(xp.isfinite(d) & (d > 0), d, xp.full(d.shape, _BIG, dtype=xp.float32))
-    dmin = _min_filter(xp, d, s.filt_r).reshape(-1)
+    # read by the gather below: computed once (unfused), not again for every voxel
+    dmin = unfused(xp, _min_filter(xp, d, s.filt_r)).reshape(-1)
     c = xyz(f32(xp, s.centers))  # per coordinate: 3x faster passes on a CPU
     rot = f32(xp, cam_rot)
     o = f32(xp, cam_pos_m)
@@ -221,9 +222,9 @@ def observe(
     # lowered to a GEMM with a (B, V, 3) output instead of one fused elementwise kernel.
     qx, qy, qz = (rel[0] * rot[0, i] + rel[1] * rot[1, i] + rel[2] * rot[2, i] for i in range(3))
     front = qz > 1e-3
-    qz_safe = xp.where(front, qz, xp.ones_like(qz))
-    u = fx * qx / qz_safe + cx
-    v = fy * qy / qz_safe + cy
+    iz = 1.0 / xp.where(front, qz, xp.ones_like(qz))  # one division per voxel instead of two
+    u = fx * qx * iz + cx
+    v = fy * qy * iz + cy
     inside = front & (u >= 0) & (u < wid) & (v >= 0) & (v < hgt)
     iu = xp.clip(xp.astype(xp.floor(xp.where(inside, u, 0.0)), xp.int32), 0, wid - 1)
     iv = xp.clip(xp.astype(xp.floor(xp.where(inside, v, 0.0)), xp.int32), 0, hgt - 1)
@@ -257,7 +258,8 @@ def ring_disagreement(tx_m: Any, rx_m: Any, range_m: Any, cfg: Any) -> tuple[Any
     b = [c[j] - x[j] for j in range(3)]
     na, nb = norm_xyz(xp, a), norm_xyz(xp, b)
     r = xp.abs(na + nb - f32(xp, range_m))
-    slack = 0.5 * s.voxel_m * sum(xp.abs(a[j] / na + b[j] / nb) for j in range(3))
+    ia, ib = 1.0 / na, 1.0 / nb  # two divisions per voxel instead of six
+    slack = 0.5 * s.voxel_m * sum(xp.abs(a[j] * ia + b[j] * ib) for j in range(3))
     return r > s.tol_tight_m + slack, r > s.tol_wide_m + slack
 
 
