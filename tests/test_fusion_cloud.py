@@ -167,3 +167,37 @@ def test_candidate_bounds_are_the_masked_extremes():
             if m.any():
                 assert np.array_equal(np.asarray(lo), s.centers[m].min(0))
                 assert np.array_equal(np.asarray(hi), s.centers[m].max(0))
+
+
+def test_carve_computes_the_filtered_depth_once_and_exactly():
+    """``fusion._util.unfused`` is bitwise the identity (finite values up to the carve's 1e6
+    fill), and in the compiled carve (jit + vmap, CPU) no computation holding the per-voxel
+    gather also holds a minimum: the 11 x 11 depth filter is not recomputed per voxel."""
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion._util import unfused
+
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.0, 3.0, (48, 80)).astype(np.float32)
+    a[rng.random(a.shape) < 0.2] = 1e6
+    a[0, :3] = (0.0, 1e-30, np.float32(1.0) + np.finfo(np.float32).eps)
+    out = np.asarray(jax.jit(lambda x: unfused(jnp, x))(jnp.asarray(a)))
+    assert np.array_equal(out.view(np.uint32), a.view(np.uint32))
+    assert unfused(np, a) is a
+    if jax.default_backend() != "cpu":
+        return
+    lo, hi = workspace_bounds(CFG.world)
+    pos = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.5], np.float32)
+    cp, cr = vantage(pos, np.float32(0.0), CFG)[:2]
+    depth = np.full((CFG.camera.height, CFG.camera.width), 0.5, np.float32)
+    vis = np.asarray(F.init_fusion(CFG).vis)
+    f = jax.jit(jax.vmap(lambda v, d, p, r: F.cloud.observe(v, d, p, r, CFG)))
+    b = lambda x: jnp.broadcast_to(jnp.asarray(x), (2, *np.shape(x)))  # noqa: E731
+    hlo = f.lower(b(vis), b(depth), b(cp), b(cr)).compile().as_text()
+    blocks = re.split(r"\n(?=\S)", hlo)  # one computation per top-level block
+    with_gather = [blk for blk in blocks if re.search(r"\bgather\(", blk)]
+    assert with_gather, "the carve no longer gathers: update this test"
+    assert not any(re.search(r"\bminimum\(", blk) for blk in with_gather)
