@@ -201,3 +201,21 @@ def test_carve_computes_the_filtered_depth_once_and_exactly():
     with_gather = [blk for blk in blocks if re.search(r"\bgather\(", blk)]
     assert with_gather, "the carve no longer gathers: update this test"
     assert not any(re.search(r"\bminimum\(", blk) for blk in with_gather)
+
+
+def test_prefix_sum_equals_cumsum():
+    """``fusion._util.prefix_sum`` (blocked matmul under JAX on a CPU) equals the integer
+    cumsum: lengths off the block size, all zeros, all at the maximum, under jit + vmap."""
+    import jax
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion._util import prefix_sum
+
+    rng = np.random.default_rng(1)
+    for n, mx in ((1, 1), (63, 1), (64, 255), (1000, 255), (10499, 1)):
+        a = rng.integers(0, mx + 1, (3, n)).astype(np.int32)
+        a[1] = 0
+        a[2] = mx
+        f = jax.jit(jax.vmap(lambda x, mx=mx: prefix_sum(jnp, x, mx)))
+        np.testing.assert_array_equal(np.asarray(f(jnp.asarray(a))), np.cumsum(a, axis=1))
+        np.testing.assert_array_equal(prefix_sum(np, a[0], mx), np.cumsum(a[0]))

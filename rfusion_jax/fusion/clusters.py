@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from rfusion_jax.fusion._util import f32, fori, pick_index, xyz
+from rfusion_jax.fusion._util import f32, fori, pick_index, prefix_sum, xyz
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -58,7 +58,7 @@ def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any =
         wq = xp.astype(xp.floor(dm / xp.maximum(top, 1e-12) * _QUANT), xp.int32)
         wq = xp.where(m, wq, 0)
         wq = xp.where(xp.sum(wq) > 0, wq, mi)
-        cj = xp.take(pm, pick_index(xp, wq, draws[j]), axis=0)
+        cj = xp.take(pm, pick_index(xp, wq, draws[j], _QUANT), axis=0)
         centers.append(cj)
         mind = xp.minimum(mind, _sqdist(p, cj))
     c0 = xp.stack(centers, 0)
@@ -101,7 +101,7 @@ def cap_points(points_m: Any, mask: Any, m: int) -> tuple[Any, Any]:
         return points_m, mask
     if m > _MAX_CAP:
         raise ValueError(f"cap_points: m = {m} > {_MAX_CAP} overflows its int32 arithmetic")
-    c = xp.cumsum(xp.astype(xp.asarray(mask, dtype=xp.bool), xp.int32))  # masked up to i
+    c = prefix_sum(xp, xp.astype(xp.asarray(mask, dtype=xp.bool), xp.int32), 1)  # masked ≤ i
     n = c[-1]
     slots = xp.arange(m, dtype=c.dtype)
     # ⌈(j+1)·n/m⌉ with n = a·m + b: (j+1)·a + ⌈(j+1)·b/m⌉, every product below m² < 2³¹
