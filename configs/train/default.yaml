@@ -1,8 +1,8 @@
 # The small default run: the README's main job, a few minutes on a 2-core laptop CPU.
-# Measured on the shared 2-core dev box from a fresh clone: ~3 min in all with the package
-# install (48 + 16 scenes built in ~10 s, 6144 env steps in ~1 min at 96 env-steps/s with the
-# compile, ~175 env-steps/s once compiled, 128 evaluation episodes); a second run hits the
-# persistent compilation cache; train.bank=runs/default/bank-train.npz reuses scenes.
+# Measured on the shared 2-core dev box from a fresh clone: ~3.5 min in all with the package
+# install (48 + 16 scenes built in ~10 s, 6144 env steps in ~1 min with the compile, ~400
+# env-steps/s once compiled, 128 evaluation episodes); a second run hits the persistent
+# compilation cache; train.bank=runs/default/bank-train.npz reuses scenes.
 # `rfusion train --config configs/train/default.yaml` (add `--resume` to continue a killed run).
 # Every key of `train` is listed with a comment; `rfusion config --keys` prints their ranges.
 base: ../default.yaml
