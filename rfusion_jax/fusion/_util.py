@@ -29,16 +29,23 @@ def fori(xp: Any, n: int, body: Callable[[Any, Any], Any], init: Any) -> Any:
     return carry
 
 
+def _xla_cpu(xp: Any) -> Any:
+    """The ``jax`` module when ``xp`` is JAX's namespace on a CPU backend, else None: where
+    :func:`unfused` and :func:`prefix_sum` take their CPU forms."""
+    if not is_jax_namespace(xp):
+        return None
+    jax = sys.modules["jax"]
+    return jax if jax.default_backend() == "cpu" else None
+
+
 def unfused(xp: Any, a: Any) -> Any:
     """``a`` (..., n) float32, computed once where XLA would recompute it: on a CPU backend
     XLA fuses an elementwise producer into a gather that reads it, so the producer runs again
     for every gathered element (``lax.optimization_barrier`` does not stop that there). An
     identity matmul at full precision is exact (every other term is 0 · finite) and is not
     fused. Identity in NumPy and on accelerators. ``a`` must be finite."""
-    if not is_jax_namespace(xp):
-        return a
-    jax = sys.modules["jax"]
-    if jax.default_backend() != "cpu":
+    jax = _xla_cpu(xp)
+    if jax is None:
         return a
     eye = np.eye(a.shape[-1], dtype=np.float32)
     return jax.numpy.matmul(a, eye, precision=jax.lax.Precision.HIGHEST)
@@ -54,10 +61,8 @@ def prefix_sum(xp: Any, a: Any, max_value: int) -> Any:
     and offset by the blocks' totals, in float32 at full precision, exact while
     N · ``max_value`` < 2²⁴ (else cumsum). Returns int32 there, cumsum's dtype elsewhere."""
     n = int(a.shape[-1])
-    if not is_jax_namespace(xp) or n * int(max_value) >= 2**24:
-        return xp.cumsum(a)
-    jax = sys.modules["jax"]
-    if jax.default_backend() != "cpu":
+    jax = _xla_cpu(xp)
+    if jax is None or n * int(max_value) >= 2**24:
         return xp.cumsum(a)
     jnp, hi = jax.numpy, jax.lax.Precision.HIGHEST
     bs = _PREFIX_BLOCK
