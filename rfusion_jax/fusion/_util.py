@@ -132,9 +132,10 @@ def take_rows(xp: Any, a: Any, idx: Any) -> Any:
     return xp.take(a, idx, axis=-2) if a.ndim == 2 else a[..., idx, :]
 
 
-def pick_index(xp: Any, weights_int: Any, u: Any, max_weight: int = 1) -> Any:
+def pick_index(xp: Any, weights_int: Any, u: Any, max_weight: int) -> Any:
     """Index drawn from integer weights (N,), each in [0, ``max_weight``], by a uniform draw
-    ``u`` in [0, 1).
+    ``u`` in [0, 1). ``max_weight`` has no default: :func:`prefix_sum`'s exactness bound
+    rests on it, so each caller states its weights' range.
 
     The cumulative sum is integer, so NumPy and JAX pick the same index. 0 if all weights are 0.
     """

@@ -49,7 +49,7 @@ def kmeans(points_m: Any, mask: Any, draws: Any, n_iters: int, fallback_m: Any =
     n = xp.sum(mi)
     fb = f32(xp, (0.0, 0.0, 0.0) if fallback_m is None else fallback_m)
     # k-means++ seeding with quantized D² weights.
-    first = xp.take(pm, pick_index(xp, mi, draws[0]), axis=0)
+    first = xp.take(pm, pick_index(xp, mi, draws[0], 1), axis=0)
     centers = [first]
     mind = _sqdist(p, first)
     for j in range(1, k):

@@ -53,7 +53,7 @@ def fit_plane(
     m = xp.asarray(mask, dtype=xp.bool) & xp.all(xp.isfinite(p), axis=-1)
     p = xp.where(m[:, None], p, xp.zeros_like(p))
     n_ok = xp.sum(xp.astype(m, xp.int32))
-    idx = pick_index(xp, xp.astype(m, xp.int32), draws)  # (R, 3)
+    idx = pick_index(xp, xp.astype(m, xp.int32), draws, 1)  # (R, 3)
     a, b, c = (
         xp.take(p, idx[:, 0], axis=0),
         xp.take(p, idx[:, 1], axis=0),
