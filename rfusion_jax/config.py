@@ -552,6 +552,13 @@ class EnvConfig:
         "localize from RF alone (trilateration over the workspace, no vision candidates): "
         "the RL-no-vision ablation (§9.2b); train it with train.feature_mask=rf_only",
     )
+    stop_features: bool = _f(
+        False,
+        "show the policy how far the stop rule is from firing (feature layout 2: the latest "
+        "estimate's predicted σ against fusion.stop_max_sigma_m, its move since the previous "
+        "one against fusion.stop_move_m, valid ranges against fusion.stop_min_valid); "
+        "layout 1 (off) is what the shipped policies were trained on",
+    )
 
     def validate(self) -> None:
         _check_len("env.action_extent_m", self.action_extent_m, 3)

@@ -27,6 +27,7 @@ from tests.test_fusion_support import (
 )
 
 CFG = load_config()
+CFG2 = load_config(overrides=["env.stop_features=true"])  # feature layout 2
 NV = 3  # vantage points in the pipeline (static)
 NPTS = 64  # raw points for kmeans / plane parity
 
@@ -54,14 +55,17 @@ def pipeline(inp: dict) -> dict:
             inp["valid"][-1], n_dist, CFG)  # fmt: skip
     feat = F.encode_features(st, cl, est, *args)
     feat_rf = F.encode_features(st, cl, est_r, *args, rf_only=True)
+    feat2 = F.encode_features(st, cl, est, *args[:-1], CFG2, prev_est_m=est_r.pos_m,
+                              prev_est_ok=est_r.ok)  # fmt: skip
     cloud, cmask = F.backproject(inp["depth"][0], inp["cam_pos"][0], inp["cam_rot"][0], CFG)
     plane = F.fit_plane(cloud, cmask, inp["draws_plane"], CFG)
     hist = xp.stack([est_r.pos_m, est.pos_m, est.pos_m])
     stop = F.stop_rule(hist, xp.stack([est_r.ok, est.ok, est.ok]), 3, n_dist, CFG)
     sig, dop_ok = F.rf_dop(ant, inp["range"], inp["valid"], est.pos_m, CFG.fusion.dop_cap)
     return {"state": st, "mask": mask, "clusters": cl, "kmeans": km, "est_ranges": est_r,
-            "est": est, "feat": feat, "feat_rf": feat_rf, "plane": plane, "stop": stop,
-            "n_distinct": n_dist, "dop": sig, "dop_ok": dop_ok, "n_cand": xp.sum(mask)}  # fmt: skip
+            "est": est, "feat": feat, "feat_rf": feat_rf, "feat2": feat2, "plane": plane,
+            "stop": stop, "n_distinct": n_dist, "dop": sig, "dop_ok": dop_ok,
+            "n_cand": xp.sum(mask)}  # fmt: skip
 
 
 def make_inputs(seed: int, degenerate: str = "") -> dict:
@@ -101,7 +105,7 @@ def jx():
     return jax, jax.jit(pipeline), jax.jit(jax.vmap(pipeline))
 
 
-ITERATIVE = ("est", "est_ranges", "clusters", "kmeans", "feat", "feat_rf", "dop")
+ITERATIVE = ("est", "est_ranges", "clusters", "kmeans", "feat", "feat_rf", "feat2", "dop")
 
 
 def _compare(ref: dict, got: dict, where: str) -> None:
@@ -158,6 +162,8 @@ def _check_defined(out: dict, kind: str) -> None:
         if a.dtype.kind == "f":
             assert np.all(np.isfinite(a)), kind
     assert out["feat"].shape == (F.feature_size(),)
+    assert out["feat2"].shape == (F.feature_size(CFG2),) == (F.feature_size() + 3,)
+    np.testing.assert_array_equal(np.asarray(out["feat2"])[: F.feature_size()], out["feat"])
     if kind in ("few", "coincident", "collinear"):
         assert not bool(out["est"].ok) and not bool(out["est_ranges"].ok), kind
         assert not bool(out["dop_ok"]), kind

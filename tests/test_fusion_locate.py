@@ -182,6 +182,23 @@ def test_feature_layout_and_rf_dop():
     assert not ok2 and np.all(s2 == 30.0)
 
 
+def test_layout2_stop_progress_measures_the_gates():
+    c2 = load_config(overrides=["env.stop_features=true"])
+    meta, sl = F.layout_meta(c2), F.feature_slices(c2)
+    assert meta["version"] == 2 and meta["size"] == F.feature_size() + 3
+    assert sl["stop_progress"] == slice(F.feature_size(), F.feature_size() + 3)
+    assert F.layout_meta(load_config())["version"] == 1  # off by default: the shipped policies
+    assert F.rf_only_mask(c2)[sl["stop_progress"]].sum() == 3  # RF-only sees it
+    fc = c2.fusion
+    e, up = np.zeros(3, np.float32), np.array([0, 0, fc.stop_move_m], np.float32)
+    at = F.stop_progress(fc.stop_max_sigma_m, e, True, up, True, fc.stop_min_valid, c2)
+    np.testing.assert_allclose(at, [0, 0, 0], atol=1e-6)  # every gate at its threshold
+    far = F.stop_progress(8 * fc.stop_max_sigma_m, e, True, 4 * up, True, 0, c2)
+    np.testing.assert_allclose(far, [3, 2, -1], atol=1e-6)
+    none = F.stop_progress(np.nan, e, True, up, False, 2 * fc.stop_min_valid, c2)
+    np.testing.assert_allclose(none, [3, 3, 1], atol=1e-6)  # no σ, no previous estimate
+
+
 @pytest.mark.parametrize("n_masked", [0, 5, 300, 1000])
 def test_cap_points_even_and_same_in_jax(n_masked):
     import jax.numpy as jnp

@@ -381,7 +381,7 @@ def make_train(
     if obs_mask is None and cfg.train.feature_mask == "rf_only":
         from rfusion_jax.fusion.features import rf_only_mask
 
-        obs_mask = rf_only_mask()
+        obs_mask = rf_only_mask(cfg)
         if obs_mask.shape != (int(env.obs_size),):
             raise ValueError(
                 f"train.feature_mask=rf_only: the fusion feature mask has "

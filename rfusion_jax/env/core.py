@@ -288,7 +288,20 @@ def assimilate(
     h_eok = at_set(xp, data.hist_est_ok, i, est.ok)
     ant_mid = (h_tx + h_rx) / 2.0
     obs = fusion.encode_features(
-        fstate, clusters, est, pos, yaw, ant_mid, h_rng, h_val, rng, valid, n_distinct, cfg
+        fstate,
+        clusters,
+        est,
+        pos,
+        yaw,
+        ant_mid,
+        h_rng,
+        h_val,
+        rng,
+        valid,
+        n_distinct,
+        cfg,
+        prev_est_m=data.estimate_m,
+        prev_est_ok=data.estimate_ok & (data.n_vantage > 0),
     )
     n_valid = xp.sum(xp.astype(h_val, xp.int32))
     stop = fusion.stop_rule(h_est, h_eok, n, n_distinct, cfg, n_valid, est.sigma_m)

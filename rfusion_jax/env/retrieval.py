@@ -78,9 +78,9 @@ class RetrievalEnv:
         self.camera = make_camera(cfg.camera, cfg.tool, self.geoms)
         self.offsets = jnp.asarray(action_offsets(cfg.env))
         self.num_actions = num_actions(cfg.env)
-        self.obs_size = fusion.feature_size()
-        self.feature_layout = fusion.layout_meta()
-        self.feature_layout_slices = fusion.feature_slices()
+        self.obs_size = fusion.feature_size(cfg)
+        self.feature_layout = fusion.layout_meta(cfg)
+        self.feature_layout_slices = fusion.feature_slices(cfg)
         self.max_vantage_points = int(cfg.env.max_vantage_points)
         # the reset takes vantage point 1, so an episode lasts at most T - 1 steps
         self.max_episode_steps = self.max_vantage_points - 1

@@ -103,7 +103,7 @@ def make_params(rfusion: tuple | None, rf_only: tuple | None, env: Any) -> Polic
     ones = np.ones(env.obs_size, np.float32)
     q1, m1 = (rfusion[0], rfusion[1]) if rfusion is not None else (zero, ones)
     q2, m2 = (rf_only[0], rf_only[1]) if rf_only is not None else (zero, ones)
-    m2 = np.asarray(m2, np.float32) * fusion.rf_only_mask()  # RL-no-vision never sees vision
+    m2 = np.asarray(m2, np.float32) * fusion.rf_only_mask(env.cfg)  # RL-no-vision never sees vision
     tj = lambda w: tuple((jnp.asarray(k), jnp.asarray(b)) for k, b in w)  # noqa: E731
     return PolicyParams(tj(q1), jnp.asarray(m1), tj(q2), jnp.asarray(m2))
 

@@ -27,15 +27,19 @@ from rfusion_jax.fusion.clusters import Clusters, cluster_candidates, kmeans
 from rfusion_jax.fusion.features import (
     FEATURE_LAYOUT,
     FEATURE_LAYOUT_VERSION,
+    STOP_FEATURES,
     VISUAL_FEATURES,
     bbox_extent,
     displacement,
     encode_features,
+    feature_layout,
     feature_size,
     feature_slices,
     layout_meta,
+    layout_version,
     rf_dop,
     rf_only_mask,
+    stop_progress,
 )
 from rfusion_jax.fusion.locate import (
     Estimate,
@@ -55,6 +59,7 @@ from rfusion_jax.fusion.plane import Plane, backproject, fit_plane
 __all__ = [
     "FEATURE_LAYOUT",
     "FEATURE_LAYOUT_VERSION",
+    "STOP_FEATURES",
     "VISUAL_FEATURES",
     "Clusters",
     "Estimate",
@@ -93,4 +98,7 @@ __all__ = [
     "stop_rule",
     "voxel_index",
     "workspace_starts",
+    "feature_layout",
+    "layout_version",
+    "stop_progress",
 ]

@@ -38,39 +38,80 @@ FEATURE_LAYOUT: tuple[tuple[str, int], ...] = (
     ("candidates", 2),  # any candidate flag, candidate fraction of the grid ** (1/3)
     ("dop_ok", 1),  # RF-DOP defined (≥ 3 valid ranges, well-conditioned)
 )
+# Layout 2 (``env.stop_features``) appends how far the stop rule is from firing, each 0 at
+# its gate's threshold: log2(predicted σ / σ_max) in [−2, 3], log2(estimate move / X) in
+# [−3, 3] (3 without a previous valid estimate), (valid − min_valid) / min_valid in [−1, 1].
+STOP_FEATURES: tuple[tuple[str, int], ...] = (("stop_progress", 3),)
 VISUAL_FEATURES = ("bbox", "candidates")
 _REL_SCALE_M = 0.5
 
 
-def feature_slices() -> dict[str, slice]:
+def _stop_features_on(cfg: Any) -> bool:
+    return cfg is not None and bool(getattr(cfg.env, "stop_features", False))
+
+
+def feature_layout(cfg: Any = None) -> tuple[tuple[str, int], ...]:
+    """Ordered (name, size) pairs of ``cfg``'s layout (layout 1 without a config)."""
+    return FEATURE_LAYOUT + (STOP_FEATURES if _stop_features_on(cfg) else ())
+
+
+def layout_version(cfg: Any = None) -> int:
+    return 2 if _stop_features_on(cfg) else FEATURE_LAYOUT_VERSION
+
+
+def feature_slices(cfg: Any = None) -> dict[str, slice]:
     out, i = {}, 0
-    for name, n in FEATURE_LAYOUT:
+    for name, n in feature_layout(cfg):
         out[name] = slice(i, i + n)
         i += n
     return out
 
 
-def feature_size() -> int:
-    return sum(n for _, n in FEATURE_LAYOUT)
+def feature_size(cfg: Any = None) -> int:
+    return sum(n for _, n in feature_layout(cfg))
 
 
-def rf_only_mask() -> np.ndarray:
+def rf_only_mask(cfg: Any = None) -> np.ndarray:
     """(F,) float32: 1 for features an RF-only policy sees, 0 for the visual ones."""
-    m = np.ones(feature_size(), np.float32)
-    for name, sl in feature_slices().items():
+    m = np.ones(feature_size(cfg), np.float32)
+    for name, sl in feature_slices(cfg).items():
         if name in VISUAL_FEATURES:
             m[sl] = 0.0
     return m
 
 
-def layout_meta() -> dict:
+def layout_meta(cfg: Any = None) -> dict:
     """What exports store: version, ordered (name, size) pairs, the visual names."""
     return {
-        "version": FEATURE_LAYOUT_VERSION,
-        "layout": [list(x) for x in FEATURE_LAYOUT],
+        "version": layout_version(cfg),
+        "layout": [list(x) for x in feature_layout(cfg)],
         "visual": list(VISUAL_FEATURES),
-        "size": feature_size(),
+        "size": feature_size(cfg),
     }
+
+
+def stop_progress(
+    sigma_m: Any, est_m: Any, est_ok: Any, prev_m: Any, prev_ok: Any, n_valid: Any, cfg: Any
+) -> Any:
+    """(3,) float32: how far the stop rule's gates are from firing (``STOP_FEATURES``).
+
+    sigma_m () the latest estimate's predicted σ; est_m, prev_m (3,) the latest and the
+    previous estimate with their ok flags; n_valid () valid ranges so far. A gate that is off
+    (0) is measured against its default (σ 2 cm, 6 ranges).
+    """
+    xp = xp_of(sigma_m, est_m, prev_m)
+    fc = cfg.fusion
+    s_max = float(fc.stop_max_sigma_m) if float(fc.stop_max_sigma_m) > 0 else 0.02
+    v_min = float(fc.stop_min_valid) if int(fc.stop_min_valid) > 0 else 6.0
+    x = max(float(fc.stop_move_m), 1e-3)
+    sig = f32(xp, sigma_m)
+    sig = xp.where(xp.isfinite(sig) & (sig > 0), sig, xp.full_like(sig, 1e3))
+    s_f = xp.clip(xp.log2(sig / s_max), -2.0, 3.0)
+    both = xp.asarray(est_ok, dtype=xp.bool) & xp.asarray(prev_ok, dtype=xp.bool)
+    mv = xp.sqrt(xp.sum((f32(xp, est_m) - f32(xp, prev_m)) ** 2))
+    m_f = xp.where(both, xp.clip(xp.log2(xp.maximum(mv, 1e-6) / x), -3.0, 3.0), 3.0)
+    v_f = xp.clip((f32(xp, n_valid) - v_min) / v_min, -1.0, 1.0)
+    return xp.stack([s_f, f32(xp, m_f), v_f])
 
 
 def rf_dop(ant_m: Any, range_m: Any, valid: Any, x_u_m: Any, cap: float) -> tuple[Any, Any]:
@@ -136,12 +177,16 @@ def encode_features(
     n_distinct: Any,
     cfg: Any,
     rf_only: bool = False,
+    prev_est_m: Any = None,
+    prev_est_ok: Any = None,
 ) -> Any:
     """The observation vector (F,) float32 in ``FEATURE_LAYOUT`` order. Never NaN/Inf.
 
     ant_m (T, 3) vantage antenna positions (tx/rx midpoints), range_m (T,), valid (T,): the
     measurement history (T = history capacity, used to normalize counts). ``estimate`` is the
     current localization (``locate_fused``, or ``locate`` for rf_only). ``rf_only`` is static.
+    With ``env.stop_features`` (layout 2), ``prev_est_m`` / ``prev_est_ok`` are the previous
+    vantage point's estimate (none yet: ok False).
     """
     xp = xp_of(state.vis, tool_pos_m, ant_m, range_m, estimate.pos_m)
     fc = cfg.fusion
@@ -186,8 +231,15 @@ def encode_features(
         "candidates": xp.stack([b(anyc), frac ** (1.0 / 3.0)]),
         "dop_ok": xp.reshape(b(dop_ok), (1,)),
     }
-    vec = xp.concat([f32(xp, xp.reshape(parts[name], (n,))) for name, n in FEATURE_LAYOUT])
+    layout = feature_layout(cfg)
+    if _stop_features_on(cfg):
+        if prev_est_m is None or prev_est_ok is None:
+            raise ValueError("env.stop_features: encode_features needs prev_est_m, prev_est_ok")
+        parts["stop_progress"] = stop_progress(
+            estimate.sigma_m, est, eok, prev_est_m, prev_est_ok, n_valid, cfg
+        )
+    vec = xp.concat([f32(xp, xp.reshape(parts[name], (n,))) for name, n in layout])
     vec = xp.where(xp.isfinite(vec), vec, 0.0)
     if rf_only:
-        vec = vec * f32(xp, rf_only_mask())
+        vec = vec * f32(xp, rf_only_mask(cfg))
     return vec
