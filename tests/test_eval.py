@@ -247,6 +247,34 @@ def test_abort_after_three_empty_grasps_wrong_item_is_a_pick(cfg, small_eval_ban
     assert out["attempts"].tolist() == [3, 6]
 
 
+def test_layout1_policy_reads_the_leading_features_of_a_layout2_env(cfg, tmp_path):
+    from rfusion_jax import fusion
+    from rfusion_jax.agents.networks import init_params, make_network
+    from rfusion_jax.eval.cli import match_feature_layout
+    from rfusion_jax.export import export_policy
+
+    c2 = load_config(overrides=["env.stop_features=true"])
+    n1, n2, na = fusion.feature_size(cfg), fusion.feature_size(c2), 75
+    env1 = SimpleNamespace(obs_size=n1, num_actions=na, feature_layout=fusion.layout_meta(cfg))
+    env2 = SimpleNamespace(obs_size=n2, num_actions=na, feature_layout=fusion.layout_meta(c2))
+    net = make_network((8,), na)
+    p1 = export_policy(tmp_path / "l1.npz", init_params(net, jax.random.key(0), n1), cfg, env1)
+    p2 = export_policy(tmp_path / "l2.npz", init_params(net, jax.random.key(1), n2), c2, env2)
+    w, m, _ = P.load_q(p1, env2)
+    assert w[0][0].shape == (n2, 8) and m.shape == (n2,) and not m[n1:].any()
+    obs = np.random.default_rng(0).normal(size=(4, n2)).astype(np.float32)
+    w1, m1, _ = P.load_q(p1, env1)
+    np.testing.assert_allclose(  # the appended features change nothing
+        np.asarray(P.q_forward(w, jnp.asarray(m), jnp.asarray(obs))),
+        np.asarray(P.q_forward(w1, jnp.asarray(m1), jnp.asarray(obs[:, :n1]))), atol=1e-5,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="another layout"):
+        P.load_q(p2, env1)  # a layout-2 policy never runs on layout 1
+    assert match_feature_layout(cfg, str(p1)) == (cfg, None)
+    c, note = match_feature_layout(cfg, str(p2))
+    assert c.env.stop_features and "layout 2" in note
+
+
 def test_fail_probability_is_monotone(cfg):
     from rfusion_jax.grasping import fail_probability
 

@@ -54,6 +54,26 @@ def _policy_path(cfg: Any) -> str:
     )
 
 
+def match_feature_layout(cfg: Any, policy_path: str) -> tuple[Any, str | None]:
+    """``cfg`` with ``env.stop_features`` on when the RFusion policy was trained on feature
+    layout 2, and a note saying so; other policies (layout 1) then read the leading features,
+    which layout 2 keeps as they are (``policies.load_q``)."""
+    import dataclasses
+
+    from rfusion_jax.eval.policies import resolve_policy_file
+    from rfusion_jax.runtime.policy import load_policy
+
+    meta = load_policy(resolve_policy_file(policy_path)).meta
+    version = int((meta.get("feature_layout") or {}).get("version", 1))
+    if version == 2 and not cfg.env.stop_features:
+        env = dataclasses.replace(cfg.env, stop_features=True)
+        return dataclasses.replace(cfg, env=env), (
+            "The RFusion policy was trained on feature layout 2 (env.stop_features): the "
+            "evaluation turned env.stop_features on."
+        )
+    return cfg, None
+
+
 def _config_drift(cfg: Any, meta: dict) -> list[str]:
     """Sections whose values differ between the policy's training config and this one."""
     from rfusion_jax.config import load_config, with_pre_field_values
@@ -392,11 +412,12 @@ def main(cfg: Any, args: Any) -> int:
     if ec.replot:
         return replot(cfg, out)
     policy_path = _policy_path(cfg)  # fail before any work when there is no policy
+    cfg, layout_note = match_feature_layout(cfg, policy_path)
     out.mkdir(parents=True, exist_ok=True)
     cell = build_cell(cfg)
     bank = load_or_build_eval_bank(cfg, out, cell)
     env = make_env(cfg, bank, cell)
-    notes: list[str] = []
+    notes: list[str] = [layout_note] if layout_note else []
     q_rf = P.load_q(policy_path, env)
     drift = _config_drift(cfg, q_rf[2])
     if drift:
