@@ -28,6 +28,9 @@ stage() { echo "=== $1 $(date -u +%T)"; }
 common="world.backend=mujoco_c train.checkpoint_every=1000"
 # INIT_POLICY=policies/h100/policy.npz: fine-tune RFusion from that policy (train.init_policy)
 init=${INIT_POLICY:+train.init_policy=$INIT_POLICY}
+# TRAIN_EXTRA="env.stop_features=true": more dotted overrides for the RFusion run only (the eval
+# follows a layout-2 policy by itself)
+init="$init ${TRAIN_EXTRA:-}"
 stage "train rfusion (${train_n} steps)"
 timeout 300 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
   $common $init train.total_steps="$train_n" train.out_dir=/tmp/pol \
