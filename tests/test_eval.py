@@ -345,8 +345,13 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
         "Table 1",
         "Table 2",
         "Headline checks",
+        "Where the travel goes",
     ):
         assert head in md, head
+    split = json.loads((out / "tables.json").read_text())["travel_split"]
+    for name in ("rfusion", "array"):  # the last leg is part of the travel, and goes down
+        r = split[name]
+        assert 0 < r["leg_vertical_m"] <= r["leg_m"] and 0 < r["path_m"] < r["travel_m"], r
     for png in (
         "fig8_vantage_points",
         "fig9_stopping",

@@ -219,6 +219,26 @@ def render_markdown(
             "oblique views (the antenna's field is projected normal to the line of sight).\n"
         )
         L.append(_table(["tilt", "trials"] + [f"{n}: > 5 cm" for n in names], rows))
+    if "travel_split" in t:
+        ts = t["travel_split"]
+        rows = [
+            [n, r["travel_m"], r["path_m"], r["leg_m"], r["leg_vertical_m"]]
+            for n, r in ts.items()
+            if isinstance(r, dict)
+        ]
+        L.append("## Where the travel goes\n")
+        L.append(
+            "Median travel (m) split into the vantage-point path (first to last vantage point) "
+            "and the last leg down to the grasp point, with that leg's vertical part (vantage "
+            "points stay within tool.height_range_m above the table)."
+            + (
+                f" RFusion's path is {ts['path_ratio_vs_array']:.2f}× the array's."
+                if "path_ratio_vs_array" in ts
+                else ""
+            )
+            + "\n"
+        )
+        L.append(_table(["policy", "travel", "path", "last leg", "of it vertical"], rows))
     if "fig13" in t:
         pm = p13["median_travel_m"]
         alias = {"array": "array_baseline"}

@@ -84,6 +84,9 @@ def tables(suite: dict, cfg: Any) -> dict:
     t_tilt = tilt_tail(main)
     if t_tilt:
         t["tail_by_tilt"] = t_tilt
+    t_split = travel_split(main, cfg)
+    if t_split:
+        t["travel_split"] = t_split
     for name, m in main.items():
         t.setdefault("fig13", {})[name] = {
             "travel_m": _stats(m["travel_m"]),
@@ -185,6 +188,29 @@ def tilt_tail(main: dict) -> dict:
                 "valid_mean": float(valid[sel].mean()) if sel.any() else float("nan"),
             }
         out[name] = rows
+    return out
+
+
+def travel_split(main: dict, cfg: Any) -> dict:
+    """Each main-run policy's travel split into the vantage-point path (first to last vantage
+    point) and the last leg down to the grasp point (the estimate raised by
+    ``env.pregrasp_height_m``), with the leg's vertical part: medians (m) over the trials."""
+    up = np.array([0.0, 0.0, float(cfg.env.pregrasp_height_m)])
+    out: dict = {}
+    for name, m in main.items():
+        if "tool_pos_m" not in m or "estimate_m" not in m:
+            continue
+        d = np.asarray(m["estimate_m"], np.float64) + up - np.asarray(m["tool_pos_m"], np.float64)
+        leg = np.linalg.norm(d, axis=1)
+        travel = np.asarray(m["travel_m"], np.float64)
+        out[name] = {
+            "travel_m": float(np.median(travel)),
+            "path_m": float(np.median(travel - leg)),
+            "leg_m": float(np.median(leg)),
+            "leg_vertical_m": float(np.median(np.abs(d[:, 2]))),
+        }
+    if "rfusion" in out and "array" in out:
+        out["path_ratio_vs_array"] = out["rfusion"]["path_m"] / out["array"]["path_m"]
     return out
 
 
