@@ -1,9 +1,10 @@
 """RF-visual encoding (§4.1): RF-DOP, the candidates' bounding box, the displacement vector and
 the rest of the state, as one flat, named, versioned feature vector.
 
-Every export records ``layout_meta()``; a policy trained on another layout version must not be
-loaded. Scales are O(1): lengths are divided by the workspace size (box), by 0.5 m (relative
-vectors), DOP sigmas enter as log10(σ)/log10(cap).
+Every export records ``layout_meta(cfg)``; a policy runs only on its own layout, or (in
+``rfusion eval``) on one that extends it: layout 2 (``env.stop_features``) is layout 1 plus
+``STOP_FEATURES`` at the end. Scales are O(1): lengths are divided by the workspace size (box),
+by 0.5 m (relative vectors), DOP sigmas enter as log10(σ)/log10(cap).
 
 RL-no-vision (``rf_only=True``): the same vector, visual entries (``VISUAL_FEATURES``) zeroed,
 and the DOP center x_u / displacement taken from the range-only estimate instead of the
