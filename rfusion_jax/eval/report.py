@@ -195,12 +195,14 @@ def travel_split(main: dict, cfg: Any) -> dict:
     """Each main-run policy's travel split into the vantage-point path (first to last vantage
     point) and the last leg down to the grasp point (the estimate raised by
     ``env.pregrasp_height_m``), with the leg's vertical part: medians (m) over the trials."""
-    up = np.array([0.0, 0.0, float(cfg.env.pregrasp_height_m)])
+    from rfusion_jax.env.core import grasp_point
+
     out: dict = {}
     for name, m in main.items():
         if "tool_pos_m" not in m or "estimate_m" not in m:
             continue
-        d = np.asarray(m["estimate_m"], np.float64) + up - np.asarray(m["tool_pos_m"], np.float64)
+        gp = grasp_point(cfg, np.asarray(m["estimate_m"], np.float32), np)
+        d = gp.astype(np.float64) - np.asarray(m["tool_pos_m"], np.float64)
         leg = np.linalg.norm(d, axis=1)
         travel = np.asarray(m["travel_m"], np.float64)
         out[name] = {

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from rfusion_jax.fusion._util import adj3, det3, f32
+from rfusion_jax.config import FusionConfig
+from rfusion_jax.fusion._util import adj3, det3, f32, norm
 from rfusion_jax.fusion.cloud import FusionState, candidate_bounds, candidates
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.fusion.locate import Estimate
@@ -102,14 +103,14 @@ def stop_progress(
     """
     xp = xp_of(sigma_m, est_m, prev_m)
     fc = cfg.fusion
-    s_max = float(fc.stop_max_sigma_m) if float(fc.stop_max_sigma_m) > 0 else 0.02
-    v_min = float(fc.stop_min_valid) if int(fc.stop_min_valid) > 0 else 6.0
+    s_max = float(fc.stop_max_sigma_m) or float(FusionConfig.stop_max_sigma_m)
+    v_min = float(int(fc.stop_min_valid) or int(FusionConfig.stop_min_valid))
     x = max(float(fc.stop_move_m), 1e-3)
     sig = f32(xp, sigma_m)
     sig = xp.where(xp.isfinite(sig) & (sig > 0), sig, xp.full_like(sig, 1e3))
     s_f = xp.clip(xp.log2(sig / s_max), -2.0, 3.0)
     both = xp.asarray(est_ok, dtype=xp.bool) & xp.asarray(prev_ok, dtype=xp.bool)
-    mv = xp.sqrt(xp.sum((f32(xp, est_m) - f32(xp, prev_m)) ** 2))
+    mv = norm(xp, f32(xp, est_m) - f32(xp, prev_m))
     m_f = xp.where(both, xp.clip(xp.log2(xp.maximum(mv, 1e-6) / x), -3.0, 3.0), 3.0)
     v_f = xp.clip((f32(xp, n_valid) - v_min) / v_min, -1.0, 1.0)
     return xp.stack([s_f, f32(xp, m_f), v_f])
