@@ -265,9 +265,12 @@ SAVED = (
 )
 
 
-def make_localize(env: Any) -> Any:
+def make_localize(env: Any, act_fn: Any = None) -> Any:
     """Jitted ``localize(params, scenes (B,), keys (B,), kind (B,), allow_stop (B,),
     half_side_m (B,), init_pos_m (B, 3), use_init (B,)) -> dict`` of (B, ...) arrays.
+
+    ``act_fn``: the policy step, with :func:`act`'s signature and return (default ``act``;
+    ``params`` is handed to it as given, so another policy may pass any pytree).
 
     Each trial starts at ``init_pos_m`` where ``use_init`` (re-localization from the current
     pose), else at a random initial pose drawn from its key like the env's reset; the same key
@@ -277,6 +280,7 @@ def make_localize(env: Any) -> Any:
     """
     cfg = env.cfg
     n_steps = int(env.max_episode_steps)
+    act_fn = act if act_fn is None else act_fn
 
     def one_start(key, scene, kind, allow, half, init_pos, use_init):
         k_pos, k_reset, k_carry = jax.random.split(key, 3)
@@ -287,7 +291,7 @@ def make_localize(env: Any) -> Any:
         return state, carry
 
     def one_step(params, state, carry, key):
-        tgt, allow, force, carry = act(cfg, env, params, state, carry, key)
+        tgt, allow, force, carry = act_fn(cfg, env, params, state, carry, key)
         return env.step_to(state, tgt, allow, force), carry
 
     step_b = jax.vmap(one_step, in_axes=(None, 0, 0, 0))

@@ -1,0 +1,173 @@
+"""How short can the travel be under the stop gates? A greedy geometry policy as a yardstick.
+
+    python scripts/dop_greedy.py [--policy policies/h100] [--n-trials 200] [--lam 0,0.02,0.05]
+                                 [key=value ...]
+
+Issue #7 asks for RFusion's median travel ≤ 0.5× the array baseline's. The stop rule fires only
+once the estimate's predicted 3D std (``fusion.stop_max_sigma_m``) and its valid-range count
+(``fusion.stop_min_valid``) allow it, so the travel a policy needs is set by how fast its
+vantage points build a good range geometry. This script asks whether a simple geometric planner
+on the 5 × 5 × 3 move grid gets there, without training: at every step it moves to the grid
+action that minimizes
+
+    σ_pred(after the move) + λ · move length,
+
+where σ_pred is ``rf.noise_sigma_m`` · sqrt(trace((JᵀJ + εI)⁻¹)) over the valid ranges so far
+plus the candidate's own (assumed valid), J the round trip's gradient at the current estimate
+(the ``greedy_oracle_*`` rows: at the true tag, a bound no robot has), ε = 1e-3 so that the
+first moves, before three ranges pin the fit, still rank by spread. After an invalid range
+(the orientation module could not make it valid) it moves instead as close above the estimate
+as one move goes. It runs on
+the same §7 trials and keys as ``rfusion eval``'s ``main`` run (``eval.n_trials`` per scenario
+type), beside the array baseline and the trained policy in the same run, and prints (and writes
+to ``--out``) the median travel, its ratio to the array's, the median 3D error, p90 per axis,
+vantage points, the share of trials more than 5 cm off and of trials at the vantage-point cap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
+
+
+def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's signature)
+    """Greedy-geometry step (module doc); ``params`` is {"lam": () λ (m of σ per m moved),
+    "oracle": () bool: the geometry at the true tag instead of the estimate}."""
+    from rfusion_jax.env.actions import apply_action
+    from rfusion_jax.geometry import antenna_positions
+
+    d = state.data
+    p = jnp.where(params["oracle"], d.scene.tag_pos_m, d.estimate_m)
+    n_act = env.offsets.shape[0]
+    cand = apply_action(cfg, d.tool_pos_m, jnp.arange(n_act), d.z_min_m, env.offsets, jnp)
+    tx_c, rx_c = antenna_positions(cand, d.tool_yaw_rad, cfg.tool, jnp)
+
+    def grad(tx, rx):  # ∂(|p - tx| + |p - rx|)/∂p, (..., 3)
+        u = lambda a: (p - a) / jnp.maximum(jnp.linalg.norm(p - a, axis=-1, keepdims=True), 1e-6)  # noqa: E731
+        return u(tx) + u(rx)
+
+    j = grad(d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
+    h = j.T @ j + EPS_H * jnp.eye(3)
+    jc = grad(tx_c, rx_c)  # (A, 3)
+    h_c = h[None] + jc[:, :, None] * jc[:, None, :]
+    var = jnp.trace(jnp.linalg.inv(h_c), axis1=-2, axis2=-1)
+    sigma = float(cfg.rf.noise_sigma_m) * jnp.sqrt(jnp.maximum(var, 0.0))
+    move = jnp.linalg.norm(cand - d.tool_pos_m, axis=-1)
+    a_geom = jnp.argmin(sigma + params["lam"] * move)
+    # the last range was invalid (even after the orientation module): every candidate looks
+    # alike to the geometry, so close in on the tag's estimated column instead
+    a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
+    last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
+    a = jnp.where(last_ok, a_geom, a_near)
+    return cand[a], carry.allow_stop, jnp.asarray(False), carry
+
+
+def summarize(out: dict, array_travel: float, cap: int) -> dict:
+    err = out["error_m"]
+    axes = np.stack([out["error_x_m"], out["error_y_m"], out["error_z_m"]], -1)
+    trav = float(np.median(out["travel_m"]))
+    return {
+        "median_travel_m": trav,
+        "travel_ratio_vs_array": trav / array_travel,
+        "p10_p90_travel_m": [float(np.percentile(out["travel_m"], q)) for q in (10, 90)],
+        "median_error_cm": float(np.median(err) * 100),
+        "p90_error_cm_xyz": [float(np.percentile(axes[:, i], 90) * 100) for i in range(3)],
+        "off_5cm": float(np.mean(err > 0.05)),
+        "median_vantage_points": float(np.median(out["vantage_points"])),
+        "cap_hit": float(np.mean(out["vantage_points"] >= cap)),
+    }
+
+
+def main() -> None:
+    from rfusion_jax.common import device_name, enable_compilation_cache, git_commit, progress
+    from rfusion_jax.config import load_config
+    from rfusion_jax.env import make_env
+    from rfusion_jax.env.core import bank_tables
+    from rfusion_jax.eval import policies as P
+    from rfusion_jax.eval.cli import load_or_build_eval_bank, match_feature_layout
+    from rfusion_jax.eval.experiments import Context, main_trials, trial_keys
+    from rfusion_jax.world.scene import build_cell
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/eval/paper.yaml")
+    ap.add_argument("--policy", default="policies/h100", help="the trained policy beside it")
+    ap.add_argument("--n-trials", type=int, default=200, help="trials per scenario type")
+    ap.add_argument("--lam", default="0,0.02,0.05", help="λ values, m of σ per m moved")
+    ap.add_argument("--out", default="reports/paper/dop_greedy.json")
+    ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
+    args = ap.parse_args()
+    enable_compilation_cache()
+    ov = [f"eval.n_trials={args.n_trials}", *args.overrides]
+    cfg = load_config(args.config, overrides=ov)
+    cfg, _ = match_feature_layout(cfg, str(P.resolve_policy_file(args.policy)))
+    cell = build_cell(cfg)
+    bank = load_or_build_eval_bank(cfg, Path(args.out).parent, cell)
+    env = make_env(cfg, bank, cell)
+    params = P.make_params(P.load_q(args.policy, env), None, env)
+    ctx = Context(cfg, cell, bank, env, params, {"rfusion": True, "rl_no_vision": False})
+    idx, tgt = main_trials(ctx)
+    keys = trial_keys(cfg.eval.seed, 1, idx.size)  # the main run's keys: same initial poses
+    tables = bank_tables(cfg, bank, cell)
+    b = int(cfg.eval.batch_size)
+    base_fn, dop_fn = P.make_localize(env), P.make_localize(env, dop_act)
+
+    def run(fn, prm, kind, desc):
+        parts = []
+        for s in progress(range(0, idx.size, b), total=-(-idx.size // b), desc=desc):
+            ix = np.arange(s, min(s + b, idx.size))
+            ix = np.concatenate([ix, np.full(b - ix.size, ix[0])]) if ix.size < b else ix
+            scenes = P.gather_scenes(tables, idx[ix], tgt[ix])
+            o = P.run_localize(
+                fn,
+                prm,
+                scenes,
+                keys[jnp.asarray(ix)],
+                np.full(b, P.KIND_ID[kind]),
+                np.ones(b, bool),
+                np.zeros(b, np.float32),
+            )
+            parts.append({k: v[: min(b, idx.size - s)] for k, v in o.items()})
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    cap = int(cfg.env.max_vantage_points)
+    t0 = time.perf_counter()
+    arr = run(base_fn, params, "array", "array")
+    arr_travel = float(np.median(arr["travel_m"]))
+    rows = {"array": summarize(arr, arr_travel, cap), "rfusion": None}
+    rows["rfusion"] = summarize(run(base_fn, params, "rfusion", "rfusion"), arr_travel, cap)
+    for oracle in (False, True):
+        for lam in [float(x) for x in args.lam.split(",")]:
+            name = f"greedy{'_oracle' if oracle else ''}_lam_{lam:g}"
+            prm = {"lam": jnp.float32(lam), "oracle": jnp.asarray(oracle)}
+            rows[name] = summarize(run(dop_fn, prm, "rfusion", name), arr_travel, cap)
+    res = {
+        "device": device_name(),
+        "commit": git_commit(),
+        "policy": args.policy,
+        "trials": int(idx.size),
+        "overrides": ov,
+        "wall_s": time.perf_counter() - t0,
+        "rows": rows,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    print(f"{'run':18s} travel  ratio  err   p90 x/y/z          off5  VPs  cap")
+    for k, r in rows.items():
+        p9 = "/".join(f"{v:.2f}" for v in r["p90_error_cm_xyz"])
+        print(
+            f"{k:18s} {r['median_travel_m']:.2f}  {r['travel_ratio_vs_array']:.3f}  "
+            f"{r['median_error_cm']:.2f}  {p9:18s} {r['off_5cm']:.3f} "
+            f"{r['median_vantage_points']:4.0f} {r['cap_hit']:.3f}"
+        )
+    print(f"wrote {args.out} ({res['wall_s']:.0f} s on {res['device']})")
+
+
+if __name__ == "__main__":
+    main()
