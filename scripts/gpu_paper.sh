@@ -47,11 +47,12 @@ if [ "$rf_n" -gt 0 ]; then
 else  # RF_ONLY_STEPS=0: the committed RL-no-vision policy
   rf_pol=policies/rf_only-cpu2/policy.npz
 fi
+# EVAL_EXTRA="eval.n_trials=200": more dotted overrides for the eval
 stage "eval (${eval_s}s)"
 timeout "$eval_s" python3 -m rfusion_jax.cli eval --config configs/eval/paper.yaml \
   eval.policy=/tmp/pol/policy.npz eval.policy_rf_only="$rf_pol" \
   ${bank:+eval.bank=$bank} ${experiments:+eval.experiments=$experiments} \
-  world.backend=mujoco_c eval.out_dir=/tmp/ev > /tmp/ev.log 2>&1
+  world.backend=mujoco_c eval.out_dir=/tmp/ev ${EVAL_EXTRA:-} > /tmp/ev.log 2>&1
 echo "rc=$?"; grep -v -i warning /tmp/ev.log | tail -15; cp /tmp/ev.log /tmp/ev/eval.log
 tar czf "$out/ev.tgz" -C /tmp ev
 if [ -n "${WORLD_LEVERS:-}" ]; then
