@@ -17,7 +17,10 @@ plus the candidate's own (assumed valid), J the round trip's gradient at the cur
 (the ``greedy_oracle_*`` rows: at the true tag, a bound no robot has), ε = 1e-3 so that the
 first moves, before three ranges pin the fit, still rank by spread. After an invalid range
 (the orientation module could not make it valid) it moves instead as close above the estimate
-as one move goes. It runs on
+as one move goes. The ``greedy_2moves_*`` rows look two moves ahead: each move is ranked by the
+best pair of moves that starts with it (σ after both + λ · both lengths); ``greedy_2moves_gate``
+counts only the σ above the stop gate (``fusion.stop_max_sigma_m``) and may also stop after the
+first move, so once the gate is in reach it stays and measures again. It runs on
 the same §7 trials and keys as ``rfusion eval``'s ``main`` run (``eval.n_trials`` per scenario
 type), beside the array baseline and the trained policy in the same run, and prints (and writes
 to ``--out``) the median travel, its ratio to the array's, the median 3D error, p90 per axis,
@@ -37,9 +40,20 @@ import numpy as np
 EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
 
 
+def trace_inv3(h):  # noqa: ANN001, ANN201
+    """trace(h⁻¹) of symmetric positive definite (..., 3, 3) matrices, in closed form."""
+    a, b, c = h[..., 0, 0], h[..., 1, 1], h[..., 2, 2]
+    x, y, z = h[..., 0, 1], h[..., 0, 2], h[..., 1, 2]
+    minors = (b * c - z * z) + (a * c - y * y) + (a * b - x * x)
+    det = a * (b * c - z * z) - x * (x * c - z * y) + y * (x * z - b * y)
+    return minors / jnp.maximum(det, 1e-30)
+
+
 def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's signature)
     """Greedy-geometry step (module doc); ``params`` is {"lam": () λ (m of σ per m moved),
-    "oracle": () bool: the geometry at the true tag instead of the estimate}."""
+    "oracle": () bool: the geometry at the true tag instead of the estimate, "two_moves": () bool:
+    rank each move by the best pair of moves that starts with it, "gate": () bool: σ counts only
+    above the stop gate}."""
     from rfusion_jax.env.actions import apply_action
     from rfusion_jax.geometry import antenna_positions
 
@@ -55,12 +69,24 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
 
     j = grad(d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
     h = j.T @ j + EPS_H * jnp.eye(3)
+    s0 = float(cfg.rf.noise_sigma_m)
     jc = grad(tx_c, rx_c)  # (A, 3)
     h_c = h[None] + jc[:, :, None] * jc[:, None, :]
-    var = jnp.trace(jnp.linalg.inv(h_c), axis1=-2, axis2=-1)
-    sigma = float(cfg.rf.noise_sigma_m) * jnp.sqrt(jnp.maximum(var, 0.0))
     move = jnp.linalg.norm(cand - d.tool_pos_m, axis=-1)
-    a_geom = jnp.argmin(sigma + params["lam"] * move)
+    # with "gate": σ under the stop gate is worth nothing more (hinge at fusion.stop_max_sigma_m)
+    floor = jnp.where(params["gate"], float(cfg.fusion.stop_max_sigma_m), 0.0)
+    cost = lambda h_, m_: (
+        jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + params["lam"] * m_
+    )  # noqa: E731
+    score = cost(h_c, move)  # (A,)
+    # two moves ahead: the best second move after each first one (A, A)
+    cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, env.offsets, jnp)
+    jc2 = grad(*antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
+    h_c2 = h_c[:, None] + jc2[..., :, None] * jc2[..., None, :]
+    move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
+    score2 = jnp.min(cost(h_c2, move2), axis=1)
+    score2 = jnp.where(params["gate"], jnp.minimum(score, score2), score2)  # may stop after one
+    a_geom = jnp.argmin(jnp.where(params["two_moves"], score2, score))
     # the last range was invalid (even after the orientation module): every candidate looks
     # alike to the geometry, so close in on the tag's estimated column instead
     a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
@@ -100,6 +126,9 @@ def main() -> None:
     ap.add_argument("--policy", default="policies/h100", help="the trained policy beside it")
     ap.add_argument("--n-trials", type=int, default=200, help="trials per scenario type")
     ap.add_argument("--lam", default="0,0.02,0.05", help="λ values, m of σ per m moved")
+    ap.add_argument(
+        "--variants", default="greedy,greedy_oracle,greedy_2moves", help="which planners to run"
+    )
     ap.add_argument("--out", default="reports/paper/dop_greedy.json")
     ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
     args = ap.parse_args()
@@ -142,10 +171,22 @@ def main() -> None:
     arr_travel = float(np.median(arr["travel_m"]))
     rows = {"array": summarize(arr, arr_travel, cap), "rfusion": None}
     rows["rfusion"] = summarize(run(base_fn, params, "rfusion", "rfusion"), arr_travel, cap)
-    for oracle in (False, True):
+    variants = {
+        "greedy": (0, 0, 0),
+        "greedy_oracle": (1, 0, 0),
+        "greedy_2moves": (0, 1, 0),
+        "greedy_2moves_gate": (0, 1, 1),
+    }
+    for tag in args.variants.split(","):
+        oracle, two, gate = variants[tag]
         for lam in [float(x) for x in args.lam.split(",")]:
-            name = f"greedy{'_oracle' if oracle else ''}_lam_{lam:g}"
-            prm = {"lam": jnp.float32(lam), "oracle": jnp.asarray(oracle)}
+            name = f"{tag}_lam_{lam:g}"
+            prm = {
+                "lam": jnp.float32(lam),
+                "oracle": jnp.asarray(bool(oracle)),
+                "two_moves": jnp.asarray(bool(two)),
+                "gate": jnp.asarray(bool(gate)),
+            }
             rows[name] = summarize(run(dop_fn, prm, "rfusion", name), arr_travel, cap)
     res = {
         "device": device_name(),
