@@ -41,12 +41,11 @@ EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by s
 
 
 def trace_inv3(h):  # noqa: ANN001, ANN201
-    """trace(h⁻¹) of symmetric positive definite (..., 3, 3) matrices, in closed form."""
-    a, b, c = h[..., 0, 0], h[..., 1, 1], h[..., 2, 2]
-    x, y, z = h[..., 0, 1], h[..., 0, 2], h[..., 1, 2]
-    minors = (b * c - z * z) + (a * c - y * y) + (a * b - x * x)
-    det = a * (b * c - z * z) - x * (x * c - z * y) + y * (x * z - b * y)
-    return minors / jnp.maximum(det, 1e-30)
+    """trace(h⁻¹) of positive definite (..., 3, 3) matrices, from fusion's adjugate."""
+    from rfusion_jax.fusion._util import adj3, det3
+
+    adj = adj3(jnp, h)
+    return (adj[..., 0, 0] + adj[..., 1, 1] + adj[..., 2, 2]) / jnp.maximum(det3(jnp, h), 1e-30)
 
 
 def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's signature)
@@ -55,6 +54,7 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
     rank each move by the best pair of moves that starts with it, "gate": () bool: σ counts only
     above the stop gate}."""
     from rfusion_jax.env.actions import apply_action
+    from rfusion_jax.fusion._util import norm
     from rfusion_jax.geometry import antenna_positions
 
     d = state.data
@@ -64,8 +64,7 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
     tx_c, rx_c = antenna_positions(cand, d.tool_yaw_rad, cfg.tool, jnp)
 
     def grad(tx, rx):  # ∂(|p - tx| + |p - rx|)/∂p, (..., 3)
-        u = lambda a: (p - a) / jnp.maximum(jnp.linalg.norm(p - a, axis=-1, keepdims=True), 1e-6)  # noqa: E731
-        return u(tx) + u(rx)
+        return sum((p - a) / norm(jnp, p - a)[..., None] for a in (tx, rx))
 
     j = grad(d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
     h = j.T @ j + EPS_H * jnp.eye(3)
@@ -75,9 +74,10 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
     move = jnp.linalg.norm(cand - d.tool_pos_m, axis=-1)
     # with "gate": σ under the stop gate is worth nothing more (hinge at fusion.stop_max_sigma_m)
     floor = jnp.where(params["gate"], float(cfg.fusion.stop_max_sigma_m), 0.0)
-    cost = lambda h_, m_: (
-        jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + params["lam"] * m_
-    )  # noqa: E731
+
+    def cost(h_, m_):  # σ above the floor + λ · travel
+        return jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + params["lam"] * m_
+
     score = cost(h_c, move)  # (A,)
     # two moves ahead: the best second move after each first one (A, A)
     cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, env.offsets, jnp)
