@@ -30,6 +30,7 @@ vantage points, the share of trials more than 5 cm off and of trials at the vant
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -96,6 +97,8 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
 
 
 def summarize(out: dict, array_travel: float, cap: int) -> dict:
+    from rfusion_jax.eval.report import OFF_5CM_M
+
     err = out["error_m"]
     axes = np.stack([out["error_x_m"], out["error_y_m"], out["error_z_m"]], -1)
     trav = float(np.median(out["travel_m"]))
@@ -105,20 +108,20 @@ def summarize(out: dict, array_travel: float, cap: int) -> dict:
         "p10_p90_travel_m": [float(np.percentile(out["travel_m"], q)) for q in (10, 90)],
         "median_error_cm": float(np.median(err) * 100),
         "p90_error_cm_xyz": [float(np.percentile(axes[:, i], 90) * 100) for i in range(3)],
-        "off_5cm": float(np.mean(err > 0.05)),
+        "off_5cm": float(np.mean(err > OFF_5CM_M)),
         "median_vantage_points": float(np.median(out["vantage_points"])),
         "cap_hit": float(np.mean(out["vantage_points"] >= cap)),
     }
 
 
 def main() -> None:
-    from rfusion_jax.common import device_name, enable_compilation_cache, git_commit, progress
+    from rfusion_jax.common import device_name, enable_compilation_cache, git_commit
     from rfusion_jax.config import load_config
     from rfusion_jax.env import make_env
     from rfusion_jax.env.core import bank_tables
     from rfusion_jax.eval import policies as P
     from rfusion_jax.eval.cli import load_or_build_eval_bank, match_feature_layout
-    from rfusion_jax.eval.experiments import Context, main_trials, trial_keys
+    from rfusion_jax.eval.experiments import Context, localize, main_trials, trial_keys
     from rfusion_jax.world.scene import build_cell
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -144,33 +147,24 @@ def main() -> None:
     idx, tgt = main_trials(ctx)
     keys = trial_keys(cfg.eval.seed, 1, idx.size)  # the main run's keys: same initial poses
     tables = bank_tables(cfg, bank, cell)
-    b = int(cfg.eval.batch_size)
-    base_fn, dop_fn = P.make_localize(env), P.make_localize(env, dop_act)
+    # the planner runs through the eval's own batching, as a Context whose default localize
+    # function steps dop_act and whose params are the planner's
+    dop_fn = P.make_localize(env, dop_act)
 
-    def run(fn, prm, kind, desc):
-        parts = []
-        for s in progress(range(0, idx.size, b), total=-(-idx.size // b), desc=desc):
-            ix = np.arange(s, min(s + b, idx.size))
-            ix = np.concatenate([ix, np.full(b - ix.size, ix[0])]) if ix.size < b else ix
-            scenes = P.gather_scenes(tables, idx[ix], tgt[ix])
-            o = P.run_localize(
-                fn,
-                prm,
-                scenes,
-                keys[jnp.asarray(ix)],
-                np.full(b, P.KIND_ID[kind]),
-                np.ones(b, bool),
-                np.zeros(b, np.float32),
-            )
-            parts.append({k: v[: min(b, idx.size - s)] for k, v in o.items()})
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    def run(prm, kind, desc):
+        c = (
+            ctx
+            if prm is None
+            else dataclasses.replace(ctx, params=prm, _fns={"loc/default": dop_fn})
+        )
+        return localize(c, tables, idx, tgt, keys, kind, desc=desc)
 
     cap = int(cfg.env.max_vantage_points)
     t0 = time.perf_counter()
-    arr = run(base_fn, params, "array", "array")
+    arr = run(None, "array", "array")
     arr_travel = float(np.median(arr["travel_m"]))
     rows = {"array": summarize(arr, arr_travel, cap), "rfusion": None}
-    rows["rfusion"] = summarize(run(base_fn, params, "rfusion", "rfusion"), arr_travel, cap)
+    rows["rfusion"] = summarize(run(None, "rfusion", "rfusion"), arr_travel, cap)
     variants = {
         "greedy": (0, 0, 0),
         "greedy_oracle": (1, 0, 0),
@@ -187,7 +181,7 @@ def main() -> None:
                 "two_moves": jnp.asarray(bool(two)),
                 "gate": jnp.asarray(bool(gate)),
             }
-            rows[name] = summarize(run(dop_fn, prm, "rfusion", name), arr_travel, cap)
+            rows[name] = summarize(run(prm, "rfusion", name), arr_travel, cap)
     res = {
         "device": device_name(),
         "commit": git_commit(),
