@@ -1,5 +1,5 @@
 # The default embedded config: every value here equals the built-in default (the paper's
-# numbers, see shared DESIGN.md's settled readings); copy and edit, or override on the command
+# numbers and the project's settled readings of it); copy and edit, or override on the command
 # line: `rfusion train --config configs/default.yaml world.n_objects=20`.
 # `rfusion config --keys` lists every key with its range and help.
 world:

@@ -1,4 +1,4 @@
-"""The ``rfusion`` command.
+"""rfusion: train, evaluate and run RF-visual retrieval policies (RFusion, SenSys 2021).
 
 Every subcommand takes ``--config FILE`` and dotted overrides (``world.n_objects=20``) and
 hands the validated :class:`~rfusion_jax.config.Config` to a ``main(cfg, args)`` function in
@@ -76,7 +76,7 @@ BENCHES: dict[str, str] = {
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, help="YAML config file (default: built-in defaults)")
+    p.add_argument("--config", default=None, help="YAML config file (none: the built-in defaults)")
     p.add_argument(
         "overrides",
         nargs="*",
@@ -85,20 +85,48 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     )
 
 
+_EPILOG = (
+    "Every command takes --config FILE (YAML; `base:` names a file it extends) and dotted "
+    "overrides KEY=VALUE anywhere on the line, e.g. `rfusion train world.n_objects=20 "
+    "train.lr=3e-4`. `rfusion config --keys` lists every key with its value, range and help."
+)
+
+
+class _Help(argparse.HelpFormatter):
+    """Help that states each option's default, where it has one worth stating."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        quiet = (None, False, argparse.SUPPRESS)
+        if action.option_strings and not any(action.default is v for v in quiet):
+            h += " (default: %(default)s)"
+        return h
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="rfusion", description=__doc__.splitlines()[0])
+    fmt = _Help
+    ap = argparse.ArgumentParser(
+        prog="rfusion", description=__doc__.splitlines()[0], epilog=_EPILOG
+    )
     sub = ap.add_subparsers(dest="command", required=True)
     for name, (_, help_, add) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_)
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=fmt)
         _add_common(p)
         add(p)
-    pb = sub.add_parser("bench", help="benchmarks (write bench/results/NAME-DEVICE.json)")
-    pb.add_argument("name", choices=sorted(BENCHES))
+    help_ = "benchmarks (write bench/results/NAME-DEVICE.json)"
+    pb = sub.add_parser("bench", help=help_, description=help_, formatter_class=fmt)
+    pb.add_argument("name", choices=sorted(BENCHES), help="which benchmark")
     _add_common(pb)
     _bench_args(pb)
-    pc = sub.add_parser("config", help="print the resolved config, or every key with --keys")
+    help_ = "print the resolved config (YAML), or every key with --keys"
+    pc = sub.add_parser("config", help=help_, description=help_, formatter_class=fmt)
     _add_common(pc)
-    pc.add_argument("--keys", action="store_true", help="list every key, its range and help")
+    pc.add_argument(
+        "--keys",
+        action="store_true",
+        help="list every key of the resolved config: its value (and the default where it "
+        "differs), range and help",
+    )
     return ap
 
 
@@ -123,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rfusion: config error: {e}", file=sys.stderr)
         return 2
     if args.command == "config":
-        print("\n".join(describe()) if args.keys else cfg.to_yaml(), end="\n")
+        print("\n".join(describe(cfg)) if args.keys else cfg.to_yaml(), end="\n")
         return 0
     module = BENCHES[args.name] if args.command == "bench" else COMMANDS[args.command][0]
     mod = importlib.import_module(module)

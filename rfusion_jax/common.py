@@ -133,7 +133,8 @@ def write_bench(
     device: str | None = None,
     extra: dict | None = None,
 ) -> Path:
-    """Write ``bench/results/NAME-DEVICE.json`` in the shape ``shared/BENCH.md`` asks for."""
+    """Write ``bench/results/NAME-DEVICE.json``: the device, commit, config, figures and the
+    ratios against a reference measured in the same run."""
     device = device_name() if device is None else device
     doc = {
         "benchmark": name,

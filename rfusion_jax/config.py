@@ -1,7 +1,7 @@
 """Typed configuration: frozen dataclasses are the schema, YAML holds values.
 
 Every stage reads one section (``cfg.world``, ``cfg.camera`` ...). Values come from, in order:
-the dataclass defaults (the paper's numbers, see ``../shared/DESIGN.md``), a YAML file, and
+the dataclass defaults (the paper's numbers), a YAML file, and
 dotted command-line overrides such as ``world.n_objects=20``.
 
 Validation happens at load time: an unknown key fails with the list of valid keys at that
@@ -184,6 +184,15 @@ class WorldConfig:
         _check_range_pair("world.density_kg_m3", self.density_kg_m3, 1.0, 20000.0)
         _check_range_pair("world.eval_distractors", self.eval_distractors, 0, 63)
         _check_len("world.nlos_views", self.nlos_views, 2, positive=True)
+        from rfusion_jax.world.objects import TYPE_NAMES  # NumPy only
+
+        types = tuple(self.object_types)
+        bad = [n for n in types if n not in TYPE_NAMES]
+        if not types or (types != ("all",) and bad):
+            raise ConfigError(
+                f"world.object_types must be ['all'] or a non-empty list of type names from "
+                f"{list(TYPE_NAMES)}, got {list(types)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -278,7 +287,7 @@ class RFConfig:
         7.5,
         "SNR (dB) of an aligned, unoccluded tag with both antennas at "
         "ref_range_m: a few dB above threshold at typical standoff, so a tag "
-        "at 30° stays valid and 60-120° fail without rotation (DESIGN.md)",
+        "at 30° stays valid and 60-120° fail without rotation (Table 1)",
         -20.0,
         60.0,
     )
@@ -688,7 +697,7 @@ class EvalConfig:
     square_m: float = _f(0.6, "no-RL-vision: the paper's '0.6 m square' (§9.2b)", 0.01, 2.0)
     square_reading: str = _f(
         "diagonal",
-        "square_m is the square's diagonal (DESIGN: reproduces "
+        "square_m is the square's diagonal (it reproduces "
         "the paper's travel) or its side; the report shows both",
         choices=("diagonal", "side"),
     )
@@ -793,9 +802,14 @@ class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    schema_version: int = _f(SCHEMA_VERSION, "config schema version")
+    schema_version: int = _f(SCHEMA_VERSION, "config schema version", 1, None)
 
     def validate(self) -> None:
+        if self.schema_version > SCHEMA_VERSION:
+            raise ConfigError(
+                f"schema_version={self.schema_version}: this rfusion_jax reads config schema "
+                f"versions up to {SCHEMA_VERSION} (the file was written by a newer version)"
+            )
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if dataclasses.is_dataclass(v) and hasattr(v, "validate"):
@@ -995,22 +1009,31 @@ def config_from_json(text: str) -> Config:
     return load_config(data=with_pre_field_values(json.loads(text)))
 
 
-def describe(cls: type = Config, prefix: str = "") -> list[str]:
-    """One line per key: dotted name, default, range and help (for ``rfusion config --help``)."""
+def describe(cfg: Any = Config, prefix: str = "") -> list[str]:
+    """One line per key: dotted name, value, range and help (for ``rfusion config --keys``).
+
+    ``cfg`` is a config (its values are listed, with the default beside any that differs) or a
+    section class (its defaults)."""
+    cls = cfg if isinstance(cfg, type) else type(cfg)
     lines = []
     for f in dataclasses.fields(cls):
         typ = _type_of(cls, f.name)
         name = f"{prefix}{f.name}"
         if dataclasses.is_dataclass(typ):
-            lines += describe(typ, name + ".")
+            lines += describe(typ if isinstance(cfg, type) else getattr(cfg, f.name), name + ".")
             continue
         md = f.metadata
         rng = ""
         if md.get("choices"):
             rng = f" one of {list(md['choices'])}"
+        elif md.get("lo") is not None and md.get("hi") is not None:
+            rng = f" in [{md['lo']}, {md['hi']}]"
         elif md.get("lo") is not None or md.get("hi") is not None:
-            rng = f" in [{md.get('lo')}, {md.get('hi')}]"
-        lines.append(f"{name} = {to_dict(f.default)!r}{rng}: {md.get('help', '')}")
+            rng = f" ≥ {md['lo']}" if md.get("lo") is not None else f" ≤ {md['hi']}"
+        value = to_dict(f.default if isinstance(cfg, type) else getattr(cfg, f.name))
+        default = to_dict(f.default)
+        was = "" if value == default else f" (default {default!r})"
+        lines.append(f"{name} = {value!r}{was}{rng}: {md.get('help', '')}")
     return lines
 
 

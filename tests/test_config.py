@@ -30,6 +30,9 @@ def test_dotted_overrides_and_types():
         ("rf.band_mhz=[5000, 7000]", ["rf.band_mhz", "radio"]),
         ("world.backend=gpu", ["world.backend", "mjx"]),
         ("world.n_slots=10", ["n_objects", "n_slots"]),
+        ("world.object_types=[]", ["world.object_types", "notebook"]),
+        ("world.object_types=[glove, nope]", ["world.object_types", "'nope'"]),
+        ("schema_version=99", ["schema_version", "up to 1"]),
     ],
 )
 def test_bad_values_name_the_field(override, words):
@@ -46,6 +49,10 @@ def test_yaml_roundtrip(tmp_path):
     assert load_config(p) == c
     assert isinstance(c, Config)
     assert any(line.startswith("rf.delta_m") for line in describe())
+    keys = describe(c)  # a resolved config: its values, the default beside a changed one
+    assert "world.n_objects = 12 (default 35) in [1, 64]:" in "\n".join(keys)
+    assert any(k.startswith("world.n_slots = 35 in") for k in keys)
+    assert len(keys) == len(describe())
 
 
 def test_yaml_base_chain(tmp_path):
@@ -74,6 +81,18 @@ def test_cli_overrides_stand_anywhere():
     assert a.overrides == ["world.n_scenes=8", "x.y=1"]
     b = parse(["eval", "eval.policy=runs/a=b", "--config", "p.yaml"])
     assert b.overrides == ["eval.policy=runs/a=b"] and b.config == "p.yaml"
+
+
+def test_cli_help_states_defaults_and_run_refuses_config(capsys):
+    from rfusion_jax.cli import build_parser, main
+
+    sub = build_parser()._subparsers._group_actions[0].choices
+    text = sub["run"].format_help()
+    assert "(default: 4)" in text and "(default: 0)" in text and "(default: None)" not in text
+    assert "which benchmark" in sub["bench"].format_help()
+    # `rfusion run` takes the policy's own config: a --config would be silently ignored
+    assert main(["run", "--config", "configs/default.yaml", "--policy", "nope.npz"]) == 2
+    assert "dotted overrides" in capsys.readouterr().err
 
 
 def test_ci_runs_exactly_the_readme_test_command():

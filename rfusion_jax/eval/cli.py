@@ -269,9 +269,9 @@ def _ceiling_note(t: dict) -> str:
         f"{max(v['rate'] for v in cs.values()):.1%} per scenario (worst: {worst}, "
         f"{cs[worst]['aborted']} of {cs[worst]['n']} aborted, "
         f"{cs[worst]['failed_grasps_mean']:.2f} empty grasps per trial): the grasp-failure "
-        "model is calibrated so that about 2 of 50 paper-like trials abort (DESIGN; the paper "
-        "had 48 of 50), and a scenario whose covering items grasp poorly stays below that from "
-        "any estimate. The model is not tuned down to pass."
+        "model is calibrated so that about 2 of 50 paper-like trials abort (the project's "
+        "reading of §9.5; the paper had 48 of 50), and a scenario whose covering items grasp "
+        "poorly stays below that from any estimate. The model is not tuned down to pass."
     )
 
 

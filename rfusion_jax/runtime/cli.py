@@ -36,14 +36,14 @@ def add_args(p: Any) -> None:
     p.add_argument(
         "--bank",
         default=None,
-        help="pile bank (default: bank-eval.npz beside the policy, else N new §7 scenes)",
+        help="pile bank (none: bank-eval.npz beside the policy, else --trials new §7 scenes)",
     )
     p.add_argument("--trials", type=int, default=4, help="retrievals to run (one per scene)")
     p.add_argument("--seed", type=int, default=0, help="start poses and sensor noise")
     p.add_argument(
         "--out",
         default=None,
-        help="output folder (default: <policy dir>/runtime, or runtime-robot with --robot)",
+        help="output folder (none: <policy dir>/runtime, or runtime-robot with --robot)",
     )
     p.add_argument(
         "--robot",
@@ -112,6 +112,11 @@ def plot_paths(cfg: Any, results: list, path: Path, scenes: list | None = None) 
 def main(cfg: Any, args: Any) -> int:
     from rfusion_jax.runtime.policy import load_policy
 
+    if getattr(args, "config", None):
+        raise ConfigError(
+            "rfusion run takes its config from the policy file (the one it was trained "
+            "with); change single keys with dotted overrides (KEY=VALUE) instead of --config"
+        )
     policy = load_policy(args.policy)
     if "config" not in policy.meta:
         raise ConfigError(f"{args.policy} carries no config: re-export it with `rfusion train`")
