@@ -98,7 +98,11 @@ class _Help(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         h = action.help or ""
         quiet = (None, False, argparse.SUPPRESS)
-        if action.option_strings and not any(action.default is v for v in quiet):
+        if (
+            action.option_strings
+            and action.default != ""
+            and not any(action.default is v for v in quiet)
+        ):
             h += " (default: %(default)s)"
         return h
 

@@ -228,3 +228,17 @@ def test_primitive_library_replaces_the_meshes_only():
         load_config(overrides=["world.object_geoms=voxels"])
     with pytest.raises(ValueError, match="object_geoms"):
         object_types("voxels")
+
+
+def test_shipped_cell_xml_is_the_default_configs():
+    """``scenes/cell.xml`` is what ``write_cell_xml`` makes of the default config (contact caps,
+    solver options, the object library): regenerate it when a default changes."""
+    from pathlib import Path
+
+    from rfusion_jax.world.scene import cell_xml
+
+    shipped = Path(__file__).resolve().parents[1] / "scenes" / "cell.xml"
+    assert shipped.read_text() == cell_xml(load_config()), (
+        "scenes/cell.xml is stale: python -c 'from rfusion_jax.config import load_config; "
+        "from rfusion_jax.world.scene import write_cell_xml; write_cell_xml(load_config())'"
+    )
