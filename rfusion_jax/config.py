@@ -907,8 +907,14 @@ def from_dict(cls: type, data: dict | None, path: str = "") -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
+        import difflib
+
         where = path or "the top level"
-        raise ConfigError(f"unknown key(s) {unknown} at {where}; valid keys: {sorted(fields)}")
+        near = {k: difflib.get_close_matches(str(k), list(fields), n=1) for k in unknown}
+        hint = "".join(f" (did you mean {m[0]!r} for {k!r}?)" for k, m in near.items() if m)
+        raise ConfigError(
+            f"unknown key(s) {unknown} at {where}{hint}; valid keys: {sorted(fields)}"
+        )
     kwargs = {}
     for name, value in data.items():
         f = fields[name]

@@ -22,6 +22,7 @@ def test_dotted_overrides_and_types():
     "override, words",
     [
         ("world.nope=1", ["unknown key", "n_objects"]),
+        ("world.n_objectz=1", ["unknown key", "did you mean 'n_objects'"]),
         ("nope.x=1", ["unknown key", "world"]),
         ("world.n_objects=100", ["world.n_objects", "[1, 64]"]),
         ("world.n_objects=abc", ["world.n_objects", "integer"]),
