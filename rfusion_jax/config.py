@@ -618,6 +618,16 @@ class TrainConfig:
         "train.eval_scenes scenes (seed eval.seed) into the run folder",
     )
     eval_scenes: int = _f(32, "evaluation scenes built when train.eval_bank is empty", 1, 1 << 20)
+    teacher_frac: float = _f(
+        0.0,
+        "share of the ε-exploratory actions taken from the two-move geometry planner "
+        "(agents/teacher.py) instead of uniformly at random; 0: plain ε-greedy",
+        0.0,
+        1.0,
+    )
+    teacher_lam: float = _f(
+        0.05, "the teacher planner's λ: m of predicted σ per m of travel", 0.0, 10.0
+    )
     init_policy: str = _f(
         "",
         "policy .npz (from `rfusion train`) whose Q-network starts the online and target "

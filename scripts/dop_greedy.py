@@ -3,24 +3,10 @@
     python scripts/dop_greedy.py [--policy policies/h100] [--n-trials 200] [--lam 0,0.02,0.05]
                                  [key=value ...]
 
-Issue #7 asks for RFusion's median travel ≤ 0.5× the array baseline's. The stop rule fires only
-once the estimate's predicted 3D std (``fusion.stop_max_sigma_m``) and its valid-range count
-(``fusion.stop_min_valid``) allow it, so the travel a policy needs is set by how fast its
-vantage points build a good range geometry. This script asks whether a simple geometric planner
-on the 5 × 5 × 3 move grid gets there, without training: at every step it moves to the grid
-action that minimizes
-
-    σ_pred(after the move) + λ · move length,
-
-where σ_pred is ``rf.noise_sigma_m`` · sqrt(trace((JᵀJ + εI)⁻¹)) over the valid ranges so far
-plus the candidate's own (assumed valid), J the round trip's gradient at the current estimate
-(the ``greedy_oracle_*`` rows: at the true tag, a bound no robot has), ε = 1e-3 so that the
-first moves, before three ranges pin the fit, still rank by spread. After an invalid range
-(the orientation module could not make it valid) it moves instead as close above the estimate
-as one move goes. The ``greedy_2moves_*`` rows look two moves ahead: each move is ranked by the
-best pair of moves that starts with it (σ after both + λ · both lengths); ``greedy_2moves_gate``
-counts only the σ above the stop gate (``fusion.stop_max_sigma_m``) and may also stop after the
-first move, so once the gate is in reach it stays and measures again. It runs on
+Issue #7 asks for RFusion's median travel ≤ 0.5× the array baseline's. This script asks whether
+the geometry planner of ``rfusion_jax.agents.teacher`` (the grid move that minimizes the
+predicted σ after it plus λ · its length; one-step, two-move lookahead, the true tag's geometry
+as an oracle bound, σ hinged at the stop gate) gets there without training. It runs on
 the same §7 trials and keys as ``rfusion eval``'s ``main`` run (``eval.n_trials`` per scenario
 type), beside the array baseline and the trained policy in the same run, and prints (and writes
 to ``--out``) the median travel, its ratio to the array's, the median 3D error, p90 per axis,
@@ -38,61 +24,23 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
-
-
-def trace_inv3(h):  # noqa: ANN001, ANN201
-    """trace(h⁻¹) of positive definite (..., 3, 3) matrices, from fusion's adjugate."""
-    from rfusion_jax.fusion._util import adj3, det3
-
-    adj = adj3(jnp, h)
-    return (adj[..., 0, 0] + adj[..., 1, 1] + adj[..., 2, 2]) / jnp.maximum(det3(jnp, h), 1e-30)
-
 
 def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's signature)
-    """Greedy-geometry step (module doc); ``params`` is {"lam": () λ (m of σ per m moved),
-    "oracle": () bool: the geometry at the true tag instead of the estimate, "two_moves": () bool:
-    rank each move by the best pair of moves that starts with it, "gate": () bool: σ counts only
-    above the stop gate}."""
-    from rfusion_jax.env.actions import apply_action
-    from rfusion_jax.fusion._util import norm
-    from rfusion_jax.geometry import antenna_positions
+    """Planner step (:func:`rfusion_jax.agents.teacher.planner_action`); ``params`` is {"lam":
+    () λ (m of σ per m moved), "oracle": () bool: the geometry at the true tag instead of the
+    estimate, "two_moves": () bool: rank each move by the best pair of moves that starts with
+    it, "gate": () bool: σ counts only above the stop gate}."""
+    from rfusion_jax.agents.teacher import planner_action
 
-    d = state.data
-    p = jnp.where(params["oracle"], d.scene.tag_pos_m, d.estimate_m)
-    n_act = env.offsets.shape[0]
-    cand = apply_action(cfg, d.tool_pos_m, jnp.arange(n_act), d.z_min_m, env.offsets, jnp)
-    tx_c, rx_c = antenna_positions(cand, d.tool_yaw_rad, cfg.tool, jnp)
-
-    def grad(tx, rx):  # ∂(|p - tx| + |p - rx|)/∂p, (..., 3)
-        return sum((p - a) / norm(jnp, p - a)[..., None] for a in (tx, rx))
-
-    j = grad(d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
-    h = j.T @ j + EPS_H * jnp.eye(3)
-    s0 = float(cfg.rf.noise_sigma_m)
-    jc = grad(tx_c, rx_c)  # (A, 3)
-    h_c = h[None] + jc[:, :, None] * jc[:, None, :]
-    move = jnp.linalg.norm(cand - d.tool_pos_m, axis=-1)
-    # with "gate": σ under the stop gate is worth nothing more (hinge at fusion.stop_max_sigma_m)
-    floor = jnp.where(params["gate"], float(cfg.fusion.stop_max_sigma_m), 0.0)
-
-    def cost(h_, m_):  # σ above the floor + λ · travel
-        return jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + params["lam"] * m_
-
-    score = cost(h_c, move)  # (A,)
-    # two moves ahead: the best second move after each first one (A, A)
-    cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, env.offsets, jnp)
-    jc2 = grad(*antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
-    h_c2 = h_c[:, None] + jc2[..., :, None] * jc2[..., None, :]
-    move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
-    score2 = jnp.min(cost(h_c2, move2), axis=1)
-    score2 = jnp.where(params["gate"], jnp.minimum(score, score2), score2)  # may stop after one
-    a_geom = jnp.argmin(jnp.where(params["two_moves"], score2, score))
-    # the last range was invalid (even after the orientation module): every candidate looks
-    # alike to the geometry, so close in on the tag's estimated column instead
-    a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
-    last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
-    a = jnp.where(last_ok, a_geom, a_near)
+    a, cand = planner_action(
+        cfg,
+        env.offsets,
+        state.data,
+        params["lam"],
+        two_moves=params["two_moves"],
+        oracle=params["oracle"],
+        gate=params["gate"],
+    )
     return cand[a], carry.allow_stop, jnp.asarray(False), carry
 
 

@@ -261,6 +261,15 @@ class Trainer:
     def _make_single_chunk(self) -> Callable:
         tc, sizes, opt = self.cfg.train, self.sizes, self.optimizer
         batch_size, double = int(tc.batch_size), bool(tc.double_dqn)
+        teacher_frac = float(getattr(tc, "teacher_frac", 0.0))
+        if teacher_frac > 0.0:
+            from rfusion_jax.agents.teacher import planner_action
+
+            env_cfg, offsets, lam = self.env.cfg, self.env.offsets, float(tc.teacher_lam)
+
+            def teacher_fn(data: Any) -> jax.Array:
+                return planner_action(env_cfg, offsets, data, lam)[0]
+
         split_batch = sizes.n_devices > 1
         batch_sharding = NamedSharding(self.mesh, P(MESH_AXIS))
 
@@ -306,6 +315,11 @@ class Trainer:
             greedy = jnp.argmax(self.q_values(ts.params, obs), axis=-1).astype(jnp.int32)
             rand_a = jax.random.randint(k_rand, (sizes.n_envs,), 0, self.num_actions, jnp.int32)
             eps = epsilon(ts.hp, ts.step)
+            if teacher_frac > 0.0:  # some exploratory actions from the geometry planner
+                k_explore, k_teach = jax.random.split(k_explore)
+                teach = jax.vmap(teacher_fn)(ts.env_state.data)
+                use = jax.random.uniform(k_teach, (sizes.n_envs,)) < teacher_frac
+                rand_a = jnp.where(use, teach, rand_a)
             action = jnp.where(jax.random.uniform(k_explore, (sizes.n_envs,)) < eps, rand_a, greedy)
             nxt = self.step_batch(ts.env_state, action)
             done = nxt.done.astype(bool)

@@ -1,0 +1,91 @@
+"""A geometry planner on the move grid: a yardstick for the stop gates and a DQN teacher.
+
+The stop rule fires only once the estimate's predicted 3D std (``fusion.stop_max_sigma_m``) and
+its valid-range count (``fusion.stop_min_valid``) allow it, so the travel a policy needs is set
+by how fast its vantage points build a good range geometry. :func:`planner_action` picks, for
+one env, the grid action that minimizes
+
+    σ_pred(after the move) + λ · move length,
+
+where σ_pred is ``rf.noise_sigma_m`` · sqrt(trace((JᵀJ + εI)⁻¹)) over the valid ranges so far
+plus the candidate's own (assumed valid), J the round trip's gradient at the current estimate
+(``oracle``: at the true tag, a bound no robot has), ε = 1e-3 so that the first moves, before
+three ranges pin the fit, still rank by spread. After an invalid range (the orientation module
+could not make it valid) it moves instead as close above the estimate as one move goes.
+``two_moves`` ranks each move by the best pair of moves that starts with it (σ after both +
+λ · both lengths); ``gate`` counts only the σ above the stop gate and lets the plan stop after
+the first move, so once the gate is in reach it stays and measures again.
+
+``scripts/dop_greedy.py`` runs it beside the trained policy on the eval's trials;
+``train.teacher_frac`` lets the DQN take some of its exploratory actions from it (the two-move
+form at ``train.teacher_lam``). JAX only: it reads the env's ``State.data``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+
+EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
+
+
+def trace_inv3(h: Any) -> Any:
+    """trace(h⁻¹) of positive definite (..., 3, 3) matrices, from fusion's adjugate."""
+    from rfusion_jax.fusion._util import adj3, det3
+
+    adj = adj3(jnp, h)
+    return (adj[..., 0, 0] + adj[..., 1, 1] + adj[..., 2, 2]) / jnp.maximum(det3(jnp, h), 1e-30)
+
+
+def planner_action(
+    cfg: Any,
+    offsets: Any,
+    data: Any,
+    lam: Any,
+    two_moves: Any = True,
+    oracle: Any = False,
+    gate: Any = False,
+) -> tuple[Any, Any]:
+    """One env's planned move (module doc): ``(action index () int32, candidate tool
+    positions (A, 3))``. ``data`` is the env's ``State.data``; ``offsets`` the action grid
+    (``env.offsets``); ``lam`` m of σ per m moved; the flags may be traced booleans."""
+    from rfusion_jax.env.actions import apply_action
+    from rfusion_jax.fusion._util import norm
+    from rfusion_jax.geometry import antenna_positions
+
+    d = data
+    p = jnp.where(oracle, d.scene.tag_pos_m, d.estimate_m)
+    n_act = offsets.shape[0]
+    cand = apply_action(cfg, d.tool_pos_m, jnp.arange(n_act), d.z_min_m, offsets, jnp)
+    tx_c, rx_c = antenna_positions(cand, d.tool_yaw_rad, cfg.tool, jnp)
+
+    def grad(tx: Any, rx: Any) -> Any:  # ∂(|p - tx| + |p - rx|)/∂p, (..., 3)
+        return sum((p - a) / norm(jnp, p - a)[..., None] for a in (tx, rx))
+
+    j = grad(d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
+    h = j.T @ j + EPS_H * jnp.eye(3)
+    s0 = float(cfg.rf.noise_sigma_m)
+    jc = grad(tx_c, rx_c)  # (A, 3)
+    h_c = h[None] + jc[:, :, None] * jc[:, None, :]
+    move = jnp.linalg.norm(cand - d.tool_pos_m, axis=-1)
+    # with "gate": σ under the stop gate is worth nothing more (hinge at fusion.stop_max_sigma_m)
+    floor = jnp.where(gate, float(cfg.fusion.stop_max_sigma_m), 0.0)
+
+    def cost(h_: Any, m_: Any) -> Any:  # σ above the floor + λ · travel
+        return jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + lam * m_
+
+    score = cost(h_c, move)  # (A,)
+    # two moves ahead: the best second move after each first one (A, A)
+    cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, offsets, jnp)
+    jc2 = grad(*antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
+    h_c2 = h_c[:, None] + jc2[..., :, None] * jc2[..., None, :]
+    move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
+    score2 = jnp.min(cost(h_c2, move2), axis=1)
+    score2 = jnp.where(gate, jnp.minimum(score, score2), score2)  # may stop after one
+    a_geom = jnp.argmin(jnp.where(two_moves, score2, score))
+    # the last range was invalid (even after the orientation module): every candidate looks
+    # alike to the geometry, so close in on the tag's estimated column instead
+    a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
+    last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
+    return jnp.where(last_ok, a_geom, a_near).astype(jnp.int32), cand

@@ -1,0 +1,68 @@
+"""The geometry planner (agents/teacher.py) on hand-made env data: no env compile."""
+
+from types import SimpleNamespace
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rfusion_jax.agents.teacher import planner_action
+from rfusion_jax.config import load_config
+from rfusion_jax.env.actions import action_offsets, zero_action
+from rfusion_jax.geometry import antenna_positions
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = load_config()
+    offsets = jnp.asarray(action_offsets(cfg.env), jnp.float32)
+    return cfg, offsets
+
+
+def _data(cfg, n_valid, last_valid=True, n_hist=13):
+    """A tool at the workspace centre, 0.5 m up, that measured ``n_valid`` ranges there."""
+    tool = jnp.array([0.55, 0.0, 0.5], jnp.float32)
+    tx, rx = antenna_positions(tool, jnp.float32(0.0), cfg.tool, jnp)
+    valid = np.zeros(n_hist, bool)
+    valid[:n_valid] = True
+    n_vp = max(n_valid, 1)
+    if not last_valid:
+        valid[n_vp - 1] = False
+    return SimpleNamespace(
+        scene=SimpleNamespace(tag_pos_m=jnp.array([0.6, 0.1, 0.02], jnp.float32)),
+        estimate_m=jnp.array([0.65, 0.15, 0.03], jnp.float32),
+        tool_pos_m=tool,
+        z_min_m=jnp.float32(0.35),
+        tool_yaw_rad=jnp.float32(0.0),
+        hist_tx_m=jnp.broadcast_to(tx, (n_hist, 3)),
+        hist_rx_m=jnp.broadcast_to(rx, (n_hist, 3)),
+        hist_valid=jnp.asarray(valid),
+        n_vantage=jnp.int32(n_vp),
+    )
+
+
+def test_planner_spreads_the_geometry_and_travel_cost_keeps_it_still(setup):
+    cfg, offsets = setup
+    d = _data(cfg, n_valid=3)
+    a0, cand = planner_action(cfg, offsets, d, 0.0)
+    assert 0 <= int(a0) < offsets.shape[0] and cand.shape == (offsets.shape[0], 3)
+    # free travel: ranges from one spot pin nothing down, so it moves (and far)
+    move = np.linalg.norm(np.asarray(cand[a0] - d.tool_pos_m))
+    assert move > 0.15
+    # travel that costs more than any σ it could buy: it stays and measures again
+    a_big, _ = planner_action(cfg, offsets, d, 1e3)
+    assert int(a_big) == zero_action(cfg.env)
+    # one-step and two-move plans both pick valid actions; the oracle reads the true tag
+    for kw in ({"two_moves": False}, {"oracle": True}, {"gate": True}):
+        a, _ = planner_action(cfg, offsets, d, 0.05, **kw)
+        assert 0 <= int(a) < offsets.shape[0]
+
+
+def test_planner_closes_in_on_the_estimate_after_an_invalid_range(setup):
+    cfg, offsets = setup
+    d = _data(cfg, n_valid=3, last_valid=False)
+    a, cand = planner_action(cfg, offsets, d, 0.0)
+    gap = np.linalg.norm(np.asarray(cand[:, :2] - d.estimate_m[:2]), axis=-1)
+    assert int(a) == int(np.argmin(gap)) and gap[int(a)] < np.linalg.norm(
+        np.asarray(d.tool_pos_m[:2] - d.estimate_m[:2])
+    )
