@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -840,6 +841,17 @@ class Config:
 # --------------------------------------------------------------------------------------------
 
 
+_SCI = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
+
+
+def _yaml11_number(value: Any) -> Any:
+    """YAML 1.1 (PyYAML) reads ``3e-4`` and ``1e6`` as strings (it wants ``3.0e-4``): take
+    such a string as the number it spells, for number fields only."""
+    if isinstance(value, str) and _SCI.match(value.strip()):
+        return float(value)
+    return value
+
+
 def _check_len(name: str, v: Any, n: int, positive: bool = False) -> None:
     if len(v) != n:
         raise ConfigError(f"{name} must have {n} entries, got {len(v)}: {v}")
@@ -866,12 +878,14 @@ def _coerce(path: str, value: Any, typ: Any, f: dataclasses.Field) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{path} must be true or false, got {value!r}")
     elif typ is int:
+        value = _yaml11_number(value)
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
                 value = int(value)
             else:
                 raise ConfigError(f"{path} must be an integer, got {value!r}")
     elif typ is float:
+        value = _yaml11_number(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path} must be a number, got {value!r}")
         value = float(value)

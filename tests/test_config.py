@@ -16,6 +16,10 @@ def test_defaults_are_the_papers():
 def test_dotted_overrides_and_types():
     c = load_config(overrides=["world.n_objects=20", "train.hidden=[64, 64]", "camera.noise=false"])
     assert c.world.n_objects == 20 and c.train.hidden == (64, 64) and c.camera.noise is False
+    # PyYAML reads 3e-4 as a string: number fields take it as the number it spells
+    c = load_config(overrides=["train.lr=3e-4", "train.total_steps=1e6"])
+    assert c.train.lr == 3e-4 and c.train.total_steps == 1_000_000
+    assert isinstance(c.train.total_steps, int)
 
 
 @pytest.mark.parametrize(
