@@ -636,8 +636,8 @@ class TrainConfig:
     )
     max_wall_s: float = _f(
         0.0,
-        "stop after the chunk that passes this wall time (s), with a "
-        "checkpoint (--resume continues); 0: no limit",
+        "stop after the chunk that passes this wall time (s), with a checkpoint and the "
+        "policy so far exported (--resume continues); 0: no limit",
         0.0,
         1e9,
     )

@@ -106,6 +106,7 @@ def test_resume_is_bit_exact(cfg, env, tr1, tmp_path):
     boxed = load_config(overrides=[*TINY, "train.max_wall_s=0.000001"])
     cut = run_training(boxed, env, tmp_path / "boxed", trainer=tr1)
     assert len(cut.records) == 1 and cut.checkpoint.name == "ckpt-0000000001.npz"
+    assert cut.policy is not None and cut.policy.exists()  # the policy so far, exported
     rest = run_training(cfg, env, tmp_path / "boxed", trainer=tr1, resume=True)
     _assert_equal(full.state.params, rest.state.params)
 

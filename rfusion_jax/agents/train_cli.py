@@ -2,8 +2,9 @@
 
 A run folder (``train.out_dir``) holds ``config.yaml`` (the resolved config), ``metrics.jsonl``
 (one record per chunk), ``checkpoints/ckpt-<chunk>.npz`` (the whole train state, the newest
-two kept), ``curves.png`` and, at the end, ``policy.npz``/``policy.json`` (the exported policy
-of agent 0) and ``eval.json`` (greedy episodes on held-out scenes).
+two kept), ``curves.png`` and, at the end (or when ``train.max_wall_s`` stops it),
+``policy.npz``/``policy.json`` (the exported policy of agent 0) and ``eval.json`` (greedy
+episodes on held-out scenes).
 
 ``--resume`` restores the newest checkpoint and continues: because the train state holds every
 key and the replay buffer, the resumed run is bit-exact equal to an uninterrupted one. A NaN or
@@ -223,6 +224,7 @@ def run_training(
         atomic_write(metrics_path, "")
     atomic_write(out / "config.yaml", cfg.to_yaml())
     end = sizes.n_chunks if max_chunks is None else min(sizes.n_chunks, start + max_chunks)
+    boxed = False  # stopped by train.max_wall_s
     bar = _bar(sizes.total_env_steps, start * sizes.env_steps_per_chunk, "train")
     t_run = time.perf_counter()
     try:
@@ -267,16 +269,17 @@ def run_training(
             if out_of_time and c + 1 < end:
                 print(
                     f"rfusion train: train.max_wall_s={cfg.train.max_wall_s:g} reached after "
-                    f"chunk {c + 1}/{sizes.n_chunks}; --resume continues",
+                    f"chunk {c + 1}/{sizes.n_chunks}: exporting the policy so far; --resume "
+                    "continues",
                     file=sys.stderr,
                 )
-                end = c + 1
+                end, boxed = c + 1, True
                 break
     finally:
         bar.close()
     plot_curves(records, out / "curves.png", title=f"DQN · {out.name}")
     result = RunResult(state=state, records=records, out_dir=out, checkpoint=last)
-    if end == sizes.n_chunks:
+    if end == sizes.n_chunks or boxed:  # done, or time-boxed: a usable policy either way
         result.policy, result.eval = _finish(cfg, tr, state, out, eval_env)
     return result
 
