@@ -75,9 +75,9 @@ class WorldConfig:
     workspace_center_xy_m: tuple = _f((0.55, 0.0), "workspace center in the robot base frame (m)")
     table_height_m: float = _f(0.0, "table top height in the world frame (m)", -1.0, 1.0)
     pile_radius_m: float = _f(0.08, "std of drop positions around a pile center (m)", 0.0, 0.5)
-    drop_height_m: tuple = _f((0.08, 0.35), "drop height range above the table (m)")
-    size_scale: tuple = _f((0.8, 1.2), "per-object size scale range (uniform)")
-    density_kg_m3: tuple = _f((150.0, 700.0), "per-object density range (kg/m^3)")
+    drop_height_m: tuple = _f((0.08, 0.35), "drop height range above the table (m)", 0.0, 2.0)
+    size_scale: tuple = _f((0.8, 1.2), "per-object size scale range (uniform)", 0.1, 5.0)
+    density_kg_m3: tuple = _f((150.0, 700.0), "per-object density range (kg/m^3)", 1.0, 2e4)
     timestep_s: float = _f(0.004, "physics timestep (s)", 1e-4, 0.02)
     contact_timeconst_s: float = _f(
         0.01,
@@ -161,7 +161,7 @@ class WorldConfig:
         "'primitives' (capsules; MJX lets spheres and capsules sink into meshes)",
         choices=("mesh", "primitives"),
     )
-    eval_distractors: tuple = _f((5, 15), "distractors per evaluation scene (§7: 5-15)")
+    eval_distractors: tuple = _f((5, 15), "distractors per evaluation scene (§7: 5-15)", 0, 63)
     nlos_views: tuple = _f(
         (4, 5),
         "grid of downward views (x, y) over the workspace, at the "
@@ -180,10 +180,6 @@ class WorldConfig:
             raise ConfigError("world.min_piles must be ≤ world.max_piles")
         _check_len("world.workspace_m", self.workspace_m, 3, positive=True)
         _check_len("world.workspace_center_xy_m", self.workspace_center_xy_m, 2)
-        _check_range_pair("world.drop_height_m", self.drop_height_m, 0.0, 2.0)
-        _check_range_pair("world.size_scale", self.size_scale, 0.1, 5.0)
-        _check_range_pair("world.density_kg_m3", self.density_kg_m3, 1.0, 20000.0)
-        _check_range_pair("world.eval_distractors", self.eval_distractors, 0, 63)
         _check_len("world.nlos_views", self.nlos_views, 2, positive=True)
         from rfusion_jax.world.objects import TYPE_NAMES  # NumPy only
 
@@ -208,12 +204,11 @@ class ToolConfig:
     tx_offset_m: tuple = _f((0.05, -0.04, 0.0), "tx antenna phase center in the tool frame (m)")
     rx_offset_m: tuple = _f((-0.05, -0.04, 0.0), "rx antenna phase center in the tool frame (m)")
     antenna_axis: tuple = _f((1.0, 0.0, 0.0), "linear polarization axis in the tool frame")
-    height_range_m: tuple = _f((0.35, 0.65), "allowed tool height above the table (m)")
+    height_range_m: tuple = _f((0.35, 0.65), "allowed tool height above the table (m)", 0.05, 2.0)
 
     def validate(self) -> None:
         for n in ("camera_offset_m", "tx_offset_m", "rx_offset_m", "antenna_axis"):
             _check_len(f"tool.{n}", getattr(self, n), 3)
-        _check_range_pair("tool.height_range_m", self.height_range_m, 0.05, 2.0)
 
 
 @dataclass(frozen=True)
@@ -322,7 +317,7 @@ class RFConfig:
     fidelity: int = _f(
         1, "1: fast spheroid model with calibrated noise; 2: per-hop channels", choices=(1, 2)
     )
-    band_mhz: tuple = _f((950.0, 1200.0), "hopping radio's band (MHz) (§6.1)")
+    band_mhz: tuple = _f((950.0, 1200.0), "hopping radio's band (MHz) (§6.1)", 1.0, 1e5)
     radio_band_mhz: tuple = _f((47.0, 6000.0), "what the radio can tune (BladeRF 2.0, MHz)")
     hop_step_mhz: float = _f(27.0, "hop step (MHz) (§6.1)", 0.1, 1000.0)
     low_hops_more_than: int = _f(
@@ -337,12 +332,14 @@ class RFConfig:
     )
     max_repeats: int = _f(4, "sweep repeats before moving on (§6.1)", 0, 100)
     multipath_taps: int = _f(3, "multipath taps in the level-2 channel", 0, 32)
-    multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)")
+    multipath_excess_m: tuple = _f((0.05, 1.5), "excess path length range of taps (m)", 0.0, 100.0)
     multipath_rel_amp: tuple = _f(
         (0.00127, 0.127),
         "tap amplitude relative to LOS, "
         "log-uniform; hi tuned by scripts/calibrate_rf.py so the "
         "level-2 p90 = δ",
+        0.0,
+        10.0,
     )
     integration_gain_db: float = _f(
         20.0,
@@ -376,7 +373,6 @@ class RFConfig:
     refine_iters: int = _f(3, "level 2 estimator: phase-slope refinement iterations", 0, 50)
 
     def validate(self) -> None:
-        _check_range_pair("rf.band_mhz", self.band_mhz, 1.0, 1e5)
         lo, hi = self.radio_band_mhz
         if self.band_mhz[0] < lo or self.band_mhz[1] > hi:
             raise ConfigError(
@@ -385,8 +381,6 @@ class RFConfig:
             )
         if self.hop_step_mhz > self.band_mhz[1] - self.band_mhz[0]:
             raise ConfigError("rf.hop_step_mhz is wider than rf.band_mhz: fewer than 2 hops")
-        _check_range_pair("rf.multipath_excess_m", self.multipath_excess_m, 0.0, 100.0)
-        _check_range_pair("rf.multipath_rel_amp", self.multipath_rel_amp, 0.0, 10.0)
         n_hops = len(self.hops_mhz)
         if self.low_hops_more_than >= n_hops:
             raise ConfigError(
@@ -900,12 +894,15 @@ def _coerce(path: str, value: Any, typ: Any, f: dataclasses.Field) -> Any:
         if isinstance(default, tuple) and default:
             kind = type(default[0])
             for x in value:
+                x = _yaml11_number(x) if kind in (int, float) else x
                 if kind in (int, float) and (
                     isinstance(x, bool) or not isinstance(x, (int, float))
                 ):
                     raise ConfigError(f"{path} must be a list of numbers, got {value!r}")
                 if kind is str and not isinstance(x, str):
                     raise ConfigError(f"{path} must be a list of strings, got {value!r}")
+            if kind in (int, float):
+                value = tuple(_yaml11_number(x) for x in value)
             if kind is float:
                 value = tuple(float(x) for x in value)
             elif kind is int:
@@ -915,6 +912,8 @@ def _coerce(path: str, value: Any, typ: Any, f: dataclasses.Field) -> Any:
     lo, hi, choices = md.get("lo"), md.get("hi"), md.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{path}={value!r} is not allowed; choose one of {list(choices)}")
+    if typ is tuple and lo is not None and hi is not None:  # a range: (low, high)
+        _check_range_pair(path, value, lo, hi)
     if typ in (int, float) and (lo is not None or hi is not None):
         lo_ = -float("inf") if lo is None else lo
         hi_ = float("inf") if hi is None else hi
@@ -1057,7 +1056,8 @@ def describe(cfg: Any = Config, prefix: str = "") -> list[str]:
         if md.get("choices"):
             rng = f" one of {list(md['choices'])}"
         elif md.get("lo") is not None and md.get("hi") is not None:
-            rng = f" in [{md['lo']}, {md['hi']}]"
+            pair = typ is tuple and "a pair (low ≤ high)"
+            rng = f" {pair or ''} in [{md['lo']}, {md['hi']}]".replace("  ", " ")
         elif md.get("lo") is not None or md.get("hi") is not None:
             rng = f" ≥ {md['lo']}" if md.get("lo") is not None else f" ≤ {md['hi']}"
         value = to_dict(f.default if isinstance(cfg, type) else getattr(cfg, f.name))

@@ -17,7 +17,10 @@ def test_dotted_overrides_and_types():
     c = load_config(overrides=["world.n_objects=20", "train.hidden=[64, 64]", "camera.noise=false"])
     assert c.world.n_objects == 20 and c.train.hidden == (64, 64) and c.camera.noise is False
     # PyYAML reads 3e-4 as a string: number fields take it as the number it spells
-    c = load_config(overrides=["train.lr=3e-4", "train.total_steps=1e6"])
+    c = load_config(
+        overrides=["train.lr=3e-4", "train.total_steps=1e6", "world.size_scale=[1e0, 2e0]"]
+    )
+    assert c.world.size_scale == (1.0, 2.0)
     assert c.train.lr == 3e-4 and c.train.total_steps == 1_000_000
     assert isinstance(c.train.total_steps, int)
 
@@ -38,6 +41,8 @@ def test_dotted_overrides_and_types():
         ("world.object_types=[]", ["world.object_types", "notebook"]),
         ("world.object_types=[glove, nope]", ["world.object_types", "'nope'"]),
         ("schema_version=99", ["schema_version", "up to 1"]),
+        ("world.size_scale=[2, 1]", ["world.size_scale", "low ≤ high ≤ 5.0"]),
+        ("rf.multipath_rel_amp=[0.1, 20]", ["rf.multipath_rel_amp", "≤ 10.0"]),
     ],
 )
 def test_bad_values_name_the_field(override, words):
@@ -57,6 +62,7 @@ def test_yaml_roundtrip(tmp_path):
     keys = describe(c)  # a resolved config: its values, the default beside a changed one
     assert "world.n_objects = 12 (default 35) in [1, 64]:" in "\n".join(keys)
     assert any(k.startswith("world.n_slots = 35 in") for k in keys)
+    assert any(k.startswith("world.size_scale = [0.8, 1.2] a pair (low ≤ high) in") for k in keys)
     assert len(keys) == len(describe())
 
 
