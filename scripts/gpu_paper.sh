@@ -16,7 +16,10 @@
 #    at 1024 worlds, in whatever is left of DEADLINE_S (default 585 s) -> $OUT/world-*.json
 #    (the bench saves after every lever, so a run cut short keeps the levers it finished)
 # 5. optional, with ENV_BENCH=1: `rfusion bench env` in the time left -> $OUT/env-*.json
-#    (it saves after every batch size)
+#    (it saves after every batch size); ENV_BENCH_FIRST=S runs it FIRST instead, for at most
+#    S seconds, so a call cut short still brings the env figures back
+# The RFusion training stops at TRAIN_WALL_S (default 220 s, train.max_wall_s) and exports the
+# policy it has reached, so a slow start cannot leave the eval without a policy.
 # Piles settle in MuJoCo C on the host's threads (world.backend=mujoco_c: 3.5x MJX's full
 # settle on an H200). Set RFUSION_COMMIT to the commit checked out.
 set -u
@@ -31,9 +34,15 @@ init=${INIT_POLICY:+train.init_policy=$INIT_POLICY}
 # TRAIN_EXTRA="env.stop_features=true": more dotted overrides for the RFusion run only (the eval
 # follows a layout-2 policy by itself)
 init="$init ${TRAIN_EXTRA:-}"
+if [ -n "${ENV_BENCH_FIRST:-}" ]; then
+  stage "bench env first (${ENV_BENCH_FIRST}s)"
+  timeout "$ENV_BENCH_FIRST" python3 -m rfusion_jax.cli bench env --out "$out" > "$out/env.log" 2>&1
+  echo "rc=$?"; grep -v -i warning "$out/env.log" | tail -12
+fi
 stage "train rfusion (${train_n} steps)"
 timeout 300 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
   $common $init train.total_steps="$train_n" train.out_dir=/tmp/pol \
+  train.max_wall_s="${TRAIN_WALL_S:-220}" \
   > /tmp/pol.log 2>&1; echo "rc=$?"; tail -12 /tmp/pol.log; cp /tmp/pol.log /tmp/pol/train.log
 tar czf "$out/pol.tgz" -C /tmp pol
 rf_pol=/tmp/polrf/policy.npz
@@ -65,7 +74,7 @@ if [ -n "${WORLD_LEVERS:-}" ]; then
     echo "rc=$?"; grep -v -i warning "$out/world.log" | tail -12
   fi
 fi
-if [ -n "${ENV_BENCH:-}" ]; then
+if [ -n "${ENV_BENCH:-}" ] && [ -z "${ENV_BENCH_FIRST:-}" ]; then
   left=$(( ${DEADLINE_S:-585} - SECONDS ))
   stage "bench env (${left}s left)"
   if [ "$left" -gt 90 ]; then
