@@ -893,16 +893,15 @@ def _coerce(path: str, value: Any, typ: Any, f: dataclasses.Field) -> Any:
         default = f.default
         if isinstance(default, tuple) and default:
             kind = type(default[0])
+            if kind in (int, float):
+                value = tuple(_yaml11_number(x) for x in value)
             for x in value:
-                x = _yaml11_number(x) if kind in (int, float) else x
                 if kind in (int, float) and (
                     isinstance(x, bool) or not isinstance(x, (int, float))
                 ):
                     raise ConfigError(f"{path} must be a list of numbers, got {value!r}")
                 if kind is str and not isinstance(x, str):
                     raise ConfigError(f"{path} must be a list of strings, got {value!r}")
-            if kind in (int, float):
-                value = tuple(_yaml11_number(x) for x in value)
             if kind is float:
                 value = tuple(float(x) for x in value)
             elif kind is int:

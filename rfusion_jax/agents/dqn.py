@@ -261,7 +261,7 @@ class Trainer:
     def _make_single_chunk(self) -> Callable:
         tc, sizes, opt = self.cfg.train, self.sizes, self.optimizer
         batch_size, double = int(tc.batch_size), bool(tc.double_dqn)
-        teacher_frac = float(getattr(tc, "teacher_frac", 0.0))
+        teacher_frac = float(tc.teacher_frac)
         if teacher_frac > 0.0:
             from rfusion_jax.agents.teacher import planner_action
 

@@ -31,11 +31,22 @@ EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by s
 
 
 def trace_inv3(h: Any) -> Any:
-    """trace(h⁻¹) of positive definite (..., 3, 3) matrices, from fusion's adjugate."""
-    from rfusion_jax.fusion._util import adj3, det3
+    """trace(h⁻¹) of positive definite (..., 3, 3) matrices (fusion's adjugate trace)."""
+    from rfusion_jax.fusion._util import det3, trace_adj3
 
-    adj = adj3(jnp, h)
-    return (adj[..., 0, 0] + adj[..., 1, 1] + adj[..., 2, 2]) / jnp.maximum(det3(jnp, h), 1e-30)
+    return trace_adj3(jnp, h) / jnp.maximum(det3(jnp, h), 1e-30)
+
+
+def round_trip_jacobian(p: Any, tx: Any, rx: Any) -> Any:
+    """∂(|p − tx| + |p − rx|)/∂p (..., 3) at one point ``p`` (3,) for antenna pairs (..., 3):
+    the localizer's own residual Jacobian (``fusion.locate._residuals``)."""
+    from rfusion_jax.fusion.locate import _residuals
+
+    shape = tx.shape[:-1]
+    flat = lambda a: a.reshape(-1, 3)  # noqa: E731
+    zero = jnp.zeros(flat(tx).shape[0], jnp.float32)
+    _, jac = _residuals(jnp, p[None], flat(tx), flat(rx), zero)
+    return jac[0].reshape(shape + (3,))
 
 
 def planner_action(
@@ -51,7 +62,6 @@ def planner_action(
     positions (A, 3))``. ``data`` is the env's ``State.data``; ``offsets`` the action grid
     (``env.offsets``); ``lam`` m of σ per m moved; the flags may be traced booleans."""
     from rfusion_jax.env.actions import apply_action
-    from rfusion_jax.fusion._util import norm
     from rfusion_jax.geometry import antenna_positions
 
     d = data
@@ -60,13 +70,10 @@ def planner_action(
     cand = apply_action(cfg, d.tool_pos_m, jnp.arange(n_act), d.z_min_m, offsets, jnp)
     tx_c, rx_c = antenna_positions(cand, d.tool_yaw_rad, cfg.tool, jnp)
 
-    def grad(tx: Any, rx: Any) -> Any:  # ∂(|p - tx| + |p - rx|)/∂p, (..., 3)
-        return sum((p - a) / norm(jnp, p - a)[..., None] for a in (tx, rx))
-
-    j = grad(d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
+    j = round_trip_jacobian(p, d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
     h = j.T @ j + EPS_H * jnp.eye(3)
     s0 = float(cfg.rf.noise_sigma_m)
-    jc = grad(tx_c, rx_c)  # (A, 3)
+    jc = round_trip_jacobian(p, tx_c, rx_c)  # (A, 3)
     h_c = h[None] + jc[:, :, None] * jc[:, None, :]
     move = jnp.linalg.norm(cand - d.tool_pos_m, axis=-1)
     # with "gate": σ under the stop gate is worth nothing more (hinge at fusion.stop_max_sigma_m)
@@ -78,7 +85,7 @@ def planner_action(
     score = cost(h_c, move)  # (A,)
     # two moves ahead: the best second move after each first one (A, A)
     cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, offsets, jnp)
-    jc2 = grad(*antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
+    jc2 = round_trip_jacobian(p, *antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
     h_c2 = h_c[:, None] + jc2[..., :, None] * jc2[..., None, :]
     move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
     score2 = jnp.min(cost(h_c2, move2), axis=1)

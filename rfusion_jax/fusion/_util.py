@@ -102,6 +102,17 @@ def det3(xp: Any, m: Any) -> Any:
     )
 
 
+def trace_adj3(xp: Any, m: Any) -> Any:
+    """trace(adj3(m)) of (..., 3, 3), the sum of the principal 2 × 2 minors:
+    ``trace(inv(m)) = trace_adj3(m) / det3(m)`` without the off-diagonal entries."""
+    # grouped as adj3's diagonal entries, so the sum rounds exactly as their sum did
+    return (
+        (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
+        + (m[..., 0, 0] * m[..., 2, 2] - m[..., 0, 2] * m[..., 2, 0])
+        + (m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0])
+    )
+
+
 def adj3(xp: Any, m: Any) -> Any:
     """Adjugate of (..., 3, 3): ``inv(m) = adj3(m) / det3(m)``."""
     a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]

@@ -22,7 +22,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.fusion._util import adj3, det3, f32, fori, norm, norm_xyz, solve3, xyz
+from rfusion_jax.fusion._util import (
+    det3,
+    f32,
+    fori,
+    norm,
+    norm_xyz,
+    solve3,
+    trace_adj3,
+    xyz,
+)
 from rfusion_jax.fusion.cloud import (
     FusionState,
     candidate_bounds,
@@ -68,9 +77,8 @@ def _normal_matrix(xp: Any, jac: Any, inliers: Any) -> tuple[Any, Any, Any]:
 
 def _sigma_of(xp: Any, h: Any, n_in: Any, well: Any, cfg: Any) -> Any:
     det = det3(xp, h)
-    adj = adj3(xp, h)
     ok_geom = well & (n_in >= 3)
-    var = (adj[0, 0] + adj[1, 1] + adj[2, 2]) / xp.where(ok_geom, det, xp.ones_like(det))
+    var = trace_adj3(xp, h) / xp.where(ok_geom, det, xp.ones_like(det))
     ok = ok_geom & xp.isfinite(var) & (var > 0)
     sig = float(cfg.rf.noise_sigma_m) * xp.sqrt(xp.where(ok, var, xp.ones_like(var)))
     return xp.where(ok, sig, xp.asarray(SIGMA_UNDEFINED_M, dtype=xp.float32))
