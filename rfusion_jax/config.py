@@ -623,6 +623,17 @@ class TrainConfig:
     teacher_lam: float = _f(
         0.05, "the teacher planner's λ: m of predicted σ per m of travel", 0.0, 10.0
     )
+    teacher_margin_w: float = _f(
+        0.0,
+        "weight of a large-margin loss (DQfD's J_E) that pulls the greedy action toward the "
+        "planner's on every replayed state; the planner labels the states the agent itself "
+        "visits, as DAgger does; 0: off",
+        0.0,
+        1e3,
+    )
+    teacher_margin: float = _f(
+        0.8, "that loss's margin: how far (reward units) other actions must stay below", 0.0, 100.0
+    )
     init_policy: str = _f(
         "",
         "policy .npz (from `rfusion train`) whose Q-network starts the online and target "

@@ -236,3 +236,25 @@ def test_rfusion_train_cli_end_to_end(env, tmp_path, monkeypatch, capsys):
     assert cli.main(args) == 1  # the folder holds a run: refuses to overwrite it
     assert "--resume" in capsys.readouterr().err
     assert cli.main([*args, "--resume"]) == 0  # finished run: resumes to the end, re-exports
+
+
+def test_margin_loss_pulls_the_greedy_action_to_the_teacher(cfg, env, tr1):
+    q = jnp.array([[1.0, 2.0, 0.5], [3.0, 0.0, 0.0]])
+    # row 0: the expert's action 1 leads by 1.0 ≥ margin 0.8: no loss; row 1: 3 − 0 + 0.8
+    np.testing.assert_allclose(dqn.margin_loss(q, jnp.array([1, 2]), 0.8), [0.0, 3.8], atol=1e-6)
+    # a teacher RL alone would not follow (always the same diagonal move): with the margin
+    # loss the greedy action becomes it; the plain run (tr1, same config) learns otherwise
+    teach = lambda st: jnp.full(st.obs.shape[:1], 2, jnp.int32)  # noqa: E731
+    ov = [*TINY, "train.total_steps=1600", "train.teacher_margin_w=5"]
+    tr = dqn.make_train(load_config(overrides=ov), env, n_agents=1, teacher=teach)
+    assert tr.teacher is teach
+    state = tr.init(dqn.agent_keys(0, 1), tr.default_hparams())
+    for _ in range(tr.sizes.n_chunks):
+        state, m = tr.run_chunk(state)
+    assert dqn.summarize_chunk(m)["teacher_agree"] > 0.95
+    assert state.replay.data.expert.shape == state.replay.data.action.shape
+    plain = _run(tr1, tr1.init(dqn.agent_keys(0, 1), tr1.default_hparams()))
+    obs = state.env_state.obs[0]
+    for st, want in ((state, True), (plain, False)):
+        greedy = jnp.argmax(tr.q_values(jax.tree.map(lambda x: x[0], st.params), obs), -1)
+        assert bool(jnp.mean((greedy == 2).astype(jnp.float32)) > 0.95) is want

@@ -57,6 +57,7 @@ class Transition:
     reward: jax.Array  # () float32
     next_obs: jax.Array  # (obs_size,) float32: the terminal obs when done
     done: jax.Array  # () bool
+    expert: Any = None  # () int32: the teacher's action on ``obs`` (only with the margin loss)
 
 
 @flax.struct.dataclass
@@ -162,10 +163,20 @@ class Trainer:
     """
 
     def __init__(
-        self, cfg: Any, env: Any, n_agents: int, mesh: Mesh, obs_mask: jax.Array | None = None
+        self,
+        cfg: Any,
+        env: Any,
+        n_agents: int,
+        mesh: Mesh,
+        obs_mask: jax.Array | None = None,
+        teacher: Callable | None = None,
     ):
         tc = cfg.train
         self.cfg, self.env, self.n_agents, self.mesh = cfg, env, int(n_agents), mesh
+        self.margin_w = float(tc.teacher_margin_w)
+        if teacher is None and (tc.teacher_frac > 0.0 or self.margin_w > 0.0):
+            teacher = planner_teacher(env, float(tc.teacher_lam))
+        self.teacher = teacher
         self.sizes = derive_sizes(tc, mesh.devices.size)
         self.net: QNetwork = make_network(tc.hidden, env.num_actions)
         self.obs_size, self.num_actions = int(env.obs_size), int(env.num_actions)
@@ -237,6 +248,7 @@ class Trainer:
                 reward=jnp.zeros((), jnp.float32),
                 next_obs=jnp.zeros((self.obs_size,), jnp.float32),
                 done=jnp.zeros((), bool),
+                expert=jnp.zeros((), jnp.int32) if self.margin_w > 0.0 else None,
             )
             return TrainState(
                 params=params,
@@ -261,15 +273,7 @@ class Trainer:
     def _make_single_chunk(self) -> Callable:
         tc, sizes, opt = self.cfg.train, self.sizes, self.optimizer
         batch_size, double = int(tc.batch_size), bool(tc.double_dqn)
-        teacher_frac = float(tc.teacher_frac)
-        if teacher_frac > 0.0:
-            from rfusion_jax.agents.teacher import planner_action
-
-            env_cfg, offsets, lam = self.env.cfg, self.env.offsets, float(tc.teacher_lam)
-
-            def teacher_fn(data: Any) -> jax.Array:
-                return planner_action(env_cfg, offsets, data, lam)[0]
-
+        teacher_frac, margin_w, margin = float(tc.teacher_frac), self.margin_w, tc.teacher_margin
         split_batch = sizes.n_devices > 1
         batch_sharding = NamedSharding(self.mesh, P(MESH_AXIS))
 
@@ -284,7 +288,10 @@ class Trainer:
             q_next = jnp.take_along_axis(q_next_t, a_star[:, None], axis=-1)[:, 0]
             target = batch.reward + gamma * (1.0 - batch.done.astype(jnp.float32)) * q_next
             td = q_a - jax.lax.stop_gradient(target)
-            return jnp.mean(optax.huber_loss(td)), jnp.mean(q_a)
+            loss = jnp.mean(optax.huber_loss(td))
+            if margin_w > 0.0:
+                loss = loss + margin_w * jnp.mean(margin_loss(q, batch.expert, margin))
+            return loss, jnp.mean(q_a)
 
         def update(ts: TrainState, key: jax.Array) -> tuple[TrainState, tuple]:
             batch = replay.sample(ts.replay, key, batch_size)
@@ -315,9 +322,9 @@ class Trainer:
             greedy = jnp.argmax(self.q_values(ts.params, obs), axis=-1).astype(jnp.int32)
             rand_a = jax.random.randint(k_rand, (sizes.n_envs,), 0, self.num_actions, jnp.int32)
             eps = epsilon(ts.hp, ts.step)
+            teach = None if self.teacher is None else self.teacher(ts.env_state)
             if teacher_frac > 0.0:  # some exploratory actions from the geometry planner
                 k_explore, k_teach = jax.random.split(k_explore)
-                teach = jax.vmap(teacher_fn)(ts.env_state.data)
                 use = jax.random.uniform(k_teach, (sizes.n_envs,)) < teacher_frac
                 rand_a = jnp.where(use, teach, rand_a)
             action = jnp.where(jax.random.uniform(k_explore, (sizes.n_envs,)) < eps, rand_a, greedy)
@@ -327,7 +334,14 @@ class Trainer:
             next_obs = jnp.where(done[:, None], nxt.info["terminal_obs"], nxt.obs)
             buf = replay.insert(
                 ts.replay,
-                Transition(obs=obs, action=action, reward=reward, next_obs=next_obs, done=done),
+                Transition(
+                    obs=obs,
+                    action=action,
+                    reward=reward,
+                    next_obs=next_obs,
+                    done=done,
+                    expert=teach if margin_w > 0.0 else None,
+                ),
             )
             ep_return = ts.ep_return + reward
             ep_len = ts.ep_len + 1
@@ -353,6 +367,8 @@ class Trainer:
                 "n_updates": ts.n_updates,
                 "finite": jnp.isfinite(loss).all(),
             }
+            if teach is not None:  # how often the greedy action is the teacher's
+                m["teacher_agree"] = jnp.mean((greedy == teach).astype(jnp.float32))
             for name, v in nxt.metrics.items():  # the env's per-episode metrics; ours win
                 m.setdefault(f"{name}_sum", jnp.sum(d * v.astype(jnp.float32)))
             return ts, m
@@ -377,17 +393,45 @@ class Trainer:
         return jax.lax.scan(lambda s, _: chunk(s), ts, None, length=self.sizes.n_chunks)
 
 
+def margin_loss(q: jax.Array, expert: jax.Array, margin: Any) -> jax.Array:
+    """DQfD's large-margin loss per row: ``max_a [Q(s, a) + margin·(a ≠ a_E)] − Q(s, a_E)``.
+
+    ``q`` (B, A), ``expert`` (B,) int. Zero once the expert's action leads every other by the
+    margin; its gradient raises Q(s, a_E) and lowers the action that beats it.
+    """
+    q_e = jnp.take_along_axis(q, expert[:, None], axis=-1)[:, 0]
+    other = jnp.arange(q.shape[-1])[None] != expert[:, None]
+    return jnp.max(q + margin * other.astype(q.dtype), axis=-1) - q_e
+
+
+def planner_teacher(env: Any, lam: float) -> Callable:
+    """``env_state (n_envs, ...) -> (n_envs,)`` actions of the two-move geometry planner
+    (:func:`rfusion_jax.agents.teacher.planner_action`) at ``lam``; reads ``env.cfg``,
+    ``env.offsets`` and each env's ``State.data``."""
+    from rfusion_jax.agents.teacher import planner_action
+
+    env_cfg, offsets = env.cfg, env.offsets
+
+    def one(data: Any) -> jax.Array:
+        return planner_action(env_cfg, offsets, data, lam)[0]
+
+    return lambda env_state: jax.vmap(one)(env_state.data)
+
+
 def make_train(
     cfg: Any,
     env: Any,
     n_agents: int | None = None,
     n_devices: int | None = None,
     obs_mask: Any = None,
+    teacher: Callable | None = None,
 ) -> Trainer:
     """Build the jitted training program for ``env`` under ``cfg.train``.
 
     ``n_agents`` defaults to ``train.n_seeds``; ``n_devices`` to ``train.n_devices`` (0: all
-    local devices). ``obs_mask`` (obs_size,) multiplies observations (feature masking). Use
+    local devices). ``obs_mask`` (obs_size,) multiplies observations (feature masking).
+    ``teacher`` (``env_state -> (n_envs,)`` actions) serves ``train.teacher_frac`` and
+    ``train.teacher_margin_w``; by default the geometry planner (:func:`planner_teacher`). Use
     ``t.init(agent_keys(seed, n), t.default_hparams())`` then ``t.run_chunk(state)`` repeatedly,
     or ``t.train(keys, hparams)`` for the whole run in one call.
     """
@@ -402,7 +446,7 @@ def make_train(
                 f"{obs_mask.size} entries but the env's obs_size is {env.obs_size}"
             )
     n_devices = cfg.train.n_devices if n_devices is None else n_devices
-    return Trainer(cfg, env, n_agents, make_mesh(n_devices), obs_mask=obs_mask)
+    return Trainer(cfg, env, n_agents, make_mesh(n_devices), obs_mask=obs_mask, teacher=teacher)
 
 
 def summarize_chunk(m: dict) -> dict:
@@ -426,5 +470,7 @@ def summarize_chunk(m: dict) -> dict:
         if k.endswith("_sum") and eps > 0:
             name = "return" if k == "return_sum" else k[: -len("_sum")]
             out[name] = float(np.sum(v) / eps)
+    if "teacher_agree" in m:
+        out["teacher_agree"] = float(np.mean(m["teacher_agree"]))
     out["finite"] = bool(np.all(m["finite"]) and np.all(m["params_finite"]))
     return out

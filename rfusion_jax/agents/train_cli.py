@@ -252,7 +252,7 @@ def run_training(
             bar.set_postfix(
                 {
                     k: f"{rec[k]:.3g}"
-                    for k in ("env_steps_per_s", "return", "success", "error_m")
+                    for k in ("env_steps_per_s", "return", "success", "error_m", "teacher_agree")
                     if k in rec
                 }
             )
