@@ -118,6 +118,19 @@ def test_ci_runs_exactly_the_readme_test_command():
     assert readme[j + 1].endswith("rfusion train --config configs/train/default.yaml")
 
 
+def test_the_main_job_config_lists_every_train_key():
+    """configs/train/default.yaml says every key of ``train`` is listed there with a comment."""
+    import dataclasses
+    from pathlib import Path
+
+    from rfusion_jax.config import TrainConfig
+
+    text = (Path(__file__).resolve().parents[1] / "configs/train/default.yaml").read_text()
+    listed = {ln.split(":")[0].strip() for ln in text.splitlines() if ln.startswith("  ")}
+    missing = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in listed]
+    assert not missing, missing
+
+
 def test_artifact_config_predating_a_field_keeps_its_old_behaviour():
     """A config stored before ``rf.polarization_legs`` existed ran with 1 (the one-way loss):
     rebuilding it must not silently switch it to today's default."""

@@ -36,3 +36,9 @@ train:
   eval_scenes: 16        # held-out scenes built when eval_bank is empty
   reset_frac: 0.25       # at most 25% of envs start a new scene per step (BatchedAutoReset)
   out_dir: runs/default  # run folder: config, metrics.jsonl, checkpoints, curves.png, policy
+  init_policy: ""        # policy .npz whose Q-network starts training (fine-tuning); empty: random
+  max_wall_s: 0          # stop (checkpoint + exported policy) after this many seconds; 0: no limit
+  teacher_frac: 0.0      # share of ε-exploratory actions from the geometry planner (agents/teacher.py)
+  teacher_lam: 0.05      # the planner's λ: m of predicted σ per m of travel
+  teacher_margin_w: 0.0  # weight of the large-margin loss toward the planner's action (DQfD); 0: off
+  teacher_margin: 0.8    # that loss's margin (reward units)
