@@ -1,7 +1,10 @@
 """DQN as one jitted program: ``make_train(cfg, env)`` → ``init`` / ``run_chunk`` / ``train``.
 
 The whole training run is pure JAX: env steps (vmapped over ``n_envs``), ε-greedy acting, the
-replay ring buffer, double-DQN updates with Adam and a periodically synced target network. A
+replay ring buffer, double-DQN updates with Adam and a periodically synced target network
+(optionally with a teacher: ``train.teacher_frac`` takes exploratory actions from it and
+``train.teacher_margin_w`` adds DQfD's large-margin loss toward its action on each replayed
+state, the teacher labelling the states the agent visits, as in DAgger). A
 run is ``n_chunks`` calls of ``run_chunk``, each a ``lax.scan`` over ``chunk_len`` vectorized env
 steps that returns per-step metrics stacked for logging; between chunks Python logs, checks for
 NaNs and checkpoints. ``train(keys)`` runs all chunks inside one jitted program.
