@@ -66,3 +66,20 @@ def test_planner_closes_in_on_the_estimate_after_an_invalid_range(setup):
     assert int(a) == int(np.argmin(gap)) and gap[int(a)] < np.linalg.norm(
         np.asarray(d.tool_pos_m[:2] - d.estimate_m[:2])
     )
+
+
+def test_the_trainers_teacher_is_the_planner_per_env(setup):
+    from collections import namedtuple
+
+    from rfusion_jax.agents.teacher import planner_teacher
+
+    cfg, offsets = setup
+    one, two = _data(cfg, n_valid=3), _data(cfg, n_valid=1, last_valid=False)
+    stack = lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)])  # noqa: E731
+    fields = {k: stack(v, getattr(two, k)) for k, v in vars(one).items() if k != "scene"}
+    scene = namedtuple("Scene", "tag_pos_m")(stack(one.scene.tag_pos_m, two.scene.tag_pos_m))
+    batch = namedtuple("Data", [*fields, "scene"])(**fields, scene=scene)  # a pytree: vmapped
+    env = SimpleNamespace(cfg=cfg, offsets=offsets)
+    got = planner_teacher(env, 0.05)(SimpleNamespace(data=batch))
+    want = [int(planner_action(cfg, offsets, d, 0.05)[0]) for d in (one, two)]
+    assert [int(a) for a in got] == want

@@ -178,6 +178,8 @@ class Trainer:
         self.cfg, self.env, self.n_agents, self.mesh = cfg, env, int(n_agents), mesh
         self.margin_w = float(tc.teacher_margin_w)
         if teacher is None and (tc.teacher_frac > 0.0 or self.margin_w > 0.0):
+            from rfusion_jax.agents.teacher import planner_teacher
+
             teacher = planner_teacher(env, float(tc.teacher_lam))
         self.teacher = teacher
         self.sizes = derive_sizes(tc, mesh.devices.size)
@@ -407,20 +409,6 @@ def margin_loss(q: jax.Array, expert: jax.Array, margin: Any) -> jax.Array:
     return jnp.max(q + margin * other.astype(q.dtype), axis=-1) - q_e
 
 
-def planner_teacher(env: Any, lam: float) -> Callable:
-    """``env_state (n_envs, ...) -> (n_envs,)`` actions of the two-move geometry planner
-    (:func:`rfusion_jax.agents.teacher.planner_action`) at ``lam``; reads ``env.cfg``,
-    ``env.offsets`` and each env's ``State.data``."""
-    from rfusion_jax.agents.teacher import planner_action
-
-    env_cfg, offsets = env.cfg, env.offsets
-
-    def one(data: Any) -> jax.Array:
-        return planner_action(env_cfg, offsets, data, lam)[0]
-
-    return lambda env_state: jax.vmap(one)(env_state.data)
-
-
 def make_train(
     cfg: Any,
     env: Any,
@@ -434,7 +422,8 @@ def make_train(
     ``n_agents`` defaults to ``train.n_seeds``; ``n_devices`` to ``train.n_devices`` (0: all
     local devices). ``obs_mask`` (obs_size,) multiplies observations (feature masking).
     ``teacher`` (``env_state -> (n_envs,)`` actions) serves ``train.teacher_frac`` and
-    ``train.teacher_margin_w``; by default the geometry planner (:func:`planner_teacher`). Use
+    ``train.teacher_margin_w``; by default the geometry planner
+    (:func:`rfusion_jax.agents.teacher.planner_teacher`). Use
     ``t.init(agent_keys(seed, n), t.default_hparams())`` then ``t.run_chunk(state)`` repeatedly,
     or ``t.train(keys, hparams)`` for the whole run in one call.
     """

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
@@ -96,3 +97,13 @@ def planner_action(
     a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
     last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
     return jnp.where(last_ok, a_geom, a_near).astype(jnp.int32), cand
+
+
+def planner_teacher(env: Any, lam: float) -> Any:
+    """The trainer's teacher: ``env_state (n_envs, ...) -> (n_envs,)`` actions of the two-move
+    planner at ``lam``, vmapped over each env's ``State.data`` (``env.cfg``, ``env.offsets``)."""
+
+    def one(data: Any) -> Any:
+        return planner_action(env.cfg, env.offsets, data, lam)[0]
+
+    return lambda env_state: jax.vmap(one)(env_state.data)
