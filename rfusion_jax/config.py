@@ -623,6 +623,13 @@ class TrainConfig:
     teacher_lam: float = _f(
         0.05, "the teacher planner's λ: m of predicted σ per m of travel", 0.0, 10.0
     )
+    teacher_togo: float = _f(
+        0.0,
+        "the teacher planner also charges λ · this · the distance left from its plan's end to "
+        "the grasp point (d_total's last leg); 0: moves only",
+        0.0,
+        10.0,
+    )
     teacher_margin_w: float = _f(
         0.0,
         "weight of a large-margin loss (DQfD's J_E) that pulls the greedy action toward the "

@@ -40,6 +40,7 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
         two_moves=params["two_moves"],
         oracle=params["oracle"],
         gate=params["gate"],
+        togo=params.get("togo", 0.0),
     )
     return cand[a], carry.allow_stop, jnp.asarray(False), carry
 
@@ -79,6 +80,9 @@ def main() -> None:
     ap.add_argument("--lam", default="0,0.02,0.05", help="λ values, m of σ per m moved")
     ap.add_argument(
         "--variants", default="greedy,greedy_oracle,greedy_2moves", help="which planners to run"
+    )
+    ap.add_argument(
+        "--togo", default="0", help="weights of the last leg to the grasp point (planner's togo)"
     )
     ap.add_argument("--out", default="reports/paper/dop_greedy.json")
     ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
@@ -122,14 +126,16 @@ def main() -> None:
     for tag in args.variants.split(","):
         oracle, two, gate = variants[tag]
         for lam in [float(x) for x in args.lam.split(",")]:
-            name = f"{tag}_lam_{lam:g}"
-            prm = {
-                "lam": jnp.float32(lam),
-                "oracle": jnp.asarray(bool(oracle)),
-                "two_moves": jnp.asarray(bool(two)),
-                "gate": jnp.asarray(bool(gate)),
-            }
-            rows[name] = summarize(run(prm, "rfusion", name), arr_travel, cap)
+            for togo in [float(x) for x in args.togo.split(",")]:
+                name = f"{tag}_lam_{lam:g}" + (f"_togo_{togo:g}" if togo else "")
+                prm = {
+                    "lam": jnp.float32(lam),
+                    "oracle": jnp.asarray(bool(oracle)),
+                    "two_moves": jnp.asarray(bool(two)),
+                    "gate": jnp.asarray(bool(gate)),
+                    "togo": jnp.float32(togo),
+                }
+                rows[name] = summarize(run(prm, "rfusion", name), arr_travel, cap)
     res = {
         "device": device_name(),
         "commit": git_commit(),
@@ -141,11 +147,11 @@ def main() -> None:
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))
-    print(f"{'run':18s} travel  ratio  err   p90 x/y/z          off5  VPs  cap")
+    print(f"{'run':26s} travel  ratio  err   p90 x/y/z          off5  VPs  cap")
     for k, r in rows.items():
         p9 = "/".join(f"{v:.2f}" for v in r["p90_error_cm_xyz"])
         print(
-            f"{k:18s} {r['median_travel_m']:.2f}  {r['travel_ratio_vs_array']:.3f}  "
+            f"{k:26s} {r['median_travel_m']:.2f}  {r['travel_ratio_vs_array']:.3f}  "
             f"{r['median_error_cm']:.2f}  {p9:18s} {r['off_5cm']:.3f} "
             f"{r['median_vantage_points']:4.0f} {r['cap_hit']:.3f}"
         )

@@ -83,3 +83,26 @@ def test_the_trainers_teacher_is_the_planner_per_env(setup):
     got = planner_teacher(env, 0.05)(SimpleNamespace(data=batch))
     want = [int(planner_action(cfg, offsets, d, 0.05)[0]) for d in (one, two)]
     assert [int(a) for a in got] == want
+
+
+def test_the_last_leg_term_pulls_the_plan_toward_the_grasp_point(setup):
+    from rfusion_jax.env.core import grasp_point
+
+    cfg, offsets = setup
+    d = _data(cfg, n_valid=3)
+    g = np.asarray(grasp_point(cfg, d.estimate_m, jnp))
+    left = lambda c: float(np.linalg.norm(np.asarray(c) - g))  # noqa: E731
+    a0, cand = planner_action(cfg, offsets, d, 0.05, two_moves=False)
+    # argmin of f + g against argmin of f: g at the new choice is never larger
+    for togo in (0.5, 2.0):
+        a1, _ = planner_action(cfg, offsets, d, 0.05, two_moves=False, togo=togo)
+        assert left(cand[a1]) <= left(cand[a0]) + 1e-6
+    # a last leg that outweighs any σ: the move that ends closest to the grasp point
+    a_far, _ = planner_action(cfg, offsets, d, 0.05, two_moves=False, togo=1e4)
+    gaps = np.linalg.norm(np.asarray(cand) - g, axis=-1)
+    assert int(a_far) == int(np.argmin(gaps)) and int(a_far) != int(a0)
+    # the two-move plan takes it too, and a togo of 0 is the plan without it
+    assert 0 <= int(planner_action(cfg, offsets, d, 0.05, togo=1.0)[0]) < offsets.shape[0]
+    assert int(planner_action(cfg, offsets, d, 0.05, togo=0.0)[0]) == int(
+        planner_action(cfg, offsets, d, 0.05)[0]
+    )

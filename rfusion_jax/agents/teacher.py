@@ -58,11 +58,16 @@ def planner_action(
     two_moves: Any = True,
     oracle: Any = False,
     gate: Any = False,
+    togo: Any = 0.0,
 ) -> tuple[Any, Any]:
     """One env's planned move (module doc): ``(action index () int32, candidate tool
     positions (A, 3))``. ``data`` is the env's ``State.data``; ``offsets`` the action grid
-    (``env.offsets``); ``lam`` m of σ per m moved; the flags may be traced booleans."""
+    (``env.offsets``); ``lam`` m of σ per m moved; the flags may be traced booleans.
+    ``togo`` (≥ 0) also charges λ · togo · the distance left from the plan's last position to
+    the grasp point over the estimate (the last leg of d_total), so moves that close in on it
+    cost less than moves that leave it."""
     from rfusion_jax.env.actions import apply_action
+    from rfusion_jax.env.core import grasp_point
     from rfusion_jax.geometry import antenna_positions
 
     d = data
@@ -83,13 +88,15 @@ def planner_action(
     def cost(h_: Any, m_: Any) -> Any:  # σ above the floor + λ · travel
         return jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + lam * m_
 
-    score = cost(h_c, move)  # (A,)
+    g = grasp_point(cfg, p, jnp)
+    left = lambda c: togo * jnp.linalg.norm(c - g, axis=-1)  # noqa: E731 (the last leg)
+    score = cost(h_c, move + left(cand))  # (A,)
     # two moves ahead: the best second move after each first one (A, A)
     cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, offsets, jnp)
     jc2 = round_trip_jacobian(p, *antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
     h_c2 = h_c[:, None] + jc2[..., :, None] * jc2[..., None, :]
     move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
-    score2 = jnp.min(cost(h_c2, move2), axis=1)
+    score2 = jnp.min(cost(h_c2, move2 + left(cand2)), axis=1)
     score2 = jnp.where(gate, jnp.minimum(score, score2), score2)  # may stop after one
     a_geom = jnp.argmin(jnp.where(two_moves, score2, score))
     # the last range was invalid (even after the orientation module): every candidate looks
@@ -99,11 +106,12 @@ def planner_action(
     return jnp.where(last_ok, a_geom, a_near).astype(jnp.int32), cand
 
 
-def planner_teacher(env: Any, lam: float) -> Any:
+def planner_teacher(env: Any, lam: float, togo: float = 0.0) -> Any:
     """The trainer's teacher: ``env_state (n_envs, ...) -> (n_envs,)`` actions of the two-move
-    planner at ``lam``, vmapped over each env's ``State.data`` (``env.cfg``, ``env.offsets``)."""
+    planner at ``lam`` (and ``togo``), vmapped over each env's ``State.data`` (``env.cfg``,
+    ``env.offsets``)."""
 
     def one(data: Any) -> Any:
-        return planner_action(env.cfg, env.offsets, data, lam)[0]
+        return planner_action(env.cfg, env.offsets, data, lam, togo=togo)[0]
 
     return lambda env_state: jax.vmap(one)(env_state.data)
