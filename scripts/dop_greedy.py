@@ -6,7 +6,8 @@
 Issue #7 asks for RFusion's median travel ≤ 0.5× the array baseline's. This script asks whether
 the geometry planner of ``rfusion_jax.agents.teacher`` (the grid move that minimizes the
 predicted σ after it plus λ · its length; one-step, two-move lookahead, the true tag's geometry
-as an oracle bound, σ hinged at the stop gate) gets there without training. It runs on
+as an oracle bound, σ hinged at the stop gate, ``--togo``: the last leg to the grasp point
+charged too) gets there without training. It runs on
 the same §7 trials and keys as ``rfusion eval``'s ``main`` run (``eval.n_trials`` per scenario
 type), beside the array baseline and the trained policy in the same run, and prints (and writes
 to ``--out``) the median travel, its ratio to the array's, the median 3D error, p90 per axis,
@@ -29,7 +30,7 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
     """Planner step (:func:`rfusion_jax.agents.teacher.planner_action`); ``params`` is {"lam":
     () λ (m of σ per m moved), "oracle": () bool: the geometry at the true tag instead of the
     estimate, "two_moves": () bool: rank each move by the best pair of moves that starts with
-    it, "gate": () bool: σ counts only above the stop gate}."""
+    it, "gate": () bool: σ counts only above the stop gate, "togo": () the last leg's weight}."""
     from rfusion_jax.agents.teacher import planner_action
 
     a, cand = planner_action(
@@ -40,7 +41,7 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
         two_moves=params["two_moves"],
         oracle=params["oracle"],
         gate=params["gate"],
-        togo=params.get("togo", 0.0),
+        togo=params["togo"],
     )
     return cand[a], carry.allow_stop, jnp.asarray(False), carry
 

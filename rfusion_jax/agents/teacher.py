@@ -15,6 +15,8 @@ could not make it valid) it moves instead as close above the estimate as one mov
 ``two_moves`` ranks each move by the best pair of moves that starts with it (σ after both +
 λ · both lengths); ``gate`` counts only the σ above the stop gate and lets the plan stop after
 the first move, so once the gate is in reach it stays and measures again.
+``togo`` adds λ · togo · the distance from the plan's last position to the grasp point
+(``env.core.grasp_point`` of the estimate), the last leg d_total ends with.
 
 ``scripts/dop_greedy.py`` runs it beside the trained policy on the eval's trials;
 ``train.teacher_frac`` lets the DQN take some of its exploratory actions from it (the two-move
