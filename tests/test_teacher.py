@@ -106,3 +106,17 @@ def test_the_last_leg_term_pulls_the_plan_toward_the_grasp_point(setup):
     assert int(planner_action(cfg, offsets, d, 0.05, togo=0.0)[0]) == int(
         planner_action(cfg, offsets, d, 0.05)[0]
     )
+
+
+def test_the_last_leg_is_one_array_api_function(setup):
+    from rfusion_jax.env.core import grasp_point, last_leg_m
+
+    cfg, _ = setup
+    rng = np.random.default_rng(0)
+    est = rng.uniform(-0.5, 0.5, (4, 6, 3)).astype(np.float32)
+    tool = rng.uniform(-0.5, 0.5, (4, 6, 3)).astype(np.float32)
+    want = np.linalg.norm(grasp_point(cfg, est, np) - tool, axis=-1)
+    np.testing.assert_allclose(last_leg_m(cfg, est, tool, np), want, rtol=1e-6)
+    got = np.asarray(last_leg_m(cfg, jnp.asarray(est), jnp.asarray(tool), jnp))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert last_leg_m(cfg, est[0, 0], tool[0, 0], np).shape == ()  # one env, as the env calls it

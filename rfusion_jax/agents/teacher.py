@@ -16,7 +16,7 @@ could not make it valid) it moves instead as close above the estimate as one mov
 λ · both lengths); ``gate`` counts only the σ above the stop gate and lets the plan stop after
 the first move, so once the gate is in reach it stays and measures again.
 ``togo`` adds λ · togo · the distance from the plan's last position to the grasp point
-(``env.core.grasp_point`` of the estimate), the last leg d_total ends with.
+(``env.core.last_leg_m`` from the estimate), the last leg d_total ends with.
 
 ``scripts/dop_greedy.py`` runs it beside the trained policy on the eval's trials;
 ``train.teacher_frac`` lets the DQN take some of its exploratory actions from it (the two-move
@@ -69,7 +69,7 @@ def planner_action(
     the grasp point over the estimate (the last leg of d_total), so moves that close in on it
     cost less than moves that leave it."""
     from rfusion_jax.env.actions import apply_action
-    from rfusion_jax.env.core import grasp_point
+    from rfusion_jax.env.core import last_leg_m
     from rfusion_jax.geometry import antenna_positions
 
     d = data
@@ -90,8 +90,7 @@ def planner_action(
     def cost(h_: Any, m_: Any) -> Any:  # σ above the floor + λ · travel
         return jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + lam * m_
 
-    g = grasp_point(cfg, p, jnp)
-    left = lambda c: togo * jnp.linalg.norm(c - g, axis=-1)  # noqa: E731 (the last leg)
+    left = lambda c: togo * last_leg_m(cfg, p, c, jnp)  # noqa: E731
     score = cost(h_c, move + left(cand))  # (A,)
     # two moves ahead: the best second move after each first one (A, A)
     cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, offsets, jnp)

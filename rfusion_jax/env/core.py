@@ -338,6 +338,13 @@ def grasp_point(cfg: Any, estimate_m: Any, xp: Any) -> Any:
     return estimate_m + up
 
 
+def last_leg_m(cfg: Any, estimate_m: Any, tool_pos_m: Any, xp: Any) -> Any:
+    """d_total's last leg (...,): from tool positions (..., 3) to the grasp point over the
+    estimate (..., 3), broadcast."""
+    d = grasp_point(cfg, estimate_m, xp) - tool_pos_m
+    return xp.sqrt(xp.sum(d * d, axis=-1))
+
+
 def outcome(cfg: Any, data: EnvData, done: Any, xp: Any) -> tuple:
     """Reward () (§4.2, given when ``done``) and the episode's metrics if it ended now.
 
@@ -349,7 +356,7 @@ def outcome(cfg: Any, data: EnvData, done: Any, xp: Any) -> tuple:
     off = tag_offset(data.estimate_m, s.tag_pos_m, s.tag_axis, s.tag_width_axis, xp)
     err = xp.sqrt(xp.sum(off * off))
     err_c = xp.sqrt(xp.sum((data.estimate_m - s.tag_pos_m) ** 2))
-    leg = xp.sqrt(xp.sum((grasp_point(cfg, data.estimate_m, xp) - data.tool_pos_m) ** 2))
+    leg = last_leg_m(cfg, data.estimate_m, data.tool_pos_m, xp)
     d_total = data.travel_m + leg
     success = err <= float(ec.grasp_tol_m)
     n = xp.astype(data.n_vantage, f32)

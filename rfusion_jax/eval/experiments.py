@@ -28,7 +28,7 @@ import numpy as np
 
 from rfusion_jax import fusion
 from rfusion_jax.common import progress
-from rfusion_jax.env.core import grasp_point, tag_offset
+from rfusion_jax.env.core import last_leg_m, tag_offset
 from rfusion_jax.eval import policies as P
 from rfusion_jax.eval.retrieval import OUTCOMES, retrieve
 from rfusion_jax.world.bank import PileBank
@@ -234,7 +234,7 @@ def prefix_metrics(cfg: Any, out: dict) -> dict:
     off = np.asarray(off_fn(h_est, out["tag_pos_m"], out["tag_axis"], out["tag_width_axis"]))
     seg = np.linalg.norm(np.diff(h_tool, axis=1), axis=-1)
     cum = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, 1)], 1)
-    leg = np.linalg.norm(np.asarray(grasp_point(cfg, h_est, np)) - h_tool, axis=-1)
+    leg = last_leg_m(cfg, h_est, h_tool, np)
     eps = float(cfg.fusion.stop_same_point_m)
     taken = np.arange(t)[None, :] < np.arange(1, t + 1)[:, None]  # (T, T): prefix masks
     dist_fn = jax.vmap(

@@ -34,6 +34,7 @@ from rfusion_jax.env.core import (
     assimilate,
     empty_data,
     grasp_point,
+    last_leg_m,
     orientation_yaws,
     wrap_angle,
 )
@@ -135,7 +136,7 @@ def localize(
         a = int(policy.act(obs))
         nxt = apply_action(cfg, data.tool_pos_m, np.asarray(a), data.z_min_m, offsets, np)
         robot.move_to(nxt, float(data.tool_yaw_rad))
-    leg = np.linalg.norm(grasp_point(cfg, data.estimate_m, np) - data.tool_pos_m)
+    leg = last_leg_m(cfg, data.estimate_m, data.tool_pos_m, np)
     return {
         "estimate_m": np.asarray(data.estimate_m, np.float32),
         "estimate_ok": bool(data.estimate_ok),
