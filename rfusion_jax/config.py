@@ -630,6 +630,11 @@ class TrainConfig:
         0.0,
         10.0,
     )
+    teacher_pvalid: bool = _f(
+        False,
+        "the teacher planner ranks moves by their expected cost under its model of which "
+        "views read the tag (agents/teacher.valid_prob) instead of assuming every range valid",
+    )
     teacher_margin_w: float = _f(
         0.0,
         "weight of a large-margin loss (DQfD's J_E) that pulls the greedy action toward the "

@@ -7,7 +7,8 @@ Issue #7 asks for RFusion's median travel ≤ 0.5× the array baseline's. This s
 the geometry planner of ``rfusion_jax.agents.teacher`` (the grid move that minimizes the
 predicted σ after it plus λ · its length; one-step, two-move lookahead, the true tag's geometry
 as an oracle bound, σ hinged at the stop gate, ``--togo``: the last leg to the grasp point
-charged too) gets there without training. It runs on
+charged too; ``greedy_2moves_pv``: each move's expected cost under a model of which views read
+the tag, ``teacher.valid_prob``) gets there without training. It runs on
 the same §7 trials and keys as ``rfusion eval``'s ``main`` run (``eval.n_trials`` per scenario
 type), beside the array baseline and the trained policy in the same run, and prints (and writes
 to ``--out``) the median travel, its ratio to the array's, the median 3D error, p90 per axis,
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -26,11 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's signature)
+def dop_act(cfg, env, params, state, carry, key, pvalid=False):  # noqa: ANN001, ARG001
     """Planner step (:func:`rfusion_jax.agents.teacher.planner_action`); ``params`` is {"lam":
     () λ (m of σ per m moved), "oracle": () bool: the geometry at the true tag instead of the
     estimate, "two_moves": () bool: rank each move by the best pair of moves that starts with
-    it, "gate": () bool: σ counts only above the stop gate, "togo": () the last leg's weight}."""
+    it, "gate": () bool: σ counts only above the stop gate, "togo": () the last leg's weight};
+    ``pvalid`` (static): expected costs under the planner's model of which views read the tag."""
     from rfusion_jax.agents.teacher import planner_action
 
     a, cand = planner_action(
@@ -42,6 +45,8 @@ def dop_act(cfg, env, params, state, carry, key):  # noqa: ANN001, ARG001 (act's
         oracle=params["oracle"],
         gate=params["gate"],
         togo=params["togo"],
+        pvalid=pvalid,
+        miss_m=params.get("miss", 0.3),
     )
     return cand[a], carry.allow_stop, jnp.asarray(False), carry
 
@@ -85,6 +90,9 @@ def main() -> None:
     ap.add_argument(
         "--togo", default="0", help="weights of the last leg to the grasp point (planner's togo)"
     )
+    ap.add_argument(
+        "--miss", type=float, default=0.3, help="_pv: travel (m) a vantage point without a range"
+    )
     ap.add_argument("--out", default="reports/paper/dop_greedy.json")
     ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
     args = ap.parse_args()
@@ -102,13 +110,13 @@ def main() -> None:
     tables = bank_tables(cfg, bank, cell)
     # the planner runs through the eval's own batching, as a Context whose default localize
     # function steps dop_act and whose params are the planner's
-    dop_fn = P.make_localize(env, dop_act)
+    dop_fns = {pv: P.make_localize(env, functools.partial(dop_act, pvalid=pv)) for pv in (0, 1)}
 
-    def run(prm, kind, desc):
+    def run(prm, kind, desc, pv=0):
         c = (
             ctx
             if prm is None
-            else dataclasses.replace(ctx, params=prm, _fns={"loc/default": dop_fn})
+            else dataclasses.replace(ctx, params=prm, _fns={"loc/default": dop_fns[pv]})
         )
         return localize(c, tables, idx, tgt, keys, kind, desc=desc)
 
@@ -123,9 +131,11 @@ def main() -> None:
         "greedy_oracle": (1, 0, 0),
         "greedy_2moves": (0, 1, 0),
         "greedy_2moves_gate": (0, 1, 1),
+        "greedy_2moves_pv": (0, 1, 0),  # with the planner's model of which views read the tag
     }
     for tag in args.variants.split(","):
         oracle, two, gate = variants[tag]
+        pv = int(tag.endswith("_pv"))
         for lam in [float(x) for x in args.lam.split(",")]:
             for togo in [float(x) for x in args.togo.split(",")]:
                 name = f"{tag}_lam_{lam:g}" + (f"_togo_{togo:g}" if togo else "")
@@ -135,8 +145,9 @@ def main() -> None:
                     "two_moves": jnp.asarray(bool(two)),
                     "gate": jnp.asarray(bool(gate)),
                     "togo": jnp.float32(togo),
+                    "miss": jnp.float32(args.miss),
                 }
-                rows[name] = summarize(run(prm, "rfusion", name), arr_travel, cap)
+                rows[name] = summarize(run(prm, "rfusion", name, pv), arr_travel, cap)
     res = {
         "device": device_name(),
         "commit": git_commit(),

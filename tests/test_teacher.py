@@ -34,6 +34,7 @@ def _data(cfg, n_valid, last_valid=True, n_hist=13):
         tool_pos_m=tool,
         z_min_m=jnp.float32(0.35),
         tool_yaw_rad=jnp.float32(0.0),
+        hist_tool_m=jnp.broadcast_to(tool, (n_hist, 3)),
         hist_tx_m=jnp.broadcast_to(tx, (n_hist, 3)),
         hist_rx_m=jnp.broadcast_to(rx, (n_hist, 3)),
         hist_valid=jnp.asarray(valid),
@@ -120,3 +121,66 @@ def test_the_last_leg_is_one_array_api_function(setup):
     got = np.asarray(last_leg_m(cfg, jnp.asarray(est), jnp.asarray(tool), jnp))
     np.testing.assert_allclose(got, want, rtol=1e-6)
     assert last_leg_m(cfg, est[0, 0], tool[0, 0], np).shape == ()  # one env, as the env calls it
+
+
+def _above(cfg, valid):
+    """The tool 0.35 m straight above a tag (the estimate on it) after one range there."""
+    tag = jnp.array([0.6, 0.1, 0.02], jnp.float32)
+    d = _data(cfg, n_valid=1, last_valid=valid)
+    tool = tag + jnp.array([0.0, 0.0, 0.35], jnp.float32)
+    tx, rx = antenna_positions(tool, jnp.float32(0.0), cfg.tool, jnp)
+    b = lambda v: jnp.broadcast_to(v, d.hist_tx_m.shape)  # noqa: E731
+    new = {"tool_pos_m": tool, "estimate_m": tag, "hist_tool_m": b(tool)}
+    return SimpleNamespace(**{**vars(d), **new, "hist_tx_m": b(tx), "hist_rx_m": b(rx)})
+
+
+def test_axis_hypotheses_cover_the_hemisphere():
+    from rfusion_jax.agents.teacher import axis_hypotheses
+
+    ax = axis_hypotheses(32)
+    assert ax.shape == (32, 3)
+    np.testing.assert_allclose(np.linalg.norm(ax, axis=-1), 1.0, atol=1e-6)
+    assert (ax[:, 2] > 0).all()
+    # evenly spread: every direction of the hemisphere is within 25 degrees of one of them
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(2000, 3))
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    nearest = np.degrees(np.arccos(np.clip(np.abs(u @ ax.T).max(-1), -1, 1)))
+    assert nearest.max() < 25.0
+
+
+def test_the_validity_model_learns_from_the_views_taken(setup):
+    from rfusion_jax.agents.teacher import valid_prob
+
+    cfg, _ = setup
+    tag = jnp.array([0.6, 0.1, 0.02], jnp.float32)
+    pts = tag + jnp.array([[0.0, 0.0, 0.35], [0.3, 0.0, 0.35], [0.0, 0.3, 0.35]], jnp.float32)
+    # a tag unread from straight above stands up (its dipole's null points at the antennas):
+    # the same view stays unlikely, views 30 cm to the side read it more often than not
+    p_bad = np.asarray(valid_prob(cfg, _above(cfg, False), tag, pts))
+    assert p_bad[0] < 0.2 and (p_bad[1:] > 0.5).all()
+    # one read from straight above: the same view reads again
+    p_ok = np.asarray(valid_prob(cfg, _above(cfg, True), tag, pts))
+    assert p_ok[0] > 0.95 and p_ok[0] > p_bad[0] + 0.7
+    # before any view, every hypothesis counts alike: between the two
+    d0 = SimpleNamespace(**{**vars(_above(cfg, True)), "n_vantage": jnp.int32(0)})
+    p0 = np.asarray(valid_prob(cfg, d0, tag, pts))
+    assert (p_bad[0] < p0[0]) and (p0[0] < p_ok[0])
+
+
+def test_with_the_validity_model_the_planner_moves_off_a_view_that_failed(setup):
+    cfg, offsets = setup
+    d = _above(cfg, False)
+    side = lambda c: float(np.linalg.norm(np.asarray(c[:2] - d.estimate_m[:2])))  # noqa: E731
+    # the old rule closes in on the estimate's column, where it already stands
+    a, cand = planner_action(cfg, offsets, d, 0.1, togo=2.0)
+    assert side(cand[a]) < 0.05
+    # the model moves at least 20 cm aside, where a standing tag can be read
+    a, cand = planner_action(cfg, offsets, d, 0.1, togo=2.0, pvalid=True)
+    assert side(cand[a]) >= 0.2
+    # after a valid range there, its next view is one it expects to read
+    from rfusion_jax.agents.teacher import valid_prob
+
+    d_ok = _above(cfg, True)
+    a, cand = planner_action(cfg, offsets, d_ok, 0.1, togo=2.0, pvalid=True)
+    assert float(valid_prob(cfg, d_ok, d_ok.estimate_m, cand[a])) > 0.8

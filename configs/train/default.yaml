@@ -41,5 +41,6 @@ train:
   teacher_frac: 0.0      # share of ε-exploratory actions from the geometry planner (agents/teacher.py)
   teacher_lam: 0.05      # the planner's λ: m of predicted σ per m of travel
   teacher_togo: 0.0      # the planner also charges λ · this · the last leg left to the grasp point
+  teacher_pvalid: false  # the planner ranks moves by expected cost under its tag-read model
   teacher_margin_w: 0.0  # weight of the large-margin loss toward the planner's action (DQfD); 0: off
   teacher_margin: 0.8    # that loss's margin (reward units)

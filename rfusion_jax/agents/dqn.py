@@ -180,7 +180,9 @@ class Trainer:
         if teacher is None and (tc.teacher_frac > 0.0 or self.margin_w > 0.0):
             from rfusion_jax.agents.teacher import planner_teacher
 
-            teacher = planner_teacher(env, float(tc.teacher_lam), float(tc.teacher_togo))
+            teacher = planner_teacher(
+                env, float(tc.teacher_lam), float(tc.teacher_togo), bool(tc.teacher_pvalid)
+            )
         self.teacher = teacher
         self.sizes = derive_sizes(tc, mesh.devices.size)
         self.net: QNetwork = make_network(tc.hidden, env.num_actions)

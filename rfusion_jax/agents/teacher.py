@@ -18,6 +18,17 @@ the first move, so once the gate is in reach it stays and measures again.
 ``togo`` adds λ · togo · the distance from the plan's last position to the grasp point
 (``env.core.last_leg_m`` from the estimate), the last leg d_total ends with.
 
+``pvalid`` replaces the rule after an invalid range by a model of which views will read the
+tag (:func:`valid_prob`): the tag's dipole axis is unknown, so the planner keeps
+``N_AXES`` axis hypotheses over the hemisphere, weighs each by how well the link budget
+(``sensors.rf.snr_db`` at the estimate, no blockers, the best of the orientation module's
+yaws) explains which past vantage points were valid, and predicts each candidate's chance P of
+a valid range. Each move is then ranked by its expected cost, P · σ(with its range) +
+(1 − P) · (σ(without) + λ · ``MISS_M``), the second move chosen after the first one's
+outcome. A tag standing up (axis near vertical) cannot be read from straight above (its dipole
+has a null there), but is from 25-35 cm to the side; the old rule moved straight above the
+estimate.
+
 ``scripts/dop_greedy.py`` runs it beside the trained policy on the eval's trials;
 ``train.teacher_frac`` lets the DQN take some of its exploratory actions from it (the two-move
 form at ``train.teacher_lam``). JAX only: it reads the env's ``State.data``.
@@ -25,12 +36,60 @@ form at ``train.teacher_lam``). JAX only: it reads the env's ``State.data``.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
+N_AXES = 32  # tag axis hypotheses of ``pvalid`` (a Fibonacci lattice over the hemisphere)
+SOFT_DB = 1.5  # ``pvalid``: width (dB) of the logistic P(valid | SNR); blockers are unknown
+MISS_M = 0.3  # ``pvalid``: a vantage point without a valid range costs this much travel (m)
+P_MIN = 0.1  # ``pvalid``: below this best chance anywhere, move to the likeliest view
+
+
+def axis_hypotheses(n: int = N_AXES) -> np.ndarray:
+    """``n`` unit axes (n, 3) spread evenly over the upper hemisphere (a dipole's axis and its
+    opposite read alike): a Fibonacci lattice, equal area per point."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - i / n  # uniform in z: equal area on the sphere
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1).astype(np.float32)
+
+
+def best_yaw_snr_db(cfg: Any, tag_m: Any, axes: Any, tool_m: Any, yaw_rad: Any) -> Any:
+    """Link SNR (dB) of a tag at ``tag_m`` (3,) with each axis ``axes`` (H, 3) from tool
+    positions ``tool_m`` (..., 3), the best over the orientation module's yaws from
+    ``yaw_rad`` (``env.core.orientation_yaws``), no blockers → (H, ...)."""
+    from rfusion_jax.env.core import orientation_yaws
+    from rfusion_jax.geometry import antenna_positions, tool_axis
+    from rfusion_jax.sensors.rf import snr_db
+
+    yaws = orientation_yaws(cfg, yaw_rad, jnp)  # (Y,)
+    tx, rx = antenna_positions(tool_m[..., None, :], yaws, cfg.tool, jnp)  # (..., Y, 3)
+    ant = tool_axis(yaws, cfg.tool.antenna_axis, jnp)  # (Y, 3)
+    ax = axes.reshape((axes.shape[0],) + (1,) * (tx.ndim - 1) + (3,))
+    return jnp.max(snr_db(tag_m, ax, tx, rx, ant, 0, cfg.rf), axis=-1)
+
+
+def valid_prob(cfg: Any, data: Any, p: Any, cand: Any) -> Any:
+    """P(valid range) (...) at candidate tool positions ``cand`` (..., 3) for a tag at ``p``
+    (3,): the axis hypotheses weighted by the likelihood of the past vantage points' valid
+    flags (``data.hist_*`` of the env's ``State.data``), each predicting validity with a
+    logistic of width ``SOFT_DB`` around ``rf.snr_threshold_db`` (module doc)."""
+    axes = jnp.asarray(axis_hypotheses())
+    thr = float(cfg.rf.snr_threshold_db)
+    yaw = data.tool_yaw_rad
+    z_past = (best_yaw_snr_db(cfg, p, axes, data.hist_tool_m, yaw) - thr) / SOFT_DB  # (H, T)
+    taken = jnp.arange(data.hist_valid.shape[0]) < data.n_vantage
+    sign = jnp.where(data.hist_valid, 1.0, -1.0)
+    loglik = -jnp.sum(jnp.where(taken, jax.nn.softplus(-sign * z_past), 0.0), axis=-1)  # (H,)
+    w = jax.nn.softmax(loglik)
+    z_c = (best_yaw_snr_db(cfg, p, axes, cand, yaw) - thr) / SOFT_DB  # (H, ...)
+    return jnp.tensordot(w, jax.nn.sigmoid(z_c), axes=1)
 
 
 def trace_inv3(h: Any) -> Any:
@@ -61,13 +120,19 @@ def planner_action(
     oracle: Any = False,
     gate: Any = False,
     togo: Any = 0.0,
+    pvalid: bool = False,
+    miss_m: Any = MISS_M,
 ) -> tuple[Any, Any]:
     """One env's planned move (module doc): ``(action index () int32, candidate tool
     positions (A, 3))``. ``data`` is the env's ``State.data``; ``offsets`` the action grid
     (``env.offsets``); ``lam`` m of σ per m moved; the flags may be traced booleans.
     ``togo`` (≥ 0) also charges λ · togo · the distance left from the plan's last position to
     the grasp point over the estimate (the last leg of d_total), so moves that close in on it
-    cost less than moves that leave it."""
+    cost less than moves that leave it. ``pvalid`` (a Python bool: it adds work) ranks moves
+    by their expected cost under :func:`valid_prob` instead of assuming every range valid, a
+    vantage point without a range costing as much as ``miss_m`` of travel (the stop rule needs
+    ``fusion.stop_min_valid`` valid ranges, and σ alone would let the plan wait where the tag
+    cannot be read)."""
     from rfusion_jax.env.actions import apply_action
     from rfusion_jax.env.core import last_leg_m
     from rfusion_jax.geometry import antenna_positions
@@ -95,24 +160,32 @@ def planner_action(
     # two moves ahead: the best second move after each first one (A, A)
     cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, offsets, jnp)
     jc2 = round_trip_jacobian(p, *antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
-    h_c2 = h_c[:, None] + jc2[..., :, None] * jc2[..., None, :]
+    jj2 = jc2[..., :, None] * jc2[..., None, :]
     move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
-    score2 = jnp.min(cost(h_c2, move2 + left(cand2)), axis=1)
+    score2 = jnp.min(cost(h_c[:, None] + jj2, move2 + left(cand2)), axis=1)
+    if pvalid:  # expected costs: the first range valid with P, the second assumed valid
+        pv = valid_prob(cfg, d, p, cand)  # (A,)
+        waste = lam * miss_m * (1.0 - pv)  # a vantage point spent without a range
+        score = pv * score + (1.0 - pv) * cost(h[None], move + left(cand)) + waste
+        miss2 = jnp.min(cost(h[None, None] + jj2, move2 + left(cand2)), axis=1)
+        score2 = pv * score2 + (1.0 - pv) * miss2 + waste
     score2 = jnp.where(gate, jnp.minimum(score, score2), score2)  # may stop after one
     a_geom = jnp.argmin(jnp.where(two_moves, score2, score))
     # the last range was invalid (even after the orientation module): every candidate looks
     # alike to the geometry, so close in on the tag's estimated column instead
     a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
+    if pvalid:  # no view likely to read the tag: go to the likeliest one
+        return jnp.where(jnp.max(pv) >= P_MIN, a_geom, jnp.argmax(pv)).astype(jnp.int32), cand
     last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
     return jnp.where(last_ok, a_geom, a_near).astype(jnp.int32), cand
 
 
-def planner_teacher(env: Any, lam: float, togo: float = 0.0) -> Any:
+def planner_teacher(env: Any, lam: float, togo: float = 0.0, pvalid: bool = False) -> Any:
     """The trainer's teacher: ``env_state (n_envs, ...) -> (n_envs,)`` actions of the two-move
-    planner at ``lam`` (and ``togo``), vmapped over each env's ``State.data`` (``env.cfg``,
-    ``env.offsets``)."""
+    planner at ``lam`` (and ``togo``, ``pvalid``), vmapped over each env's ``State.data``
+    (``env.cfg``, ``env.offsets``)."""
 
     def one(data: Any) -> Any:
-        return planner_action(env.cfg, env.offsets, data, lam, togo=togo)[0]
+        return planner_action(env.cfg, env.offsets, data, lam, togo=togo, pvalid=pvalid)[0]
 
     return lambda env_state: jax.vmap(one)(env_state.data)
