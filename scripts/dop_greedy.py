@@ -34,7 +34,7 @@ def dop_act(cfg, env, params, state, carry, key, pvalid=False):  # noqa: ANN001,
     estimate, "two_moves": () bool: rank each move by the best pair of moves that starts with
     it, "gate": () bool: σ counts only above the stop gate, "togo": () the last leg's weight};
     ``pvalid`` (static): expected costs under the planner's model of which views read the tag."""
-    from rfusion_jax.agents.teacher import planner_action
+    from rfusion_jax.agents.teacher import MISS_M, planner_action
 
     a, cand = planner_action(
         cfg,
@@ -46,7 +46,7 @@ def dop_act(cfg, env, params, state, carry, key, pvalid=False):  # noqa: ANN001,
         gate=params["gate"],
         togo=params["togo"],
         pvalid=pvalid,
-        miss_m=params.get("miss", 0.3),
+        miss_m=params.get("miss", MISS_M),
     )
     return cand[a], carry.allow_stop, jnp.asarray(False), carry
 
@@ -70,6 +70,7 @@ def summarize(out: dict, array_travel: float, cap: int) -> dict:
 
 
 def main() -> None:
+    from rfusion_jax.agents.teacher import MISS_M
     from rfusion_jax.common import device_name, enable_compilation_cache, git_commit
     from rfusion_jax.config import load_config
     from rfusion_jax.env import make_env
@@ -91,7 +92,7 @@ def main() -> None:
         "--togo", default="0", help="weights of the last leg to the grasp point (planner's togo)"
     )
     ap.add_argument(
-        "--miss", type=float, default=0.3, help="_pv: travel (m) a vantage point without a range"
+        "--miss", type=float, default=None, help="_pv: travel (m) a view without a range costs"
     )
     ap.add_argument("--out", default="reports/paper/dop_greedy.json")
     ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
@@ -145,7 +146,7 @@ def main() -> None:
                     "two_moves": jnp.asarray(bool(two)),
                     "gate": jnp.asarray(bool(gate)),
                     "togo": jnp.float32(togo),
-                    "miss": jnp.float32(args.miss),
+                    "miss": jnp.float32(MISS_M if args.miss is None else args.miss),
                 }
                 rows[name] = summarize(run(prm, "rfusion", name, pv), arr_travel, cap)
     res = {
