@@ -32,9 +32,10 @@ def dop_act(cfg, env, params, state, carry, key, pvalid=False):  # noqa: ANN001,
     """Planner step (:func:`rfusion_jax.agents.teacher.planner_action`); ``params`` is {"lam":
     () λ (m of σ per m moved), "oracle": () bool: the geometry at the true tag instead of the
     estimate, "two_moves": () bool: rank each move by the best pair of moves that starts with
-    it, "gate": () bool: σ counts only above the stop gate, "togo": () the last leg's weight};
+    it, "gate": () bool: σ counts only above the stop gate, "togo": () the last leg's weight,
+    "miss": () the travel (m) a view without a range costs};
     ``pvalid`` (static): expected costs under the planner's model of which views read the tag."""
-    from rfusion_jax.agents.teacher import MISS_M, planner_action
+    from rfusion_jax.agents.teacher import planner_action
 
     a, cand = planner_action(
         cfg,
@@ -46,7 +47,7 @@ def dop_act(cfg, env, params, state, carry, key, pvalid=False):  # noqa: ANN001,
         gate=params["gate"],
         togo=params["togo"],
         pvalid=pvalid,
-        miss_m=params.get("miss", MISS_M),
+        miss_m=params["miss"],
     )
     return cand[a], carry.allow_stop, jnp.asarray(False), carry
 

@@ -155,27 +155,29 @@ def planner_action(
     def cost(h_: Any, m_: Any) -> Any:  # σ above the floor + λ · travel
         return jnp.maximum(s0 * jnp.sqrt(trace_inv3(h_)) - floor, 0.0) + lam * m_
 
-    left = lambda c: togo * last_leg_m(cfg, p, c, jnp)  # noqa: E731
-    score = cost(h_c, move + left(cand))  # (A,)
+    # travel charged to each plan: its moves plus togo · the last leg left after it
+    path = move + togo * last_leg_m(cfg, p, cand, jnp)  # (A,)
+    score = cost(h_c, path)
     # two moves ahead: the best second move after each first one (A, A)
     cand2 = apply_action(cfg, cand[:, None], jnp.arange(n_act)[None], d.z_min_m, offsets, jnp)
     jc2 = round_trip_jacobian(p, *antenna_positions(cand2, d.tool_yaw_rad, cfg.tool, jnp))
     jj2 = jc2[..., :, None] * jc2[..., None, :]
-    move2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
-    score2 = jnp.min(cost(h_c[:, None] + jj2, move2 + left(cand2)), axis=1)
+    path2 = move[:, None] + jnp.linalg.norm(cand2 - cand[:, None], axis=-1)
+    path2 = path2 + togo * last_leg_m(cfg, p, cand2, jnp)
+    score2 = jnp.min(cost(h_c[:, None] + jj2, path2), axis=1)
     if pvalid:  # expected costs: the first range valid with P, the second assumed valid
         pv = valid_prob(cfg, d, p, cand)  # (A,)
         waste = lam * miss_m * (1.0 - pv)  # a vantage point spent without a range
-        score = pv * score + (1.0 - pv) * cost(h[None], move + left(cand)) + waste
-        miss2 = jnp.min(cost(h[None, None] + jj2, move2 + left(cand2)), axis=1)
+        score = pv * score + (1.0 - pv) * cost(h[None], path) + waste
+        miss2 = jnp.min(cost(h[None, None] + jj2, path2), axis=1)
         score2 = pv * score2 + (1.0 - pv) * miss2 + waste
     score2 = jnp.where(gate, jnp.minimum(score, score2), score2)  # may stop after one
     a_geom = jnp.argmin(jnp.where(two_moves, score2, score))
+    if pvalid:  # no view likely to read the tag: go to the likeliest one
+        return jnp.where(jnp.max(pv) >= P_MIN, a_geom, jnp.argmax(pv)).astype(jnp.int32), cand
     # the last range was invalid (even after the orientation module): every candidate looks
     # alike to the geometry, so close in on the tag's estimated column instead
     a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
-    if pvalid:  # no view likely to read the tag: go to the likeliest one
-        return jnp.where(jnp.max(pv) >= P_MIN, a_geom, jnp.argmax(pv)).astype(jnp.int32), cand
     last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
     return jnp.where(last_ok, a_geom, a_near).astype(jnp.int32), cand
 
