@@ -563,6 +563,12 @@ class EnvConfig:
         "one against fusion.stop_move_m, valid ranges against fusion.stop_min_valid); "
         "layout 1 (off) is what the shipped policies were trained on",
     )
+    valid_features: bool = _f(
+        False,
+        "show the policy which views will read the tag (feature valid_map, appended after the "
+        "others: fusion.validity's chance of a valid range from each horizontal move of the "
+        "action grid, the tag's dipole axis inferred from which past views were valid)",
+    )
 
     def validate(self) -> None:
         _check_len("env.action_extent_m", self.action_extent_m, 3)

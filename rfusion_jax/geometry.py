@@ -121,3 +121,9 @@ def over_workspace(world_cfg: Any, pos_m: Any) -> np.ndarray:
     lo, hi = workspace_bounds(world_cfg)
     xy = np.asarray(pos_m)[..., :2]
     return np.all((xy >= lo[:2]) & (xy <= hi[:2]), axis=-1)
+
+
+def orientation_yaws(cfg: Any, yaw_rad: Any, xp: Any) -> Any:
+    """Candidate yaws (K + 1,) of the orientation module: yaw + k · step, k = 0..K."""
+    k = xp.arange(int(cfg.env.max_rotations) + 1, dtype=xp.float32)
+    return yaw_rad + k * xp.float32(math.radians(cfg.env.rotation_step_deg))

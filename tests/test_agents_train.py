@@ -163,6 +163,20 @@ def test_warm_start_from_a_policy_file(cfg, env, tr1, tmp_path):
     )
     with pytest.raises(ValueError, match="feature mask"):
         warm_start(fresh, masked, tr1)
+    # a policy of a layout this run's extends starts the new features at zero weight
+    n = tr1.obs_size
+    full = {"version": 3, "layout": [["a", n - 1], ["b", 1]], "size": n}
+    short = {"version": 1, "layout": [["a", n - 1]], "size": n - 1}
+    p_short = jax.tree.map(lambda x: x, donor_params)
+    p_short["params"]["Dense_0"]["kernel"] = donor_params["params"]["Dense_0"]["kernel"][:-1]
+    env_s = SimpleNamespace(obs_size=n - 1, num_actions=tr1.num_actions, feature_layout=short)
+    path_s = export_policy(tmp_path / "short.npz", p_short, cfg, env_s)
+    tr_full = SimpleNamespace(**{k: getattr(tr1, k) for k in ("obs_size", "num_actions", "cfg")})
+    tr_full.obs_mask, tr_full.n_agents = None, tr1.n_agents
+    tr_full.env = SimpleNamespace(feature_layout=full)
+    k0 = jax.device_get(warm_start(fresh, path_s, tr_full).params["params"]["Dense_0"]["kernel"])
+    np.testing.assert_array_equal(k0[0, :-1], p_short["params"]["Dense_0"]["kernel"])
+    assert not k0[0, -1].any()
 
 
 @pytest.mark.parametrize("n_dev", [2, 4])

@@ -28,6 +28,7 @@ from tests.test_fusion_support import (
 
 CFG = load_config()
 CFG2 = load_config(overrides=["env.stop_features=true"])  # feature layout 2
+CFG4 = load_config(overrides=["env.stop_features=true", "env.valid_features=true"])  # layout 4
 NV = 3  # vantage points in the pipeline (static)
 NPTS = 64  # raw points for kmeans / plane parity
 
@@ -57,14 +58,17 @@ def pipeline(inp: dict) -> dict:
     feat_rf = F.encode_features(st, cl, est_r, *args, rf_only=True)
     feat2 = F.encode_features(st, cl, est, *args[:-1], CFG2, prev_est_m=est_r.pos_m,
                               prev_est_ok=est_r.ok)  # fmt: skip
+    feat4 = F.encode_features(st, cl, est, *args[:-1], CFG4, prev_est_m=est_r.pos_m,
+                              prev_est_ok=est_r.ok, hist_tool_m=inp["tools"],
+                              taken=xp.ones((NV,), dtype=bool))  # fmt: skip
     cloud, cmask = F.backproject(inp["depth"][0], inp["cam_pos"][0], inp["cam_rot"][0], CFG)
     plane = F.fit_plane(cloud, cmask, inp["draws_plane"], CFG)
     hist = xp.stack([est_r.pos_m, est.pos_m, est.pos_m])
     stop = F.stop_rule(hist, xp.stack([est_r.ok, est.ok, est.ok]), 3, n_dist, CFG)
     sig, dop_ok = F.rf_dop(ant, inp["range"], inp["valid"], est.pos_m, CFG.fusion.dop_cap)
     return {"state": st, "mask": mask, "clusters": cl, "kmeans": km, "est_ranges": est_r,
-            "est": est, "feat": feat, "feat_rf": feat_rf, "feat2": feat2, "plane": plane,
-            "stop": stop, "n_distinct": n_dist, "dop": sig, "dop_ok": dop_ok,
+            "est": est, "feat": feat, "feat_rf": feat_rf, "feat2": feat2, "feat4": feat4,
+            "plane": plane, "stop": stop, "n_distinct": n_dist, "dop": sig, "dop_ok": dop_ok,
             "n_cand": xp.sum(mask)}  # fmt: skip
 
 
@@ -95,7 +99,7 @@ def make_inputs(seed: int, degenerate: str = "") -> dict:
     return {"depth": depth, "cam_pos": cp, "cam_rot": cr, "tx": tx, "rx": rx, "range": d,
             "valid": valid, "draws_k": rng.random(4).astype(np.float32),
             "draws_plane": rng.random((16, 3)).astype(np.float32), "pts": pts, "pmask": pmask,
-            "tool_pos": pos[-1], "yaw": np.float32(yaw[-1]),
+            "tool_pos": pos[-1], "yaw": np.float32(yaw[-1]), "tools": pos,
             "prev": (tag + rng.normal(0, 0.05, 3)).astype(np.float32)}  # fmt: skip
 
 
@@ -105,7 +109,7 @@ def jx():
     return jax, jax.jit(pipeline), jax.jit(jax.vmap(pipeline))
 
 
-ITERATIVE = ("est", "est_ranges", "clusters", "kmeans", "feat", "feat_rf", "feat2", "dop")
+ITERATIVE = ("est", "est_ranges", "clusters", "kmeans", "feat", "feat_rf", "feat2", "feat4", "dop")
 
 
 def _compare(ref: dict, got: dict, where: str) -> None:
@@ -164,6 +168,11 @@ def _check_defined(out: dict, kind: str) -> None:
     assert out["feat"].shape == (F.feature_size(),)
     assert out["feat2"].shape == (F.feature_size(CFG2),) == (F.feature_size() + 3,)
     np.testing.assert_array_equal(np.asarray(out["feat2"])[: F.feature_size()], out["feat"])
+    n2, n4 = F.feature_size(CFG2), F.feature_size(CFG4)
+    assert n4 == n2 + 25 and F.layout_version(CFG4) == 4
+    np.testing.assert_array_equal(np.asarray(out["feat4"])[:n2], out["feat2"])
+    pv = np.asarray(out["feat4"])[n2:]  # P(valid) from each horizontal move
+    assert np.all((pv >= 0) & (pv <= 1)), kind
     if kind in ("few", "coincident", "collinear"):
         assert not bool(out["est"].ok) and not bool(out["est_ranges"].ok), kind
         assert not bool(out["dop_ok"]), kind

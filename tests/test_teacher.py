@@ -135,7 +135,7 @@ def _above(cfg, valid):
 
 
 def test_axis_hypotheses_cover_the_hemisphere():
-    from rfusion_jax.agents.teacher import axis_hypotheses
+    from rfusion_jax.fusion.validity import axis_hypotheses
 
     ax = axis_hypotheses(32)
     assert ax.shape == (32, 3)
@@ -184,3 +184,31 @@ def test_with_the_validity_model_the_planner_moves_off_a_view_that_failed(setup)
     d_ok = _above(cfg, True)
     a, cand = planner_action(cfg, offsets, d_ok, 0.1, togo=2.0, pvalid=True)
     assert float(valid_prob(cfg, d_ok, d_ok.estimate_m, cand[a])) > 0.8
+
+
+def test_the_valid_map_feature_shows_the_policy_where_a_standing_tag_reads(setup):
+    """NumPy (the runtime's path): after a failed read straight above, the feature is low at
+    the move that stays and high at the moves 20 cm or more aside; the planner's P and the
+    feature are one function (``fusion.validity``)."""
+    from rfusion_jax import fusion
+    from rfusion_jax.agents.teacher import valid_prob
+    from rfusion_jax.config import load_config
+    from rfusion_jax.fusion.features import valid_map_offsets
+    from rfusion_jax.fusion.validity import valid_prob as valid_prob_np
+
+    cfg = load_config(overrides=["env.valid_features=true"])
+    d = _above(cfg, False)
+    offs = valid_map_offsets(cfg)
+    assert offs.shape == (25, 3) and np.all(offs[:, 2] == 0)
+    names = [n for n, _ in fusion.feature_layout(cfg)]
+    assert names[-1] == "valid_map" and fusion.layout_version(cfg) == 3
+    tool = np.asarray(d.tool_pos_m)
+    taken = np.arange(d.hist_valid.shape[0]) < int(d.n_vantage)
+    args = (np.asarray(d.hist_tool_m), np.asarray(d.hist_valid), taken, np.float32(0.0))
+    pv = valid_prob_np(cfg, np.asarray(d.estimate_m), *args, tool + offs)
+    assert isinstance(pv, np.ndarray) and pv.shape == (25,)
+    aside = np.linalg.norm(offs[:, :2], axis=-1)
+    stay = int(np.argmin(aside))
+    assert pv[stay] < 0.2 and (pv[aside >= 0.2] > 0.5).all()
+    want = np.asarray(valid_prob(cfg, d, d.estimate_m, jnp.asarray(tool + offs)))
+    np.testing.assert_allclose(pv, want, atol=1e-5)

@@ -19,8 +19,9 @@ the first move, so once the gate is in reach it stays and measures again.
 (``env.core.last_leg_m`` from the estimate), the last leg d_total ends with.
 
 ``pvalid`` replaces the rule after an invalid range by a model of which views will read the
-tag (:func:`valid_prob`): the tag's dipole axis is unknown, so the planner keeps
-``N_AXES`` axis hypotheses over the hemisphere, weighs each by how well the link budget
+tag (:func:`valid_prob`, ``fusion.validity``): the tag's dipole axis is unknown, so the
+planner keeps ``validity.N_AXES`` axis hypotheses over the hemisphere, weighs each by how
+well the link budget
 (``sensors.rf.snr_db`` at the estimate, no blockers, the best of the orientation module's
 yaws) explains which past vantage points were valid, and predicts each candidate's chance P of
 a valid range. Each move is then ranked by its expected cost, P · σ(with its range) +
@@ -36,60 +37,25 @@ form at ``train.teacher_lam``). JAX only: it reads the env's ``State.data``.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+from rfusion_jax.fusion import validity
 
 EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
-N_AXES = 32  # tag axis hypotheses of ``pvalid`` (a Fibonacci lattice over the hemisphere)
-SOFT_DB = 1.5  # ``pvalid``: width (dB) of the logistic P(valid | SNR); blockers are unknown
 MISS_M = 0.3  # ``pvalid``: a vantage point without a valid range costs this much travel (m)
 P_MIN = 0.1  # ``pvalid``: below this best chance anywhere, move to the likeliest view
 
 
-def axis_hypotheses(n: int = N_AXES) -> np.ndarray:
-    """``n`` unit axes (n, 3) spread evenly over the upper hemisphere (a dipole's axis and its
-    opposite read alike): a Fibonacci lattice, equal area per point."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - i / n  # uniform in z: equal area on the sphere
-    phi = i * math.pi * (3.0 - math.sqrt(5.0))
-    r = np.sqrt(1.0 - z * z)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1).astype(np.float32)
-
-
-def best_yaw_snr_db(cfg: Any, tag_m: Any, axes: Any, tool_m: Any, yaw_rad: Any) -> Any:
-    """Link SNR (dB) of a tag at ``tag_m`` (3,) with each axis ``axes`` (H, 3) from tool
-    positions ``tool_m`` (..., 3), the best over the orientation module's yaws from
-    ``yaw_rad`` (``env.core.orientation_yaws``), no blockers → (H, ...)."""
-    from rfusion_jax.env.core import orientation_yaws
-    from rfusion_jax.geometry import antenna_positions, tool_axis
-    from rfusion_jax.sensors.rf import snr_db
-
-    yaws = orientation_yaws(cfg, yaw_rad, jnp)  # (Y,)
-    tx, rx = antenna_positions(tool_m[..., None, :], yaws, cfg.tool, jnp)  # (..., Y, 3)
-    ant = tool_axis(yaws, cfg.tool.antenna_axis, jnp)  # (Y, 3)
-    ax = axes.reshape((axes.shape[0],) + (1,) * (tx.ndim - 1) + (3,))
-    return jnp.max(snr_db(tag_m, ax, tx, rx, ant, 0, cfg.rf), axis=-1)
-
-
 def valid_prob(cfg: Any, data: Any, p: Any, cand: Any) -> Any:
     """P(valid range) (...) at candidate tool positions ``cand`` (..., 3) for a tag at ``p``
-    (3,): the axis hypotheses weighted by the likelihood of the past vantage points' valid
-    flags (``data.hist_*`` of the env's ``State.data``), each predicting validity with a
-    logistic of width ``SOFT_DB`` around ``rf.snr_threshold_db`` (module doc)."""
-    axes = jnp.asarray(axis_hypotheses())
-    thr = float(cfg.rf.snr_threshold_db)
-    yaw = data.tool_yaw_rad
-    z_past = (best_yaw_snr_db(cfg, p, axes, data.hist_tool_m, yaw) - thr) / SOFT_DB  # (H, T)
+    (3,), from the past vantage points of the env's ``State.data`` (``fusion.validity``)."""
     taken = jnp.arange(data.hist_valid.shape[0]) < data.n_vantage
-    sign = jnp.where(data.hist_valid, 1.0, -1.0)
-    loglik = -jnp.sum(jnp.where(taken, jax.nn.softplus(-sign * z_past), 0.0), axis=-1)  # (H,)
-    w = jax.nn.softmax(loglik)
-    z_c = (best_yaw_snr_db(cfg, p, axes, cand, yaw) - thr) / SOFT_DB  # (H, ...)
-    return jnp.tensordot(w, jax.nn.sigmoid(z_c), axes=1)
+    return validity.valid_prob(
+        cfg, p, data.hist_tool_m, data.hist_valid, taken, data.tool_yaw_rad, cand
+    )
 
 
 def trace_inv3(h: Any) -> Any:

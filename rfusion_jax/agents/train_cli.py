@@ -112,12 +112,17 @@ def warm_start(state: Any, path: str | Path, tr: dqn.Trainer) -> Any:
     """``state`` with every agent's online and target Q-network set to the policy at ``path``.
 
     The policy must have this run's network (obs size, action count, hidden widths), feature
-    layout and feature mask; Adam's moments start at zero as in a fresh run.
+    layout and feature mask, or a layout this run's extends (``runtime.policy.extend_policy``:
+    the new features start with zero weights, so the run starts from the policy's actions);
+    Adam's moments start at zero as in a fresh run.
     """
     from rfusion_jax.export import layout_json
-    from rfusion_jax.runtime.policy import load_policy
+    from rfusion_jax.runtime.policy import extend_policy, load_policy
 
     pol = load_policy(path)
+    n_own = pol.obs_size
+    layout = layout_json(getattr(tr.env, "feature_layout", None))
+    pol = extend_policy(pol, layout) or pol
     meta = pol.meta
     want = {
         "obs_size": int(tr.obs_size),
@@ -136,9 +141,13 @@ def warm_start(state: Any, path: str | Path, tr: dqn.Trainer) -> Any:
         for k in want
         if have[k] != want[k]
     ]
-    run_mask = None if tr.obs_mask is None else np.asarray(tr.obs_mask)
-    if (pol.obs_mask is None) != (run_mask is None) or (
-        run_mask is not None and not np.array_equal(pol.obs_mask, run_mask)
+    # the mask over the policy's own features (an extended policy's zeros mark the new ones)
+    own = lambda m: None if m is None else np.asarray(m)[:n_own]  # noqa: E731
+    run_mask, pol_mask = own(tr.obs_mask), own(pol.obs_mask)
+    if n_own < pol.obs_size and run_mask is None:
+        run_mask = np.ones(n_own, np.float32)
+    if (pol_mask is None) != (run_mask is None) or (
+        run_mask is not None and not np.array_equal(pol_mask, run_mask)
     ):
         bad.append(
             f"feature mask {meta.get('feature_mask')!r} (this run: {tr.cfg.train.feature_mask!r})"

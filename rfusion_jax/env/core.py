@@ -18,7 +18,6 @@ so this module imports no JAX and the NumPy runtime (``rfusion_jax.runtime``) st
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -26,7 +25,7 @@ import numpy as np
 
 from rfusion_jax import fusion
 from rfusion_jax.config import ConfigError
-from rfusion_jax.geometry import camera_pose, over_workspace
+from rfusion_jax.geometry import camera_pose, orientation_yaws, over_workspace
 from rfusion_jax.sensors.rf import RangeDraws, measure
 from rfusion_jax.world.bank import world_tag_pose
 from rfusion_jax.world.objects import TAG_LENGTH_M, TAG_WIDTH_M
@@ -145,12 +144,6 @@ def tag_offset(point_m: Any, center_m: Any, axis: Any, width_axis: Any, xp: Any)
     a = xp.clip(xp.sum(d * axis), -TAG_LENGTH_M / 2, TAG_LENGTH_M / 2)
     b = xp.clip(xp.sum(d * width_axis), -TAG_WIDTH_M / 2, TAG_WIDTH_M / 2)
     return point_m - (center_m + a * axis + b * width_axis)
-
-
-def orientation_yaws(cfg: Any, yaw_rad: Any, xp: Any) -> Any:
-    """Candidate yaws (K + 1,) of the orientation module: yaw + k · step, k = 0..K."""
-    k = xp.arange(int(cfg.env.max_rotations) + 1, dtype=xp.float32)
-    return yaw_rad + k * xp.float32(math.radians(cfg.env.rotation_step_deg))
 
 
 def wrap_angle(a: Any, xp: Any) -> Any:
@@ -302,6 +295,8 @@ def assimilate(
         cfg,
         prev_est_m=data.estimate_m,
         prev_est_ok=data.estimate_ok & (data.n_vantage > 0),
+        hist_tool_m=h_tool,
+        taken=taken,
     )
     n_valid = xp.sum(xp.astype(h_val, xp.int32))
     stop = fusion.stop_rule(h_est, h_eok, n, n_distinct, cfg, n_valid, est.sigma_m)

@@ -55,23 +55,29 @@ def _policy_path(cfg: Any) -> str:
 
 
 def match_feature_layout(cfg: Any, policy_path: str) -> tuple[Any, str | None]:
-    """``cfg`` with ``env.stop_features`` on when the RFusion policy was trained on feature
-    layout 2, and a note saying so; other policies (layout 1) then read the leading features,
-    which layout 2 keeps as they are (``policies.load_q``)."""
+    """``cfg`` with the env's optional features (``env.stop_features``,
+    ``env.valid_features``) on where the RFusion policy was trained with them, and a note
+    saying so; other policies (layout 1) then read the leading features, which the longer
+    layouts keep as they are (``policies.load_q``)."""
     import dataclasses
 
     from rfusion_jax.eval.policies import resolve_policy_file
+    from rfusion_jax.fusion.features import STOP_FEATURES, VALID_MAP
     from rfusion_jax.runtime.policy import load_policy
 
     meta = load_policy(resolve_policy_file(policy_path)).meta
+    names = {str(x[0]) for x in (meta.get("feature_layout") or {}).get("layout", [])}
+    flags = {"stop_features": STOP_FEATURES[0][0], "valid_features": VALID_MAP}
+    turn = [k for k, name in flags.items() if name in names and not getattr(cfg.env, k)]
+    if not turn:
+        return cfg, None
+    env = dataclasses.replace(cfg.env, **dict.fromkeys(turn, True))
+    on = " and ".join(f"env.{k}" for k in turn)
     version = int((meta.get("feature_layout") or {}).get("version", 1))
-    if version == 2 and not cfg.env.stop_features:
-        env = dataclasses.replace(cfg.env, stop_features=True)
-        return dataclasses.replace(cfg, env=env), (
-            "The RFusion policy was trained on feature layout 2 (env.stop_features): the "
-            "evaluation turned env.stop_features on."
-        )
-    return cfg, None
+    return dataclasses.replace(cfg, env=env), (
+        f"The RFusion policy was trained on feature layout {version} ({on}): the evaluation "
+        f"turned {on} on."
+    )
 
 
 def _config_drift(cfg: Any, meta: dict) -> list[str]:

@@ -77,43 +77,24 @@ def resolve_policy_file(path: str | Path) -> Path:
     return p
 
 
-def _layout_names(layout: Any) -> list | None:
-    if not isinstance(layout, dict) or "layout" not in layout:
-        return None
-    return [tuple(x) for x in layout["layout"]]
-
-
 def load_q(path: str | Path, env: Any) -> tuple[tuple, np.ndarray, dict]:
     """Weights, observation mask (F,) and metadata of a policy file, checked against ``env``.
 
-    A policy whose feature layout is a leading part of the env's (layout 1 in a layout-2 env,
-    ``env.stop_features``) reads the features it knows: its first kernel gets zero rows, its
-    mask zeros, for the rest.
+    A policy whose feature layout is a leading part of the env's (layout 1 in an env with
+    ``env.stop_features`` or ``env.valid_features``) reads the features it knows
+    (``runtime.policy.extend_policy``).
     """
-    from rfusion_jax.runtime.policy import load_policy
+    from rfusion_jax.runtime.policy import extend_policy, load_policy
 
     pol = load_policy(resolve_policy_file(path))
-    mine, env_l = _layout_names(pol.feature_layout), _layout_names(env.feature_layout)
-    prefix = (
-        mine is not None
-        and env_l is not None
-        and pol.obs_size < env.obs_size
-        and env_l[: len(mine)] == mine
-    )
-    if (pol.obs_size != env.obs_size and not prefix) or pol.num_actions != env.num_actions:
+    fit = extend_policy(pol, env.feature_layout) if pol.obs_size < env.obs_size else pol
+    if fit is None or fit.obs_size != env.obs_size or pol.num_actions != env.num_actions:
         raise ValueError(
             f"policy {path} maps {pol.obs_size} features to {pol.num_actions} actions; the env "
             f"has {env.obs_size} and {env.num_actions}: it was trained for another layout"
         )
-    mask = np.ones(pol.obs_size, np.float32) if pol.obs_mask is None else pol.obs_mask
-    weights = pol.weights
-    if prefix:
-        extra = env.obs_size - pol.obs_size
-        (k0, b0), rest = weights[0], tuple(weights[1:])
-        k0 = np.concatenate([k0, np.zeros((extra, k0.shape[1]), k0.dtype)], axis=0)
-        weights = ((k0, b0), *rest)
-        mask = np.concatenate([mask, np.zeros(extra, np.float32)])
-    return weights, mask.astype(np.float32), pol.meta
+    mask = np.ones(fit.obs_size, np.float32) if fit.obs_mask is None else fit.obs_mask
+    return fit.weights, mask.astype(np.float32), pol.meta
 
 
 def make_params(rfusion: tuple | None, rf_only: tuple | None, env: Any) -> PolicyParams:

@@ -2,8 +2,9 @@
 the rest of the state, as one flat, named, versioned feature vector.
 
 Every export records ``layout_meta(cfg)``; a policy runs only on its own layout, or (in
-``rfusion eval``) on one that extends it: layout 2 (``env.stop_features``) is layout 1 plus
-``STOP_FEATURES`` at the end. Scales are O(1): lengths are divided by the workspace size (box),
+``rfusion eval``) on one that extends it: layout 1 plus ``STOP_FEATURES``
+(``env.stop_features``) and then ``valid_map`` (``env.valid_features``) at the end, the
+version 1 + 1 (stop) + 2 (valid). Scales are O(1): lengths are divided by the workspace size (box),
 by 0.5 m (relative vectors), DOP sigmas enter as log10(σ)/log10(cap).
 
 RL-no-vision (``rf_only=True``): the same vector, visual entries (``VISUAL_FEATURES``) zeroed,
@@ -48,17 +49,38 @@ VISUAL_FEATURES = ("bbox", "candidates")
 _REL_SCALE_M = 0.5
 
 
+# ``env.valid_features``: P(valid range) (``fusion.validity``) from the tool moved by each
+# horizontal offset of the action grid (x, y sorted, z kept), from the estimate and the past views
+VALID_MAP = "valid_map"
+
+
 def _stop_features_on(cfg: Any) -> bool:
     return cfg is not None and bool(getattr(cfg.env, "stop_features", False))
 
 
+def _valid_features_on(cfg: Any) -> bool:
+    return cfg is not None and bool(getattr(cfg.env, "valid_features", False))
+
+
+def valid_map_offsets(cfg: Any) -> np.ndarray:
+    """(nx · ny, 3) float32: the action grid's distinct horizontal moves (z 0)."""
+    from rfusion_jax.env.actions import action_offsets
+
+    offs = action_offsets(cfg.env)
+    xy = np.unique(np.round(offs[:, :2], 6), axis=0)
+    return np.concatenate([xy, np.zeros((xy.shape[0], 1))], 1).astype(np.float32)
+
+
 def feature_layout(cfg: Any = None) -> tuple[tuple[str, int], ...]:
     """Ordered (name, size) pairs of ``cfg``'s layout (layout 1 without a config)."""
-    return FEATURE_LAYOUT + (STOP_FEATURES if _stop_features_on(cfg) else ())
+    out = FEATURE_LAYOUT + (STOP_FEATURES if _stop_features_on(cfg) else ())
+    if _valid_features_on(cfg):
+        out = out + ((VALID_MAP, int(valid_map_offsets(cfg).shape[0])),)
+    return out
 
 
 def layout_version(cfg: Any = None) -> int:
-    return 2 if _stop_features_on(cfg) else FEATURE_LAYOUT_VERSION
+    return FEATURE_LAYOUT_VERSION + int(_stop_features_on(cfg)) + 2 * int(_valid_features_on(cfg))
 
 
 def feature_slices(cfg: Any = None) -> dict[str, slice]:
@@ -181,6 +203,8 @@ def encode_features(
     rf_only: bool = False,
     prev_est_m: Any = None,
     prev_est_ok: Any = None,
+    hist_tool_m: Any = None,
+    taken: Any = None,
 ) -> Any:
     """The observation vector (F,) float32 in ``FEATURE_LAYOUT`` order. Never NaN/Inf.
 
@@ -188,7 +212,9 @@ def encode_features(
     measurement history (T = history capacity, used to normalize counts). ``estimate`` is the
     current localization (``locate_fused``, or ``locate`` for rf_only). ``rf_only`` is static.
     With ``env.stop_features`` (layout 2), ``prev_est_m`` / ``prev_est_ok`` are the previous
-    vantage point's estimate (none yet: ok False).
+    vantage point's estimate (none yet: ok False). With ``env.valid_features``,
+    ``hist_tool_m`` (T, 3) / ``taken`` (T,) are the vantage points' tool positions and which
+    of them were visited (``valid`` their range flags).
     """
     xp = xp_of(state.vis, tool_pos_m, ant_m, range_m, estimate.pos_m)
     fc = cfg.fusion
@@ -240,6 +266,13 @@ def encode_features(
         parts["stop_progress"] = stop_progress(
             estimate.sigma_m, est, eok, prev_est_m, prev_est_ok, n_valid, cfg
         )
+    if _valid_features_on(cfg):
+        if hist_tool_m is None or taken is None:
+            raise ValueError("env.valid_features: encode_features needs hist_tool_m, taken")
+        from rfusion_jax.fusion.validity import valid_prob
+
+        probe = tool[None, :] + xp.asarray(valid_map_offsets(cfg))
+        parts[VALID_MAP] = valid_prob(cfg, est, hist_tool_m, valid, taken, yaw, probe)
     vec = xp.concat([f32(xp, xp.reshape(parts[name], (n,))) for name, n in layout])
     vec = xp.where(xp.isfinite(vec), vec, 0.0)
     if rf_only:

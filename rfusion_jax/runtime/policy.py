@@ -63,6 +63,34 @@ class Policy:
         return np.argmax(self.q(obs), axis=-1)
 
 
+def _layout_names(layout: Any) -> list | None:
+    if not isinstance(layout, dict) or "layout" not in layout:
+        return None
+    return [tuple(x) for x in layout["layout"]]
+
+
+def extend_policy(pol: Policy, layout: Any) -> Policy | None:
+    """``pol`` reading a feature layout (``fusion.layout_meta``) that extends its own (its
+    layout followed by more features, e.g. ``env.stop_features``/``env.valid_features``): its
+    first kernel gets zero rows, its mask zeros, for the rest, so it acts as before. ``pol``
+    itself on its own layout; None on any other."""
+    mine, want = _layout_names(pol.feature_layout), _layout_names(layout)
+    if mine is None or want is None or want[: len(mine)] != mine:
+        return None
+    extra = int(layout["size"]) - pol.obs_size
+    if extra == 0:
+        return pol
+    mask = np.ones(pol.obs_size, np.float32) if pol.obs_mask is None else pol.obs_mask
+    (k0, b0), rest = pol.weights[0], tuple(pol.weights[1:])
+    k0 = np.concatenate([k0, np.zeros((extra, k0.shape[1]), k0.dtype)], axis=0)
+    meta = dict(pol.meta, obs_size=int(layout["size"]), feature_layout=layout)
+    return Policy(
+        weights=((k0, b0), *rest),
+        meta=meta,
+        obs_mask=np.concatenate([mask, np.zeros(extra, np.float32)]),
+    )
+
+
 def load_policy(path: str | Path) -> Policy:
     """Read and check a policy ``.npz`` written by ``rfusion_jax.export.export_policy``."""
     p = Path(path)
