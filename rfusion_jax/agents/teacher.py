@@ -21,10 +21,10 @@ the first move, so once the gate is in reach it stays and measures again.
 ``pvalid`` replaces the rule after an invalid range by a model of which views will read the
 tag (:func:`valid_prob`, ``fusion.validity``): the tag's dipole axis is unknown, so the
 planner keeps ``validity.N_AXES`` axis hypotheses over the hemisphere, weighs each by how
-well the link budget
-(``sensors.rf.snr_db`` at the estimate, no blockers, the best of the orientation module's
-yaws) explains which past vantage points were valid, and predicts each candidate's chance P of
-a valid range. Each move is then ranked by its expected cost, P · σ(with its range) +
+well the link budget (``sensors.rf.snr_db`` at the estimate, no blockers, the best of the
+orientation module's yaws) explains which past vantage points were valid, and predicts each
+candidate's chance P of a valid range (the same function gives the policy its ``valid_map``
+features under ``env.valid_features``). Each move is then ranked by its expected cost, P · σ(with its range) +
 (1 − P) · (σ(without) + λ · ``MISS_M``), the second move chosen after the first one's
 outcome. A tag standing up (axis near vertical) cannot be read from straight above (its dipole
 has a null there), but is from 25-35 cm to the side; the old rule moved straight above the
