@@ -26,9 +26,9 @@ orientation module's yaws) explains which past vantage points were valid, and pr
 candidate's chance P of a valid range (the same function gives the policy its ``valid_map``
 features under ``env.valid_features``). Each move is then ranked by its expected cost,
 P · σ(with its range) + (1 − P) · (σ(without) + λ · ``MISS_M``), the second move chosen after
-the first one's outcome. A tag standing up (axis near vertical) cannot be read from straight above (its dipole
-has a null there), but is from 25-35 cm to the side; the old rule moved straight above the
-estimate.
+the first one's outcome. A tag standing up (axis near vertical) cannot be read from straight
+above (its dipole has a null there), but is from 25-35 cm to the side; the old rule moved
+straight above the estimate.
 
 ``scripts/dop_greedy.py`` runs it beside the trained policy on the eval's trials;
 ``train.teacher_frac`` lets the DQN take some of its exploratory actions from it (the two-move
