@@ -119,16 +119,15 @@ def warm_start(state: Any, path: str | Path, tr: dqn.Trainer) -> Any:
     from rfusion_jax.export import layout_json
     from rfusion_jax.runtime.policy import extend_policy, load_policy
 
-    pol = load_policy(path)
-    n_own = pol.obs_size
+    own = load_policy(path)
     layout = layout_json(getattr(tr.env, "feature_layout", None))
-    pol = extend_policy(pol, layout) or pol
+    pol = extend_policy(own, layout) or own
     meta = pol.meta
     want = {
         "obs_size": int(tr.obs_size),
         "num_actions": int(tr.num_actions),
         "hidden": [int(h) for h in tr.cfg.train.hidden],
-        "feature_layout": layout_json(getattr(tr.env, "feature_layout", None)),
+        "feature_layout": layout,
     }
     have = {k: meta.get(k) for k in want}
     have["hidden"] = [int(h) for h in have["hidden"] or []]
@@ -141,13 +140,10 @@ def warm_start(state: Any, path: str | Path, tr: dqn.Trainer) -> Any:
         for k in want
         if have[k] != want[k]
     ]
-    # the mask over the policy's own features (an extended policy's zeros mark the new ones)
-    own = lambda m: None if m is None else np.asarray(m)[:n_own]  # noqa: E731
-    run_mask, pol_mask = own(tr.obs_mask), own(pol.obs_mask)
-    if n_own < pol.obs_size and run_mask is None:
-        run_mask = np.ones(n_own, np.float32)
-    if (pol_mask is None) != (run_mask is None) or (
-        run_mask is not None and not np.array_equal(pol_mask, run_mask)
+    # the policy's own mask against this run's over the same (leading) features
+    run_mask = None if tr.obs_mask is None else np.asarray(tr.obs_mask)[: own.obs_size]
+    if (own.obs_mask is None) != (run_mask is None) or (
+        run_mask is not None and not np.array_equal(own.obs_mask, run_mask)
     ):
         bad.append(
             f"feature mask {meta.get('feature_mask')!r} (this run: {tr.cfg.train.feature_mask!r})"
