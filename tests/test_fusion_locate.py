@@ -162,6 +162,34 @@ def test_kmeans_deterministic_and_finds_blobs():
     assert int(one.mask.sum()) == 1 and np.allclose(one.centers_m[one.mask][0], pts[7])
 
 
+
+def test_kmeans_forms_agree():
+    """k-means' summation and seed-pick forms (the env bench times them) give the same
+    clusters, in NumPy and JAX; an unknown form is refused by name."""
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion._util import pick_index
+
+    rng = np.random.default_rng(9)
+    for _ in range(20):  # the two seed picks: the same index, zero weights included
+        w = rng.integers(0, 4, 50) * (rng.random(50) < 0.5)
+        u = np.float32(rng.random())
+        assert int(pick_index(np, w, u, 3, "count")) == int(pick_index(np, w, u, 3, "search"))
+    pts = rng.normal(0, 0.1, (300, 3)).astype(np.float32)
+    mask = rng.random(300) < 0.8
+    draws = rng.random(4).astype(np.float32)
+    ref = F.kmeans(pts, mask, draws, 6)
+    for sums, pick in (("masked", "count"), ("onehot", "search"), ("onehot", "count")):
+        for xp in (np, jnp):
+            p, m, d = xp.asarray(pts), xp.asarray(mask), xp.asarray(draws)
+            got = F.kmeans(p, m, d, 6, None, sums, pick)
+            np.testing.assert_allclose(np.asarray(got.centers_m), ref.centers_m, atol=1e-6)
+            np.testing.assert_array_equal(np.asarray(got.counts), ref.counts)
+    with pytest.raises(ValueError, match="sums="):
+        F.kmeans(pts, mask, draws, 6, sums="dense")
+    with pytest.raises(ValueError, match="form="):
+        pick_index(np, np.ones(4, np.int32), 0.5, 1, "bisect")
+
 def test_feature_layout_and_rf_dop():
     sl = F.feature_slices()
     assert F.FEATURE_LAYOUT_VERSION == 1 and sl["rf_dop"] == slice(0, 3)
