@@ -162,7 +162,6 @@ def test_kmeans_deterministic_and_finds_blobs():
     assert int(one.mask.sum()) == 1 and np.allclose(one.centers_m[one.mask][0], pts[7])
 
 
-
 def test_kmeans_forms_agree():
     """k-means' summation and seed-pick forms (the env bench times them) give the same
     clusters, in NumPy and JAX; an unknown form is refused by name."""
@@ -189,6 +188,7 @@ def test_kmeans_forms_agree():
         F.kmeans(pts, mask, draws, 6, sums="dense")
     with pytest.raises(ValueError, match="form="):
         pick_index(np, np.ones(4, np.int32), 0.5, 1, "bisect")
+
 
 def test_feature_layout_and_rf_dop():
     sl = F.feature_slices()
