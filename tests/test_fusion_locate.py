@@ -163,31 +163,24 @@ def test_kmeans_deterministic_and_finds_blobs():
 
 
 def test_kmeans_forms_agree():
-    """k-means' summation and seed-pick forms (the env bench times them) give the same
-    clusters, in NumPy and JAX; an unknown form is refused by name."""
+    """k-means' two nearest-center forms (the env bench times them) give the same clusters,
+    ties to the first center included, in NumPy and JAX; an unknown form is refused by name."""
     import jax.numpy as jnp
 
-    from rfusion_jax.fusion._util import pick_index
-
     rng = np.random.default_rng(9)
-    for _ in range(20):  # the two seed picks: the same index, zero weights included
-        w = rng.integers(0, 4, 50) * (rng.random(50) < 0.5)
-        u = np.float32(rng.random())
-        assert int(pick_index(np, w, u, 3, "count")) == int(pick_index(np, w, u, 3, "search"))
     pts = rng.normal(0, 0.1, (300, 3)).astype(np.float32)
+    pts[:40] = np.round(pts[:40] * 20) / 20  # coarse grid: exact ties between seeds
     mask = rng.random(300) < 0.8
-    draws = rng.random(4).astype(np.float32)
-    ref = F.kmeans(pts, mask, draws, 6)
-    for sums, pick in (("masked", "count"), ("onehot", "search"), ("onehot", "count")):
+    for n_iters in (0, 6):
+        draws = rng.random(4).astype(np.float32)
+        ref = F.kmeans(pts, mask, draws, n_iters, assign="argmin")
         for xp in (np, jnp):
             p, m, d = xp.asarray(pts), xp.asarray(mask), xp.asarray(draws)
-            got = F.kmeans(p, m, d, 6, None, sums, pick)
+            got = F.kmeans(p, m, d, n_iters, assign="select")
             np.testing.assert_allclose(np.asarray(got.centers_m), ref.centers_m, atol=1e-6)
             np.testing.assert_array_equal(np.asarray(got.counts), ref.counts)
-    with pytest.raises(ValueError, match="sums="):
-        F.kmeans(pts, mask, draws, 6, sums="dense")
-    with pytest.raises(ValueError, match="form="):
-        pick_index(np, np.ones(4, np.int32), 0.5, 1, "bisect")
+    with pytest.raises(ValueError, match="assign="):
+        F.kmeans(pts, mask, draws, 6, assign="dense")
 
 
 def test_feature_layout_and_rf_dop():

@@ -14,9 +14,8 @@ Per-stage cost at one batch (jit(vmap) of each stage on states of a rollout): RF
 orientation module, render, fuse (carve + rings), cluster (k-means), locate (+ features and
 stop rule), and the cluster stage in its two parts (cluster_cap: candidates thinned and capped
 to ``fusion.kmeans_points``; cluster_kmeans: k-means++ and Lloyd on those; cluster_kmeans_seed:
-the k-means++ seeding alone; ``cluster_kmeans_{masked,onehot}_{search,count}``: k-means' other
-forms, :func:`rfusion_jax.fusion.clusters.kmeans`, on the same points); and the cost per fused
-vantage point per env. Writes
+the k-means++ seeding alone; cluster_kmeans_argmin: k-means with its argmin assignment, on the
+same points); and the cost per fused vantage point per env. Writes
 ``bench/results/env-DEVICE.json``.
 """
 
@@ -176,18 +175,16 @@ def stage_costs(env: Any, state: Any, reps: int = 3) -> dict:
     kp, kmask = timed("cluster_cap", lambda fs: capped_candidates(fs, cfg), d.fusion)
     iters = cfg.fusion.kmeans_iters
     timed("cluster_kmeans", lambda p, m, k: kmeans(p, m, k, iters), kp, kmask, km)
-    # k-means' parts and its other forms on the same points (A/B in one run): the k-means++
-    # seeding alone, each seed found by a count instead of a sorted search, and Lloyd's
-    # per-cluster sums as one (P, k) membership product instead of k masked reductions
+    # k-means' parts and its other form on the same points (A/B in one run): the k-means++
+    # seeding alone, and each point's nearest center by an argmin of its k distances
     timed("cluster_kmeans_seed", lambda p, m, k: kmeans_seeds(p, m, k), kp, kmask, km)
-    for sums, pick in (("masked", "count"), ("onehot", "search"), ("onehot", "count")):
-        timed(
-            f"cluster_kmeans_{sums}_{pick}",
-            lambda p, m, k, s=sums, c=pick: kmeans(p, m, k, iters, sums=s, pick=c),
-            kp,
-            kmask,
-            km,
-        )
+    timed(
+        "cluster_kmeans_argmin",
+        lambda p, m, k: kmeans(p, m, k, iters, assign="argmin"),
+        kp,
+        kmask,
+        km,
+    )
 
     def locate(a, b, r, v, fs, c, pm, po, tool, yw, n):
         est = fusion.locate_fused(a, b, r, v, fs, c, cfg, pm, po)

@@ -143,14 +143,12 @@ def take_rows(xp: Any, a: Any, idx: Any) -> Any:
     return xp.take(a, idx, axis=-2) if a.ndim == 2 else a[..., idx, :]
 
 
-def pick_index(xp: Any, weights_int: Any, u: Any, max_weight: int, form: str = "search") -> Any:
+def pick_index(xp: Any, weights_int: Any, u: Any, max_weight: int) -> Any:
     """Index drawn from integer weights (N,), each in [0, ``max_weight``], by a uniform draw
     ``u`` in [0, 1). ``max_weight`` has no default: :func:`prefix_sum`'s exactness bound
     rests on it, so each caller states its weights' range.
 
     The cumulative sum is integer, so NumPy and JAX pick the same index. 0 if all weights are 0.
-    ``form``: ``search`` (a sorted search of the cumulative sums) or ``count`` (how many of
-    them are ≤ the target: the same index, since they never decrease, in one reduction).
     """
     c = prefix_sum(xp, weights_int, max_weight)
     total = c[-1]
@@ -158,10 +156,5 @@ def pick_index(xp: Any, weights_int: Any, u: Any, max_weight: int, form: str = "
         xp.floor(xp.asarray(u, dtype=xp.float32) * xp.astype(total, xp.float32)), c.dtype
     )
     target = xp.clip(target, 0, xp.maximum(total - 1, 0))
-    if form == "count":
-        i = xp.sum(xp.astype(c <= target, xp.int32))
-    elif form == "search":
-        i = xp.searchsorted(c, target, side="right")
-    else:
-        raise ValueError(f"pick_index: form={form!r}, expected 'search' or 'count'")
+    i = xp.searchsorted(c, target, side="right")
     return xp.clip(i, 0, weights_int.shape[0] - 1)

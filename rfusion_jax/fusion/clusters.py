@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 from rfusion_jax.fusion._util import f32, fori, pick_index, prefix_sum, xyz
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec
 from rfusion_jax.geometry import workspace_bounds
-from rfusion_jax.xp import is_jax_namespace, xp_of
+from rfusion_jax.xp import xp_of
 
 _MAX_CAP = 46340  # cap_points' largest m: m² < 2³¹
 _QUANT = 255  # D² weight levels for the k-means++ picks (integer cumsum: exact in both)
@@ -34,25 +34,15 @@ def _sqdist(p: tuple, c: Any) -> Any:
     return (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2 + (p[2] - c[2]) ** 2
 
 
-def _matmul(xp: Any, a: Any, b: Any) -> Any:
-    """a @ b in full float32 (JAX on a GPU would otherwise round to TF32: ~0.5 mm here)."""
-    if is_jax_namespace(xp):
-        return xp.matmul(a, b, precision="highest")
-    return xp.matmul(a, b)
-
-
-def kmeans_seeds(points_m: Any, mask: Any, draws: Any, pick: str = "search") -> Any:
+def kmeans_seeds(points_m: Any, mask: Any, draws: Any) -> Any:
     """k-means++ seeding with quantized D² weights: the (k, 3) first centers, k =
-    draws.shape[0]. ``pick`` is how each seed's index is found in the cumulative weights:
-    ``search`` (a sorted search) or ``count`` (a count of the cumulative weights ≤ the draw's
-    target: the same index, one parallel reduction, :func:`rfusion_jax.fusion._util.
-    pick_index`'s two forms)."""
+    draws.shape[0]."""
     xp = xp_of(points_m, mask, draws)
     pm = f32(xp, points_m)
     p = xyz(pm)
     m = xp.asarray(mask, dtype=xp.bool)
     mi = xp.astype(m, xp.int32)
-    first = xp.take(pm, pick_index(xp, mi, draws[0], 1, pick), axis=0)
+    first = xp.take(pm, pick_index(xp, mi, draws[0], 1), axis=0)
     centers = [first]
     mind = _sqdist(p, first)
     for j in range(1, int(draws.shape[0])):
@@ -61,7 +51,7 @@ def kmeans_seeds(points_m: Any, mask: Any, draws: Any, pick: str = "search") -> 
         wq = xp.astype(xp.floor(dm / xp.maximum(top, 1e-12) * _QUANT), xp.int32)
         wq = xp.where(m, wq, 0)
         wq = xp.where(xp.sum(wq) > 0, wq, mi)
-        cj = xp.take(pm, pick_index(xp, wq, draws[j], _QUANT, pick), axis=0)
+        cj = xp.take(pm, pick_index(xp, wq, draws[j], _QUANT), axis=0)
         centers.append(cj)
         mind = xp.minimum(mind, _sqdist(p, cj))
     return xp.stack(centers, 0)
@@ -73,21 +63,19 @@ def kmeans(
     draws: Any,
     n_iters: int,
     fallback_m: Any = None,
-    sums: str = "masked",
-    pick: str = "search",
+    assign: str = "select",
 ) -> Clusters:
     """Masked k-means. points_m (P, 3), mask (P,) bool, draws (k,) uniforms in [0, 1).
 
     k = draws.shape[0]. Deterministic given the draws. Never NaN: empty clusters keep their
     previous center, an empty point set gives ``fallback_m`` (3,) (default the origin).
-    ``sums``: how a Lloyd step sums each cluster's members: ``masked`` (one masked reduction
-    per cluster and coordinate: no (P, k) intermediate, the fast form on a CPU) or ``onehot``
-    (a (P, k) membership matrix times the points: one matrix product). ``pick``: see
-    :func:`kmeans_seeds`. The forms differ only in float summation order; ``rfusion bench
-    env`` times each on the same inputs.
+    ``assign``: how each point finds its nearest center: ``select`` (a running minimum over
+    the k centers, elementwise: it fuses with the distances) or ``argmin`` (of the (P, k)
+    distances). Both take the first center on a tie, so they give the same clusters;
+    ``rfusion bench env`` times both on the same points.
     """
-    if sums not in ("masked", "onehot"):
-        raise ValueError(f"kmeans: sums={sums!r}, expected 'masked' or 'onehot'")
+    if assign not in ("select", "argmin"):
+        raise ValueError(f"kmeans: assign={assign!r}, expected 'select' or 'argmin'")
     xp = xp_of(points_m, mask, draws)
     pm = f32(xp, points_m)
     p = xyz(pm)
@@ -95,22 +83,22 @@ def kmeans(
     k = int(draws.shape[0])
     n = xp.sum(xp.astype(m, xp.int32))
     fb = f32(xp, (0.0, 0.0, 0.0) if fallback_m is None else fallback_m)
-    c0 = kmeans_seeds(pm, m, draws, pick)
+    c0 = kmeans_seeds(pm, m, draws)
     mf = xp.astype(m, xp.float32)
-    ids = xp.arange(k)
-    # (P, 4): x, y, z and 1 per masked point (zeros elsewhere), for the onehot sums
-    pw = xp.stack([p[0] * mf, p[1] * mf, p[2] * mf, mf], axis=-1) if sums == "onehot" else None
 
-    def assign(c: Any) -> Any:  # one fused column per center: no (P, k, 3) intermediate
-        return xp.argmin(xp.stack([_sqdist(p, c[j]) for j in range(k)], axis=-1), axis=-1)
+    def nearest(c: Any) -> Any:  # (P,) index of each point's nearest center
+        if assign == "argmin":  # one fused column per center: no (P, k, 3) intermediate
+            return xp.argmin(xp.stack([_sqdist(p, c[j]) for j in range(k)], axis=-1), axis=-1)
+        best = _sqdist(p, c[0])
+        idx = xp.zeros(best.shape, dtype=xp.int32)
+        for j in range(1, k):  # strictly closer only: the first center wins a tie
+            dj = _sqdist(p, c[j])
+            idx = xp.where(dj < best, j, idx)
+            best = xp.minimum(best, dj)
+        return idx
 
     def step(_: Any, c: Any) -> Any:
-        a = assign(c)
-        if sums == "onehot":
-            onehot = xp.astype(a[:, None] == ids[None, :], xp.float32)  # (P, k)
-            tot = _matmul(xp, xp.permute_dims(onehot, (1, 0)), pw)  # (k, 4): sums, counts
-            cnt = tot[:, 3:4]
-            return xp.where(cnt > 0, tot[:, :3] / xp.maximum(cnt, 1.0), c)
+        a = nearest(c)
         rows = []
         for j in range(k):  # masked sums per cluster: fused reductions, no (P, k) one-hot
             w = xp.where(a == j, mf, 0.0)
@@ -120,8 +108,8 @@ def kmeans(
         return xp.stack(rows, axis=0)
 
     c = fori(xp, n_iters, step, c0)
-    a = assign(c)
-    counts = xp.sum(xp.astype((a[:, None] == ids[None, :]) & m[:, None], xp.int32), axis=0)
+    a = nearest(c)
+    counts = xp.sum(xp.astype((a[:, None] == xp.arange(k)[None, :]) & m[:, None], xp.int32), axis=0)
     ok = n > 0
     c = xp.where(ok, c, xp.broadcast_to(fb, c.shape))
     cmask = (counts > 0) & ok
