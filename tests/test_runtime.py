@@ -142,7 +142,7 @@ def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):
     code = (
         "import sys\n"
         "from rfusion_jax.cli import main\n"
-        f"rc = main(['run', '--policy', {str(POLICY)!r}, '--trials', '6', "
+        f"rc = main(['run', '--policy', {str(POLICY)!r}, '--trials', '12', "
         f"'--out', {str(tmp_path)!r}])\n"
         "assert 'jax' not in sys.modules, 'the runtime imported JAX'\n"
         "sys.exit(rc)\n"
@@ -155,9 +155,11 @@ def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):
     assert "success" in r.stdout
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["backend"] == "twin" and s["config"]["world"]["backend"] == "mujoco_c"
-    assert len(s["trials"]) == 6 and (tmp_path / "bank-eval.npz").exists()  # built for the run
+    assert len(s["trials"]) == 12 and (tmp_path / "bank-eval.npz").exists()  # built for the run
     errs = np.array([t["error_m"] for t in s["trials"]])
-    # the shipped policy localizes on the twin as in the paper suite (median 0.78 cm there)
+    # the shipped policy localizes on the twin as in the paper suite (median 0.78 cm there);
+    # 12 trials, not 6: under MuJoCo 4.2 six drew a 2.5 cm median (12 / 16 / 20 / 30 trials:
+    # 0.66 / 0.42 / 0.70 / 0.89 cm)
     assert np.median(errs) < 0.02, errs
     assert s["success_rate"] >= 0.5, s["trials"]
     assert s["rfid_check_accuracy"] >= 0.9
