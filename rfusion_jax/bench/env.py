@@ -15,7 +15,8 @@ orientation module, render, fuse (carve + rings), cluster (k-means), locate (+ f
 stop rule), and the cluster stage in its two parts (cluster_cap: candidates thinned and capped
 to ``fusion.kmeans_points``; cluster_kmeans: k-means++ and Lloyd on those; cluster_kmeans_seed:
 the k-means++ seeding alone; cluster_kmeans_argmin: k-means with its argmin assignment, on the
-same points); and the cost per fused vantage point per env. Writes
+same points); and the cost per fused vantage point per env. ``RFUSION_ENV_PROFILE=1`` adds each
+stage's device-kernel profile (``bench.profile``) under ``extra.profile``. Writes
 ``bench/results/env-DEVICE.json``.
 """
 
@@ -125,8 +126,11 @@ def time_rollout(env: Any, params: list, state: Any, n_steps: int, reset_frac: f
     }
 
 
-def stage_costs(env: Any, state: Any, reps: int = 3) -> dict:
-    """Seconds per call of each stage, jit(vmap) over the envs of batched ``state``."""
+def stage_costs(env: Any, state: Any, reps: int = 3, profiles: dict | None = None) -> dict:
+    """Seconds per call of each stage, jit(vmap) over the envs of batched ``state``.
+
+    ``profiles``: a dict to fill with each stage's device-kernel profile
+    (``bench.profile.kernel_profile``; empty on a CPU backend)."""
     import jax
     import jax.numpy as jnp
 
@@ -152,6 +156,10 @@ def stage_costs(env: Any, state: Any, reps: int = 3) -> dict:
             r = fn(*args)
         jax.block_until_ready(r)
         out[name] = (time.perf_counter() - t0) / reps
+        if profiles is not None:
+            from rfusion_jax.bench.profile import kernel_profile
+
+            profiles[name] = kernel_profile(fn, *args, top=15)
         return r
 
     pos, yaw = d.tool_pos_m, d.tool_yaw_rad
@@ -262,6 +270,7 @@ def main(cfg: Any, args: Any) -> int:
     figures: dict = {}
     runs: dict = {}
     stages: dict = {}
+    extra_profile: dict = {}
     ratios: dict = {}
     config = {
         "batches": list(batches),
@@ -288,7 +297,11 @@ def main(cfg: Any, args: Any) -> int:
             ratios,
             config,
             out_dir=args.out,
-            extra={"runs": runs, "stages_s": stages},
+            extra={
+                "runs": runs,
+                "stages_s": stages,
+                **({"profile": extra_profile} if extra_profile else {}),
+            },
         )
 
     # the CPU reference first: MuJoCo C + NumPy over all host threads, random actions
@@ -322,7 +335,10 @@ def main(cfg: Any, args: Any) -> int:
             flush=True,
         )
         save()
-    stages.update(stage_costs(env, initial_states(env, stage_batch, base)))
+    profiles: dict | None = {} if os.environ.get("RFUSION_ENV_PROFILE") else None
+    stages.update(stage_costs(env, initial_states(env, stage_batch, base), profiles=profiles))
+    if profiles is not None:
+        extra_profile.update(profiles)
     for k, v in stages.items():
         figures[f"stage_{k}_us_per_env"] = 1e6 * v / stage_batch
     path = save()
