@@ -321,6 +321,9 @@ def test_cast_forms_agree_and_normals_lie_on_the_hit_face():
     np.testing.assert_allclose(t_l[fin], t_b[fin], atol=1e-4, rtol=0)
     t0 = jnp.asarray(np.where(fin, t_b, 0.0))
     n = np.asarray(jax.jit(lambda *a: hit_normals(g, *a))(c, ax, s, rays, t0, jnp.asarray(w_b)))
+    for gather in (False, True):  # the mesh faces from the static planes or gathered per pixel
+        ng = jax.jit(lambda *a, gather=gather: hit_normals(g, *a, mesh_gather=gather))
+        np.testing.assert_allclose(ng(c, ax, s, rays, t0, jnp.asarray(w_b)), n, atol=1e-6)
     r = np.asarray(rays)
     np.testing.assert_allclose(np.linalg.norm(n[fin], axis=-1), 1.0, atol=1e-4)
     assert np.all(np.sum(n[fin] * r[fin], -1) < 1e-4)  # outward: against the ray

@@ -419,42 +419,71 @@ def render_depth(
     return depth, seg, n.reshape(H, W, 3)
 
 
-def hit_normals(geoms: Geoms, c: Any, ax: Any, size: Any, rays: Any, t: Any, win: Any) -> Any:
-    """Unit outward normals (P, 3), camera frame, of geom ``win`` (P,) hit at distance t (P,)."""
+def hit_normals(
+    geoms: Geoms,
+    c: Any,
+    ax: Any,
+    size: Any,
+    rays: Any,
+    t: Any,
+    win: Any,
+    mesh_gather: bool | None = None,
+) -> Any:
+    """Unit outward normals (P, 3), camera frame, of geom ``win`` (P,) hit at distance t (P,).
+
+    Written out component by component: no reduction or contraction over a size-3 axis (each
+    one an XLA reduction kernel on an accelerator). ``mesh_gather``: find a mesh hit's face
+    from the winner's own planes gathered per pixel (F steps; the accelerator form) instead of
+    every mesh's static planes in turn (Nm·F steps, no per-pixel gather: 9x faster than a
+    (P, F, 4) gather on a CPU); None: gather on an accelerator backend.
+    """
+    import jax
     import jax.numpy as jnp
 
-    p = rays * t[:, None]
+    if mesh_gather is None:
+        mesh_gather = jax.default_backend() != "cpu"
     cw, aw, sw = c[win], ax[win], size[win]  # (P,3), (P,3,3), (P,3)
-    loc = jnp.einsum("pij,pi->pj", aw, p - cw)  # hit point in the geom frame
+    d = [rays[:, i] * t - cw[:, i] for i in range(3)]
+    # the hit point in the geom frame: loc_j = sum_i X_ij d_i (X's columns are the axes)
+    loc = [aw[:, 0, j] * d[0] + aw[:, 1, j] * d[1] + aw[:, 2, j] * d[2] for j in range(3)]
     typ = jnp.asarray(geoms.gtype)[win]
-    n_loc = jnp.zeros_like(loc).at[:, 2].set(1.0)  # plane
-    n_loc = jnp.where((typ == SPHERE)[:, None], loc, n_loc)
-    zc = jnp.clip(loc[:, 2], -sw[:, 1], sw[:, 1])
-    n_loc = jnp.where(
-        (typ == CAPSULE)[:, None],
-        loc - jnp.stack([jnp.zeros_like(zc), jnp.zeros_like(zc), zc], -1),
-        n_loc,
-    )
-    n_loc = jnp.where((typ == ELLIPSOID)[:, None], loc / jnp.maximum(sw, 1e-9) ** 2, n_loc)
-    rel = jnp.abs(loc) / jnp.maximum(sw, 1e-9)
-    face = jnp.argmax(rel, -1)
-    nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
-    n_loc = jnp.where((typ == BOX)[:, None], nb, n_loc)
+    zero, one = jnp.zeros_like(loc[0]), jnp.ones_like(loc[0])
+    nl = [zero, zero, one]  # plane
+
+    def pick(mask: Any, cand: list) -> None:
+        for j in range(3):
+            nl[j] = jnp.where(mask, cand[j], nl[j])
+
+    pick(typ == SPHERE, loc)
+    pick(typ == CAPSULE, [loc[0], loc[1], loc[2] - jnp.clip(loc[2], -sw[:, 1], sw[:, 1])])
+    sq = [jnp.maximum(sw[:, j], 1e-9) for j in range(3)]
+    pick(typ == ELLIPSOID, [loc[j] / (sq[j] * sq[j]) for j in range(3)])
+    rel = [jnp.abs(loc[j]) / sq[j] for j in range(3)]
+    f0 = (rel[0] >= rel[1]) & (rel[0] >= rel[2])  # the first largest, as argmax
+    f1 = ~f0 & (rel[1] >= rel[2])
+    f2 = ~f0 & ~f1
+    pick(typ == BOX, [jnp.where(f, jnp.sign(loc[j]), 0.0) for j, f in enumerate((f0, f1, f2))])
     nm = geoms.counts[-1]
     if nm:  # the face a mesh hit lies on: the plane the hit point is closest to violating
         first = len(geoms.ids) - nm
-        # unrolled over the static planes (constants folded in): elementwise chains, not a
-        # (P, F, 4) gather of every pixel's planes (9x slower on a CPU)
-        lx, ly, lz = loc[:, 0], loc[:, 1], loc[:, 2]
-        for j, pl in enumerate(np.asarray(geoms.mesh_planes, np.float32)):
+        lx, ly, lz = loc
+        mp = np.asarray(geoms.mesh_planes, np.float32)
+        if mesh_gather:
+            table = jnp.asarray(mp)  # (Nm, F, 4): a small table, each pixel reads its mesh's
+            row = table[jnp.clip(win - first, 0, nm - 1)]  # (P, F, 4)
+            sets = [(win >= first, [row[:, f] for f in range(mp.shape[1])])]
+        else:  # unrolled over the static planes (constants folded in)
+            sets = [(win == first + j, [p for p in pl]) for j, pl in enumerate(mp)]
+        for sel, planes in sets:
             best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
-            nx = ny = nz = jnp.zeros_like(lx)
-            for a, b, cc, e in pl:
+            nx = ny = nz = zero
+            for p in planes:
+                a, b, cc, e = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
                 v = lx * a + ly * b + lz * cc - e
                 up = v > best  # first maximum, as argmax
                 best = jnp.where(up, v, best)
                 nx, ny, nz = jnp.where(up, a, nx), jnp.where(up, b, ny), jnp.where(up, cc, nz)
-            sel = (win == first + j)[:, None]
-            n_loc = jnp.where(sel, jnp.stack([nx, ny, nz], -1), n_loc)
-    n = jnp.einsum("pij,pj->pi", aw, n_loc)
-    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+            pick(sel, [nx, ny, nz])
+    n = [aw[:, i, 0] * nl[0] + aw[:, i, 1] * nl[1] + aw[:, i, 2] * nl[2] for i in range(3)]
+    inv = 1.0 / jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), 1e-12)
+    return jnp.stack([n[0] * inv, n[1] * inv, n[2] * inv], -1)
