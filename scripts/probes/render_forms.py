@@ -1,0 +1,264 @@
+"""One-off GPU probe (session 28): the depth render's forms on the env's mid-episode states,
+timed and profiled in one run: the hit normals before 9a8490a (``hn_old``) against the
+component-wise ones (with and without the per-pixel mesh-plane gather), and the per-type nearest
+hit by argmin, by a min and an index min (``minidx``), by one packed int min (``packed``: depth
+truncated to 17 mantissa bits) and by one unrolled chain over the geoms (``UNROLLED=1``).
+
+    source scripts/gpu_setup.sh && PB=4096 UNROLLED=1 python3 scripts/probes/render_forms.py
+
+Writes $OUT/probe2.json; the H100 run is ``bench/results/logs/probe-render-forms-h100.json``
+(code 9a8490a). Not a benchmark: ``rfusion bench env`` gives the figures.
+"""
+
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rfusion_jax.bench.env import _mlp_params, _q, bench_bank, initial_states
+from rfusion_jax.bench.profile import kernel_profile, print_profile
+from rfusion_jax.common import enable_compilation_cache
+from rfusion_jax.config import load_config
+from rfusion_jax.env import make_env
+from rfusion_jax.sensors import raycast as rc
+
+enable_compilation_cache()
+OUT = os.environ.get("OUT", "/tmp/out")
+B = int(os.environ.get("PB", 4096))
+res = {
+    "device": str(jax.devices()[0].device_kind),
+    "B": B,
+    "times_ms": {},
+    "agree": {},
+    "profiles": {},
+}
+
+
+def save():
+    json.dump(res, open(f"{OUT}/probe2.json", "w"), indent=1, default=str)
+
+
+def timeit(name, fn, *args, reps=5):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    jax.block_until_ready(out)
+    c = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        r = fn(*args)
+    jax.block_until_ready(r)
+    dt = (time.perf_counter() - t0) / reps
+    res["times_ms"][name] = {"ms": dt * 1e3, "us_per_env": dt * 1e6 / B, "first_s": c}
+    print(
+        f"{name:32s} {dt * 1e3:9.3f} ms  {dt * 1e6 / B:7.3f} us/env  (first {c:.1f} s)", flush=True
+    )
+    save()
+    return out
+
+
+cfg = load_config()
+bank = bench_bank(cfg, 64, False)
+env = make_env(cfg, bank)
+base = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), min(B, 1024)))
+st = initial_states(env, B, base)
+params = _mlp_params(
+    jax.random.PRNGKey(0), [env.obs_size, *[int(h) for h in cfg.train.hidden], env.num_actions]
+)
+from rfusion_jax.env.wrappers import BatchedAutoReset  # noqa: E402
+
+auto = BatchedAutoReset(env, reset_frac=0.25)
+
+
+def run(s, n=4):
+    def body(s, _):
+        a = jnp.argmax(_q(params, s.obs), axis=-1).astype(jnp.int32)
+        return auto.step(s, a), None
+
+    return jax.lax.scan(body, s, None, length=n)[0]
+
+
+runj = jax.jit(run)
+st = runj(st)
+jax.block_until_ready(st)
+timeit("rollout4_base", runj, st, reps=3)
+d = st.data
+keys = jax.random.split(jax.random.PRNGKey(1), B)
+pos, yaw = d.tool_pos_m, d.tool_yaw_rad
+ORIG_NH, ORIG_HN = rc.nearest_hits, rc.hit_normals
+
+
+def nh_minidx(geoms, c, ax, s, act, r, loop=False):
+    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
+    win = jnp.zeros(r.shape[:-1], jnp.int32)
+    blocks = rc.cast_distances(geoms, c, ax, s, r, per_type=True)
+    for (_, sl), tb in zip(rc.type_blocks(geoms), blocks, strict=False):
+        tb = jnp.where(act[sl], tb, jnp.inf)
+        tk = jnp.min(tb, axis=-1)
+        n = tb.shape[-1]
+        k = jnp.min(jnp.where(tb == tk[..., None], jnp.arange(n, dtype=jnp.int32), n), axis=-1)
+        better = tk < tmin
+        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
+    return tmin, win
+
+
+def nh_packed(geoms, c, ax, s, act, r, loop=False):
+    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
+    win = jnp.zeros(r.shape[:-1], jnp.int32)
+    blocks = rc.cast_distances(geoms, c, ax, s, r, per_type=True)
+    for (_, sl), tb in zip(rc.type_blocks(geoms), blocks, strict=False):
+        tb = jnp.where(act[sl], tb, jnp.inf)
+        n = tb.shape[-1]
+        bits = jax.lax.bitcast_convert_type(jnp.maximum(tb, 0.0), jnp.int32)
+        key = (bits & ~63) | jnp.arange(n, dtype=jnp.int32)
+        km = jnp.min(key, axis=-1)
+        k = km & 63
+        tk = jax.lax.bitcast_convert_type(km & ~63, jnp.float32)
+        tk = jnp.where(tk >= 1e30, jnp.inf, tk)
+        better = tk < tmin
+        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
+    return tmin, win
+
+
+def nh_unrolled(geoms, c, ax, s, act, r, loop=False):
+    R = (r[..., 0], r[..., 1], r[..., 2])
+    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
+    win = jnp.zeros(r.shape[:-1], jnp.int32)
+    planes = np.asarray(geoms.mesh_planes, np.float32)
+    fm = len(geoms.ids) - geoms.counts[-1]
+    for kind, sl in rc.type_blocks(geoms):
+        for g in range(sl.start, sl.stop):
+            pl = jnp.asarray(planes[g - fm]) if kind == rc.MESH else None
+            t = rc.type_hits(kind, R, c[g], ax[g], s[g], pl)
+            better = act[g] & (t < tmin)
+            tmin, win = jnp.where(better, t, tmin), jnp.where(better, jnp.int32(g), win)
+    return tmin, win
+
+
+def hn_gather(geoms, c, ax, size, rays, t, win):
+    """hit_normals with the mesh face found from the winner's planes gathered per pixel."""
+    p = rays * t[:, None]
+    cw, aw, sw = c[win], ax[win], size[win]
+    loc = jnp.einsum("pij,pi->pj", aw, p - cw)
+    typ = jnp.asarray(geoms.gtype)[win]
+    n_loc = jnp.zeros_like(loc).at[:, 2].set(1.0)
+    n_loc = jnp.where((typ == rc.SPHERE)[:, None], loc, n_loc)
+    zc = jnp.clip(loc[:, 2], -sw[:, 1], sw[:, 1])
+    n_loc = jnp.where(
+        (typ == rc.CAPSULE)[:, None],
+        loc - jnp.stack([jnp.zeros_like(zc), jnp.zeros_like(zc), zc], -1),
+        n_loc,
+    )
+    n_loc = jnp.where((typ == rc.ELLIPSOID)[:, None], loc / jnp.maximum(sw, 1e-9) ** 2, n_loc)
+    rel = jnp.abs(loc) / jnp.maximum(sw, 1e-9)
+    face = jnp.argmax(rel, -1)
+    nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
+    n_loc = jnp.where((typ == rc.BOX)[:, None], nb, n_loc)
+    nm = geoms.counts[-1]
+    if nm:
+        first = len(geoms.ids) - nm
+        mp = jnp.asarray(geoms.mesh_planes)  # (Nm, F, 4)
+        j = jnp.clip(win - first, 0, nm - 1)
+        lx, ly, lz = loc[:, 0], loc[:, 1], loc[:, 2]
+        best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
+        nx = ny = nz = jnp.zeros_like(lx)
+        for f in range(mp.shape[1]):
+            pf = mp[j, f]  # (P, 4) gathered
+            v = lx * pf[:, 0] + ly * pf[:, 1] + lz * pf[:, 2] - pf[:, 3]
+            up = v > best
+            best = jnp.where(up, v, best)
+            nx, ny, nz = (
+                jnp.where(up, pf[:, 0], nx),
+                jnp.where(up, pf[:, 1], ny),
+                jnp.where(up, pf[:, 2], nz),
+            )
+        n_loc = jnp.where((win >= first)[:, None], jnp.stack([nx, ny, nz], -1), n_loc)
+    n = jnp.einsum("pij,pj->pi", aw, n_loc)
+    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def hn_old(geoms, c, ax, size, rays, t, win):
+    """Unit outward normals (P, 3), camera frame, of geom ``win`` (P,) hit at distance t (P,)."""
+    import jax.numpy as jnp
+
+    p = rays * t[:, None]
+    cw, aw, sw = c[win], ax[win], size[win]  # (P,3), (P,3,3), (P,3)
+    loc = jnp.einsum("pij,pi->pj", aw, p - cw)  # hit point in the geom frame
+    typ = jnp.asarray(geoms.gtype)[win]
+    n_loc = jnp.zeros_like(loc).at[:, 2].set(1.0)  # plane
+    n_loc = jnp.where((typ == rc.SPHERE)[:, None], loc, n_loc)
+    zc = jnp.clip(loc[:, 2], -sw[:, 1], sw[:, 1])
+    n_loc = jnp.where(
+        (typ == rc.CAPSULE)[:, None],
+        loc - jnp.stack([jnp.zeros_like(zc), jnp.zeros_like(zc), zc], -1),
+        n_loc,
+    )
+    n_loc = jnp.where((typ == rc.ELLIPSOID)[:, None], loc / jnp.maximum(sw, 1e-9) ** 2, n_loc)
+    rel = jnp.abs(loc) / jnp.maximum(sw, 1e-9)
+    face = jnp.argmax(rel, -1)
+    nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
+    n_loc = jnp.where((typ == rc.BOX)[:, None], nb, n_loc)
+    nm = geoms.counts[-1]
+    if nm:  # the face a mesh hit lies on: the plane the hit point is closest to violating
+        first = len(geoms.ids) - nm
+        # unrolled over the static planes (constants folded in): elementwise chains, not a
+        # (P, F, 4) gather of every pixel's planes (9x slower on a CPU)
+        lx, ly, lz = loc[:, 0], loc[:, 1], loc[:, 2]
+        for j, pl in enumerate(np.asarray(geoms.mesh_planes, np.float32)):
+            best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
+            nx = ny = nz = jnp.zeros_like(lx)
+            for a, b, cc, e in pl:
+                v = lx * a + ly * b + lz * cc - e
+                up = v > best  # first maximum, as argmax
+                best = jnp.where(up, v, best)
+                nx, ny, nz = jnp.where(up, a, nx), jnp.where(up, b, ny), jnp.where(up, cc, nz)
+            sel = (win == first + j)[:, None]
+            n_loc = jnp.where(sel, jnp.stack([nx, ny, nz], -1), n_loc)
+    n = jnp.einsum("pij,pj->pi", aw, n_loc)
+    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def render_with(nh, hn, tag, cfg_=cfg, prof=False):
+    rc.nearest_hits, rc.hit_normals = nh, hn
+    try:
+        e = make_env(cfg_, bank)
+        f = jax.jit(jax.vmap(e.render))
+        out = timeit(f"render_{tag}", f, keys, d.scene, pos, yaw)
+        if prof:
+            p = kernel_profile(f, keys, d.scene, pos, yaw, top=25)
+            res["profiles"][tag] = p
+            print_profile(tag, p, 12)
+        return np.asarray(out)
+    finally:
+        rc.nearest_hits, rc.hit_normals = ORIG_NH, ORIG_HN
+
+
+ref = render_with(ORIG_NH, ORIG_HN, "base", prof=True)
+clean_cfg = load_config(overrides=["camera.noise=false"])
+ref_clean = render_with(ORIG_NH, ORIG_HN, "base_clean", clean_cfg)
+
+
+def agree(tag, a, b):
+    both = (a > 0) & (b > 0)
+    res["agree"][tag] = {
+        "same_valid": float(np.mean((a > 0) == (b > 0))),
+        "max_abs_m": float(np.abs(a - b)[both].max()),
+    }
+    print("agree", tag, res["agree"][tag], flush=True)
+    save()
+
+
+agree("hn_old", render_with(ORIG_NH, hn_old, "hn_old", prof=True), ref)
+agree(
+    "hn_static", render_with(ORIG_NH, lambda *a: ORIG_HN(*a, mesh_gather=False), "hn_static"), ref
+)
+agree("normals_gather", render_with(ORIG_NH, hn_gather, "normals_gather"), ref)
+agree("minidx", render_with(nh_minidx, ORIG_HN, "minidx_clean", clean_cfg), ref_clean)
+agree("packed", render_with(nh_packed, ORIG_HN, "packed_clean", clean_cfg, prof=True), ref_clean)
+agree("minidx_gather", render_with(nh_minidx, hn_gather, "minidx_gather"), ref)
+agree("packed_gather", render_with(nh_packed, hn_gather, "packed_gather"), ref)
+if os.environ.get("UNROLLED"):
+    agree("unrolled", render_with(nh_unrolled, ORIG_HN, "unrolled_clean", clean_cfg), ref_clean)
+print("done", flush=True)
