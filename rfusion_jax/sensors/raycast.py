@@ -433,9 +433,11 @@ def hit_normals(
 
     Written out component by component: no reduction or contraction over a size-3 axis (each
     one an XLA reduction kernel on an accelerator). ``mesh_gather``: find a mesh hit's face
-    from the winner's own planes gathered per pixel (F steps; the accelerator form) instead of
-    every mesh's static planes in turn (Nm·F steps, no per-pixel gather: 9x faster than a
-    (P, F, 4) gather on a CPU); None: gather on an accelerator backend.
+    from the winner's own planes gathered per pixel (F steps) instead of every mesh's static
+    planes in turn (Nm·F steps, no per-pixel gather: 9x faster than a (P, F, 4) gather on a
+    CPU); None: gather on an accelerator backend. On an H100 the two forms ran level (the noisy
+    render 1.67 and 1.69 µs per env at 4096 envs; the form before this one, with its size-3
+    reductions, 2.27: ``bench/results/logs/probe-render-forms-h100.json``).
     """
     import jax
     import jax.numpy as jnp

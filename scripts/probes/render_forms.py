@@ -10,79 +10,22 @@ Writes $OUT/probe2.json; the H100 run is ``bench/results/logs/probe-render-forms
 (code 9a8490a). Not a benchmark: ``rfusion bench env`` gives the figures.
 """
 
-import json
 import os
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from probe_setup import Probe, mid_episode
 
-from rfusion_jax.bench.env import _mlp_params, _q, bench_bank, initial_states
 from rfusion_jax.bench.profile import kernel_profile, print_profile
-from rfusion_jax.common import enable_compilation_cache
 from rfusion_jax.config import load_config
 from rfusion_jax.env import make_env
 from rfusion_jax.sensors import raycast as rc
 
-enable_compilation_cache()
-OUT = os.environ.get("OUT", "/tmp/out")
 B = int(os.environ.get("PB", 4096))
-res = {
-    "device": str(jax.devices()[0].device_kind),
-    "B": B,
-    "times_ms": {},
-    "agree": {},
-    "profiles": {},
-}
-
-
-def save():
-    json.dump(res, open(f"{OUT}/probe2.json", "w"), indent=1, default=str)
-
-
-def timeit(name, fn, *args, reps=5):
-    t0 = time.perf_counter()
-    out = fn(*args)
-    jax.block_until_ready(out)
-    c = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        r = fn(*args)
-    jax.block_until_ready(r)
-    dt = (time.perf_counter() - t0) / reps
-    res["times_ms"][name] = {"ms": dt * 1e3, "us_per_env": dt * 1e6 / B, "first_s": c}
-    print(
-        f"{name:32s} {dt * 1e3:9.3f} ms  {dt * 1e6 / B:7.3f} us/env  (first {c:.1f} s)", flush=True
-    )
-    save()
-    return out
-
-
-cfg = load_config()
-bank = bench_bank(cfg, 64, False)
-env = make_env(cfg, bank)
-base = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), min(B, 1024)))
-st = initial_states(env, B, base)
-params = _mlp_params(
-    jax.random.PRNGKey(0), [env.obs_size, *[int(h) for h in cfg.train.hidden], env.num_actions]
-)
-from rfusion_jax.env.wrappers import BatchedAutoReset  # noqa: E402
-
-auto = BatchedAutoReset(env, reset_frac=0.25)
-
-
-def run(s, n=4):
-    def body(s, _):
-        a = jnp.argmax(_q(params, s.obs), axis=-1).astype(jnp.int32)
-        return auto.step(s, a), None
-
-    return jax.lax.scan(body, s, None, length=n)[0]
-
-
-runj = jax.jit(run)
-st = runj(st)
-jax.block_until_ready(st)
+probe = Probe("probe2", B, agree={}, profiles={})
+res, save, timeit = probe.res, probe.save, probe.timeit
+cfg, bank, env, runj, st = mid_episode(B)
 timeit("rollout4_base", runj, st, reps=3)
 d = st.data
 keys = jax.random.split(jax.random.PRNGKey(1), B)
