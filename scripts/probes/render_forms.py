@@ -7,7 +7,8 @@ truncated to 17 mantissa bits) and by one unrolled chain over the geoms (``UNROL
     source scripts/gpu_setup.sh && PB=4096 UNROLLED=1 python3 scripts/probes/render_forms.py
 
 Writes $OUT/probe2.json; the H100 run is ``bench/results/logs/probe-render-forms-h100.json``
-(code 9a8490a). Not a benchmark: ``rfusion bench env`` gives the figures.
+(code 9a8490a; the helpers here were factored afterwards, the same computations). Not a
+benchmark: ``rfusion bench env`` gives the figures.
 """
 
 import os
@@ -33,36 +34,37 @@ pos, yaw = d.tool_pos_m, d.tool_yaw_rad
 ORIG_NH, ORIG_HN = rc.nearest_hits, rc.hit_normals
 
 
-def nh_minidx(geoms, c, ax, s, act, r, loop=False):
-    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
-    win = jnp.zeros(r.shape[:-1], jnp.int32)
-    blocks = rc.cast_distances(geoms, c, ax, s, r, per_type=True)
-    for (_, sl), tb in zip(rc.type_blocks(geoms), blocks, strict=False):
-        tb = jnp.where(act[sl], tb, jnp.inf)
-        tk = jnp.min(tb, axis=-1)
-        n = tb.shape[-1]
-        k = jnp.min(jnp.where(tb == tk[..., None], jnp.arange(n, dtype=jnp.int32), n), axis=-1)
-        better = tk < tmin
-        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
-    return tmin, win
+def _per_type(reduce):
+    """``nearest_hits`` with each type's (nearest distance, index) from ``reduce(tb)``."""
+
+    def nh(geoms, c, ax, s, act, r, loop=False):
+        tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
+        win = jnp.zeros(r.shape[:-1], jnp.int32)
+        blocks = rc.cast_distances(geoms, c, ax, s, r, per_type=True)
+        for (_, sl), tb in zip(rc.type_blocks(geoms), blocks, strict=True):
+            tk, k = reduce(jnp.where(act[sl], tb, jnp.inf))
+            better = tk < tmin
+            tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
+        return tmin, win
+
+    return nh
 
 
-def nh_packed(geoms, c, ax, s, act, r, loop=False):
-    tmin = jnp.full(r.shape[:-1], jnp.inf, jnp.float32)
-    win = jnp.zeros(r.shape[:-1], jnp.int32)
-    blocks = rc.cast_distances(geoms, c, ax, s, r, per_type=True)
-    for (_, sl), tb in zip(rc.type_blocks(geoms), blocks, strict=False):
-        tb = jnp.where(act[sl], tb, jnp.inf)
-        n = tb.shape[-1]
-        bits = jax.lax.bitcast_convert_type(jnp.maximum(tb, 0.0), jnp.int32)
-        key = (bits & ~63) | jnp.arange(n, dtype=jnp.int32)
-        km = jnp.min(key, axis=-1)
-        k = km & 63
-        tk = jax.lax.bitcast_convert_type(km & ~63, jnp.float32)
-        tk = jnp.where(tk >= 1e30, jnp.inf, tk)
-        better = tk < tmin
-        tmin, win = jnp.where(better, tk, tmin), jnp.where(better, k + sl.start, win)
-    return tmin, win
+def _minidx(tb):  # a min, then the first index holding it (two plain reductions)
+    tk = jnp.min(tb, axis=-1)
+    n = tb.shape[-1]
+    return tk, jnp.min(jnp.where(tb == tk[..., None], jnp.arange(n, dtype=jnp.int32), n), axis=-1)
+
+
+def _packed(tb):  # one int min of the distance's bits with the index in the low 6 bits
+    n = tb.shape[-1]
+    bits = jax.lax.bitcast_convert_type(jnp.maximum(tb, 0.0), jnp.int32)
+    km = jnp.min((bits & ~63) | jnp.arange(n, dtype=jnp.int32), axis=-1)
+    tk = jax.lax.bitcast_convert_type(km & ~63, jnp.float32)
+    return jnp.where(tk >= 1e30, jnp.inf, tk), km & 63
+
+
+nh_minidx, nh_packed = _per_type(_minidx), _per_type(_packed)
 
 
 def nh_unrolled(geoms, c, ax, s, act, r, loop=False):
@@ -80,52 +82,8 @@ def nh_unrolled(geoms, c, ax, s, act, r, loop=False):
     return tmin, win
 
 
-def hn_gather(geoms, c, ax, size, rays, t, win):
-    """hit_normals with the mesh face found from the winner's planes gathered per pixel."""
-    p = rays * t[:, None]
-    cw, aw, sw = c[win], ax[win], size[win]
-    loc = jnp.einsum("pij,pi->pj", aw, p - cw)
-    typ = jnp.asarray(geoms.gtype)[win]
-    n_loc = jnp.zeros_like(loc).at[:, 2].set(1.0)
-    n_loc = jnp.where((typ == rc.SPHERE)[:, None], loc, n_loc)
-    zc = jnp.clip(loc[:, 2], -sw[:, 1], sw[:, 1])
-    n_loc = jnp.where(
-        (typ == rc.CAPSULE)[:, None],
-        loc - jnp.stack([jnp.zeros_like(zc), jnp.zeros_like(zc), zc], -1),
-        n_loc,
-    )
-    n_loc = jnp.where((typ == rc.ELLIPSOID)[:, None], loc / jnp.maximum(sw, 1e-9) ** 2, n_loc)
-    rel = jnp.abs(loc) / jnp.maximum(sw, 1e-9)
-    face = jnp.argmax(rel, -1)
-    nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
-    n_loc = jnp.where((typ == rc.BOX)[:, None], nb, n_loc)
-    nm = geoms.counts[-1]
-    if nm:
-        first = len(geoms.ids) - nm
-        mp = jnp.asarray(geoms.mesh_planes)  # (Nm, F, 4)
-        j = jnp.clip(win - first, 0, nm - 1)
-        lx, ly, lz = loc[:, 0], loc[:, 1], loc[:, 2]
-        best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
-        nx = ny = nz = jnp.zeros_like(lx)
-        for f in range(mp.shape[1]):
-            pf = mp[j, f]  # (P, 4) gathered
-            v = lx * pf[:, 0] + ly * pf[:, 1] + lz * pf[:, 2] - pf[:, 3]
-            up = v > best
-            best = jnp.where(up, v, best)
-            nx, ny, nz = (
-                jnp.where(up, pf[:, 0], nx),
-                jnp.where(up, pf[:, 1], ny),
-                jnp.where(up, pf[:, 2], nz),
-            )
-        n_loc = jnp.where((win >= first)[:, None], jnp.stack([nx, ny, nz], -1), n_loc)
-    n = jnp.einsum("pij,pj->pi", aw, n_loc)
-    return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-
-
-def hn_old(geoms, c, ax, size, rays, t, win):
-    """Unit outward normals (P, 3), camera frame, of geom ``win`` (P,) hit at distance t (P,)."""
-    import jax.numpy as jnp
-
+def _old_frame_normals(geoms, c, ax, size, rays, t, win):
+    """The pre-9a8490a normals up to the mesh faces: (loc, aw, n_loc) with size-3 reductions."""
     p = rays * t[:, None]
     cw, aw, sw = c[win], ax[win], size[win]  # (P,3), (P,3,3), (P,3)
     loc = jnp.einsum("pij,pi->pj", aw, p - cw)  # hit point in the geom frame
@@ -142,25 +100,50 @@ def hn_old(geoms, c, ax, size, rays, t, win):
     rel = jnp.abs(loc) / jnp.maximum(sw, 1e-9)
     face = jnp.argmax(rel, -1)
     nb = jnp.where(jnp.arange(3)[None] == face[:, None], jnp.sign(loc), 0.0)
-    n_loc = jnp.where((typ == rc.BOX)[:, None], nb, n_loc)
-    nm = geoms.counts[-1]
-    if nm:  # the face a mesh hit lies on: the plane the hit point is closest to violating
-        first = len(geoms.ids) - nm
-        # unrolled over the static planes (constants folded in): elementwise chains, not a
-        # (P, F, 4) gather of every pixel's planes (9x slower on a CPU)
-        lx, ly, lz = loc[:, 0], loc[:, 1], loc[:, 2]
-        for j, pl in enumerate(np.asarray(geoms.mesh_planes, np.float32)):
-            best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
-            nx = ny = nz = jnp.zeros_like(lx)
-            for a, b, cc, e in pl:
-                v = lx * a + ly * b + lz * cc - e
-                up = v > best  # first maximum, as argmax
-                best = jnp.where(up, v, best)
-                nx, ny, nz = jnp.where(up, a, nx), jnp.where(up, b, ny), jnp.where(up, cc, nz)
-            sel = (win == first + j)[:, None]
-            n_loc = jnp.where(sel, jnp.stack([nx, ny, nz], -1), n_loc)
+    return loc, aw, jnp.where((typ == rc.BOX)[:, None], nb, n_loc)
+
+
+def _old_finish(aw, n_loc):
     n = jnp.einsum("pij,pj->pi", aw, n_loc)
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def _face(lx, ly, lz, planes):
+    """The normal (nx, ny, nz) of the first plane the point is closest to violating."""
+    best = jnp.full(lx.shape, -jnp.inf, jnp.float32)
+    nx = ny = nz = jnp.zeros_like(lx)
+    for a, b, cc, e in planes:
+        v = lx * a + ly * b + lz * cc - e
+        up = v > best  # first maximum, as argmax
+        best = jnp.where(up, v, best)
+        nx, ny, nz = jnp.where(up, a, nx), jnp.where(up, b, ny), jnp.where(up, cc, nz)
+    return jnp.stack([nx, ny, nz], -1)
+
+
+def hn_gather(geoms, c, ax, size, rays, t, win):
+    """The old normals with the mesh face from the winner's planes gathered per pixel."""
+    loc, aw, n_loc = _old_frame_normals(geoms, c, ax, size, rays, t, win)
+    nm = geoms.counts[-1]
+    if nm:
+        first = len(geoms.ids) - nm
+        mp = jnp.asarray(geoms.mesh_planes)  # (Nm, F, 4)
+        row = mp[jnp.clip(win - first, 0, nm - 1)]  # (P, F, 4) gathered
+        planes = [tuple(row[:, f, i] for i in range(4)) for f in range(mp.shape[1])]
+        fn = _face(loc[:, 0], loc[:, 1], loc[:, 2], planes)
+        n_loc = jnp.where((win >= first)[:, None], fn, n_loc)
+    return _old_finish(aw, n_loc)
+
+
+def hn_old(geoms, c, ax, size, rays, t, win):
+    """The normals before 9a8490a: the mesh face from every mesh's static planes in turn."""
+    loc, aw, n_loc = _old_frame_normals(geoms, c, ax, size, rays, t, win)
+    nm = geoms.counts[-1]
+    if nm:
+        first = len(geoms.ids) - nm
+        for j, pl in enumerate(np.asarray(geoms.mesh_planes, np.float32)):
+            fn = _face(loc[:, 0], loc[:, 1], loc[:, 2], pl)
+            n_loc = jnp.where((win == first + j)[:, None], fn, n_loc)
+    return _old_finish(aw, n_loc)
 
 
 def render_with(nh, hn, tag, cfg_=cfg, prof=False):
