@@ -214,3 +214,23 @@ def test_degenerate_jax(jx):
             _compare({k: ref[k] for k in keep}, {k: out[k] for k in keep}, f"degenerate {kind}")
             assert bool(ref["est"].ok) == bool(out["est"].ok)
             assert bool(ref["clusters"].ok) == bool(out["clusters"].ok)
+
+
+def test_pick_index_is_the_searchsorted_draw():
+    """A single draw is one count (c <= target), a batch of draws a searchsorted: both equal
+    ``searchsorted(cumsum(w), floor(u * total), side="right")``, clipped, in NumPy and JAX."""
+    import jax.numpy as jnp
+
+    from rfusion_jax.fusion._util import pick_index
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n = int(rng.integers(1, 40))
+        w = rng.integers(0, 4, n) * (rng.random(n) < 0.6)
+        u = rng.random(3).astype(np.float32)
+        c = np.cumsum(w)
+        tg = np.clip(np.floor(u * np.float32(c[-1])), 0, max(c[-1] - 1, 0)).astype(np.int64)
+        ref = np.minimum(np.searchsorted(c, tg, side="right"), n - 1)
+        for xp, wa in ((np, w), (jnp, jnp.asarray(w))):
+            assert int(pick_index(xp, wa, u[0], 3)) == ref[0]
+            assert np.array_equal(np.asarray(pick_index(xp, wa, xp.asarray(u), 3)), ref)
