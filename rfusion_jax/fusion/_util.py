@@ -73,6 +73,15 @@ def prefix_sum(xp: Any, a: Any, max_value: int) -> Any:
     return (within + offset[:, None]).reshape(-1)[:n].astype(jnp.int32)
 
 
+def searchsorted_right(xp: Any, a: Any, v: Any) -> Any:
+    """``xp.searchsorted(a, v, side="right")``; under JAX the binary search unrolled
+    (``method="scan_unrolled"``: the same indices, without a while loop's per-iteration
+    kernels and loop-state copies on an accelerator)."""
+    if is_jax_namespace(xp):
+        return sys.modules["jax"].numpy.searchsorted(a, v, side="right", method="scan_unrolled")
+    return xp.searchsorted(a, v, side="right")
+
+
 def f32(xp: Any, a: Any) -> Any:
     return xp.asarray(a, dtype=xp.float32)
 
@@ -160,5 +169,5 @@ def pick_index(xp: Any, weights_int: Any, u: Any, max_weight: int) -> Any:
         # one count: a single reduction instead of a binary search's loop of gathers
         i = xp.sum(xp.astype(c <= target, xp.int32))
     else:
-        i = xp.searchsorted(c, target, side="right")
+        i = searchsorted_right(xp, c, target)
     return xp.clip(i, 0, weights_int.shape[0] - 1)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from rfusion_jax.fusion._util import f32, fori, pick_index, prefix_sum, xyz
+from rfusion_jax.fusion._util import f32, fori, pick_index, prefix_sum, searchsorted_right, xyz
 from rfusion_jax.fusion.cloud import FusionState, candidates, fusion_spec
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -137,7 +137,7 @@ def cap_points(points_m: Any, mask: Any, m: int) -> tuple[Any, Any]:
     # ⌈(j+1)·n/m⌉ with n = a·m + b: (j+1)·a + ⌈(j+1)·b/m⌉, every product below m² < 2³¹
     a, b = n // m, n % m
     rank = xp.where(n > m, (slots + 1) * a + ((slots + 1) * b + (m - 1)) // m - 1, slots)
-    idx = xp.clip(xp.searchsorted(c, rank, side="right"), 0, n_pts - 1)
+    idx = xp.clip(searchsorted_right(xp, c, rank), 0, n_pts - 1)
     return xp.take(points_m, idx, axis=0), slots < xp.minimum(n, m)
 
 
