@@ -335,10 +335,8 @@ def main(cfg: Any, args: Any) -> int:
             flush=True,
         )
         save()
-    profiles: dict | None = {} if os.environ.get("RFUSION_ENV_PROFILE") else None
+    profiles = extra_profile if os.environ.get("RFUSION_ENV_PROFILE") else None
     stages.update(stage_costs(env, initial_states(env, stage_batch, base), profiles=profiles))
-    if profiles is not None:
-        extra_profile.update(profiles)
     for k, v in stages.items():
         figures[f"stage_{k}_us_per_env"] = 1e6 * v / stage_batch
     path = save()

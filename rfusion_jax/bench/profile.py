@@ -31,14 +31,14 @@ def kernel_profile(fn: Any, *args: Any, top: int = 20, planes: str = "/device:")
     import jax
 
     jax.block_until_ready(fn(*args))
-    d = tempfile.mkdtemp(prefix="rfusion_profile_")
-    with jax.profiler.trace(d):
-        jax.block_until_ready(fn(*args))
-    paths = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
     out: dict = {"lines": {}}
-    if not paths:
-        return out
-    pd = jax.profiler.ProfileData.from_file(paths[0])
+    with tempfile.TemporaryDirectory(prefix="rfusion_profile_") as d:
+        with jax.profiler.trace(d):
+            jax.block_until_ready(fn(*args))
+        paths = glob.glob(f"{d}/**/*.xplane.pb", recursive=True)
+        if not paths:
+            return out
+        pd = jax.profiler.ProfileData.from_file(paths[0])
     for plane in pd.planes:
         if not plane.name.startswith(planes):
             continue
