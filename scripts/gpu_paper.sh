@@ -40,7 +40,7 @@ if [ -n "${ENV_BENCH_FIRST:-}" ]; then
   echo "rc=$?"; grep -v -i warning "$out/env.log" | tail -12
 fi
 stage "train rfusion (${train_n} steps)"
-timeout 300 python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
+timeout $(( ${TRAIN_WALL_S:-220} + 80 )) python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
   $common $init train.total_steps="$train_n" train.out_dir=/tmp/pol \
   train.max_wall_s="${TRAIN_WALL_S:-220}" \
   > /tmp/pol.log 2>&1; echo "rc=$?"; tail -12 /tmp/pol.log; cp /tmp/pol.log /tmp/pol/train.log
