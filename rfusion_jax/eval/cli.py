@@ -184,11 +184,25 @@ def explain(t: dict, ch: list[dict], suite: dict, cfg: Any = None) -> list[str]:
             + _geometry_note(t, arr)
         )
     if rf is not None and any(k.startswith("median travel") for k in failed):
+        from rfusion_jax.eval.report import paper_results
+
+        distinct = ""
+        if "n_distinct" in rf:
+            distinct = f" ({np.median(rf['n_distinct']):.0f} distinct)"
+        own = paper_results().get("fig12_travel_vs_baseline", {}).get("median_travel_m", {})
+        paper_ratio = ""
+        if own.get("rfusion") and own.get("array_baseline"):
+            paper_ratio = (
+                f" The paper's own medians (RFusion {own['rfusion']:g} m, array "
+                f"{own['array_baseline']:g} m) make {own['rfusion'] / own['array_baseline']:.3f}×."
+            )
         notes.append(
             f"Travel ratio above target: RFusion takes a median of "
-            f"{np.median(rf['vantage_points']):.0f} vantage points; the array takes 10 (the "
-            "reset's pose + 9). A policy that has not learned to stop early travels like a "
-            "fixed pattern; see the policy's training curves." + _gate_note(cfg)
+            f"{np.median(rf['vantage_points']):.0f} vantage points{distinct}; the array takes "
+            "10 (the reset's pose + 9). A policy that has not learned to stop early travels "
+            "like a fixed pattern; see the policy's training curves."
+            + paper_ratio
+            + _gate_note(cfg)
         )
     for k in sorted(failed):
         if k.startswith(("rl_no_vision", "no_rl_vision")) and k.split(":")[0] in main:
