@@ -39,12 +39,16 @@ if [ -n "${ENV_BENCH_FIRST:-}" ]; then
   timeout "$ENV_BENCH_FIRST" python3 -m rfusion_jax.cli bench env --out "$out" > "$out/env.log" 2>&1
   echo "rc=$?"; grep -v -i warning "$out/env.log" | tail -12
 fi
+# the planner teacher (train.teacher_*): XLA's autotuner takes > 140 s over its fusions on an
+# H100 and 6 s without (scripts/probes/teacher_cost.py), so its training compiles untuned
+train_xla=${XLA_FLAGS:-}
+case "$init" in *teacher_*) train_xla="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" ;; esac
 stage "train rfusion (${train_n} steps)"
-timeout $(( ${TRAIN_WALL_S:-220} + 80 )) python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
+XLA_FLAGS="$train_xla" timeout $(( ${TRAIN_WALL_S:-220} + 80 )) python3 -m rfusion_jax.cli train --config configs/train/gpu.yaml \
   $common $init train.total_steps="$train_n" train.out_dir=/tmp/pol \
   train.max_wall_s="${TRAIN_WALL_S:-220}" \
   > /tmp/pol.log 2>&1; echo "rc=$?"; tail -12 /tmp/pol.log; cp /tmp/pol.log /tmp/pol/train.log
-tar czf "$out/pol.tgz" -C /tmp pol
+tar czf "$out/pol.tgz" --exclude=checkpoints -C /tmp pol  # a boxed run's checkpoint holds the replay
 rf_pol=/tmp/polrf/policy.npz
 if [ "$rf_n" -gt 0 ]; then
   stage "train rl-no-vision (${rf_n} steps)"
