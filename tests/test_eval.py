@@ -447,3 +447,20 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     assert f"a median {np.median(d1):.2f} m from the tag" in note[0]
     t["fig8"]["error_cm"][2]["median"] = 1.5  # under 2x the paper's 1.0 cm
     assert fig8_note(c, suite, t) == []
+
+
+def test_travel_note_names_distinct_points_and_the_papers_own_ratio():
+    from rfusion_jax.eval.cli import explain
+
+    rf = {
+        "vantage_points": np.array([9.0, 10.0, 11.0]),
+        "n_distinct": np.array([6.0, 7.0, 8.0]),
+        "error_m": np.array([0.01, 0.02, 0.01]),
+        "valid_measurements": np.array([8.0, 9.0, 8.0]),
+    }
+    suite = {"raw": {"main": {"rfusion": rf}}}
+    failed = [{"check": "median travel RFusion / array", "pass": False}]
+    (note,) = explain({}, failed, suite, None)
+    assert "median of 10 vantage points (7 distinct)" in note
+    assert "make 0.511×" in note  # 1.18 / 2.31 m, from paper_results.json
+    assert explain({}, [{"check": "median travel RFusion / array", "pass": True}], suite) == []

@@ -6,8 +6,15 @@ whose compile runs away can be cut by ``timeout`` without losing the others.
 
 PART: ``env`` (4 auto-reset steps, layout 3), ``plan`` (two-move planner, λ 0.05, togo 2) or
 ``pvalid`` (the same with ``pvalid``, the vmap-cpu2 teacher). Writes $OUT/teacher-PART.json.
+
+On one H100 (``bench/results/logs/probe-teacher-*-h100.json``): ``pvalid`` did not finish
+compiling in 140 s under XLA's autotuner, and with ``XLA_FLAGS=--xla_gpu_autotune_level=0``
+it compiled in 6.3 s and ran 0.37 us per env; ``plan`` 0.22 us (1.3 s first call, autotuned);
+the layout-3 env 16.1 us per env for 4 steps. So ``scripts/gpu_paper.sh`` trains with the
+teacher untuned.
 """
 
+import os
 import sys
 
 import jax
@@ -19,10 +26,10 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from probe_setup import Probe, mid_episode  # noqa: E402
 
 part = sys.argv[1]
-B = int(__import__("os").environ.get("PROBE_B", 4096))
+B = int(os.environ.get("PROBE_B", 4096))
 cfg = load_config(overrides=["env.valid_features=true"])
 cfg, bank, env, rollout4, st = mid_episode(B, cfg)
-probe = Probe(f"teacher-{part}", B, xla_flags=__import__("os").environ.get("XLA_FLAGS", ""))
+probe = Probe(f"teacher-{part}", B, xla_flags=os.environ.get("XLA_FLAGS", ""))
 if part == "env":
     probe.timeit("rollout4 (layout 3)", rollout4, st)
 else:
