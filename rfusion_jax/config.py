@@ -569,6 +569,13 @@ class EnvConfig:
         "others: fusion.validity's chance of a valid range from each horizontal move of the "
         "action grid, the tag's dipole axis inferred from which past views were valid)",
     )
+    dop_features: bool = _f(
+        False,
+        "show the policy what a range from each view would do to the fit (feature dop_map, "
+        "appended last: the estimate's predicted σ after a range from each horizontal move "
+        "of the action grid, and now, from the full JᵀJ of the valid ranges: the quantity "
+        "the planner teacher ranks moves by)",
+    )
 
     def validate(self) -> None:
         _check_len("env.action_extent_m", self.action_extent_m, 3)

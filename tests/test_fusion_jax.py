@@ -28,7 +28,10 @@ from tests.test_fusion_support import (
 
 CFG = load_config()
 CFG2 = load_config(overrides=["env.stop_features=true"])  # feature layout 2
-CFG4 = load_config(overrides=["env.stop_features=true", "env.valid_features=true"])  # layout 4
+# layout 8: stop_progress, valid_map, dop_map
+CFG4 = load_config(
+    overrides=["env.stop_features=true", "env.valid_features=true", "env.dop_features=true"]
+)
 NV = 3  # vantage points in the pipeline (static)
 NPTS = 64  # raw points for kmeans / plane parity
 
@@ -60,7 +63,8 @@ def pipeline(inp: dict) -> dict:
                               prev_est_ok=est_r.ok)  # fmt: skip
     feat4 = F.encode_features(st, cl, est, *args[:-1], CFG4, prev_est_m=est_r.pos_m,
                               prev_est_ok=est_r.ok, hist_tool_m=inp["tools"],
-                              taken=xp.ones((NV,), dtype=bool))  # fmt: skip
+                              taken=xp.ones((NV,), dtype=bool), hist_tx_m=inp["tx"],
+                              hist_rx_m=inp["rx"])  # fmt: skip
     cloud, cmask = F.backproject(inp["depth"][0], inp["cam_pos"][0], inp["cam_rot"][0], CFG)
     plane = F.fit_plane(cloud, cmask, inp["draws_plane"], CFG)
     hist = xp.stack([est_r.pos_m, est.pos_m, est.pos_m])
@@ -169,10 +173,12 @@ def _check_defined(out: dict, kind: str) -> None:
     assert out["feat2"].shape == (F.feature_size(CFG2),) == (F.feature_size() + 3,)
     np.testing.assert_array_equal(np.asarray(out["feat2"])[: F.feature_size()], out["feat"])
     n2, n4 = F.feature_size(CFG2), F.feature_size(CFG4)
-    assert n4 == n2 + 25 and F.layout_version(CFG4) == 4
+    assert n4 == n2 + 25 + 26 and F.layout_version(CFG4) == 8
     np.testing.assert_array_equal(np.asarray(out["feat4"])[:n2], out["feat2"])
-    pv = np.asarray(out["feat4"])[n2:]  # P(valid) from each horizontal move
+    pv = np.asarray(out["feat4"])[n2 : n2 + 25]  # P(valid) from each horizontal move
     assert np.all((pv >= 0) & (pv <= 1)), kind
+    dm = np.asarray(out["feat4"])[n2 + 25 :]  # log2(σ/σ₀)/6 after each move, then now
+    assert np.all((dm >= -1 / 3 - 1e-6) & (dm <= 2 / 3 + 1e-6)) and np.all(dm[:-1] <= dm[-1] + 1e-4)
     if kind in ("few", "coincident", "collinear"):
         assert not bool(out["est"].ok) and not bool(out["est_ranges"].ok), kind
         assert not bool(out["dop_ok"]), kind

@@ -212,3 +212,47 @@ def test_the_valid_map_feature_shows_the_policy_where_a_standing_tag_reads(setup
     assert pv[stay] < 0.2 and (pv[aside >= 0.2] > 0.5).all()
     want = np.asarray(valid_prob(cfg, d, d.estimate_m, jnp.asarray(tool + offs)))
     np.testing.assert_allclose(pv, want, atol=1e-5)
+
+
+def test_the_dop_map_feature_is_the_planners_sigma_after_each_move(setup):
+    """NumPy (the runtime's path) against JAX and against the planner's own σ: the feature is
+    log2 of σ/σ₀ after one more range from each horizontal move (and now, last); a range
+    never raises σ, and after three ranges along one line (x) a move aside in y lowers it
+    more than one along that line."""
+    from rfusion_jax import fusion
+    from rfusion_jax.agents.teacher import round_trip_jacobian, trace_inv3
+    from rfusion_jax.config import load_config
+    from rfusion_jax.env.actions import clip_to_reach
+    from rfusion_jax.fusion.features import DOP_EPS, dop_map, valid_map_offsets
+
+    cfg = load_config(overrides=["env.valid_features=true", "env.dop_features=true"])
+    names = [n for n, _ in fusion.feature_layout(cfg)]
+    assert names[-2:] == ["valid_map", "dop_map"] and fusion.layout_version(cfg) == 7
+    assert fusion.feature_size(cfg) == fusion.feature_size(load_config()) + 25 + 26
+    d = _data(cfg, n_valid=3)
+    tools = np.asarray(d.hist_tool_m).copy()
+    tools[:3, 0] += np.array([-0.2, 0.0, 0.2], np.float32)  # three views along x
+    tx, rx = antenna_positions(jnp.asarray(tools), jnp.float32(0.0), cfg.tool, jnp)
+    d = SimpleNamespace(**{**vars(d), "hist_tx_m": tx, "hist_rx_m": rx})
+    args = [np.asarray(a) for a in (d.estimate_m, d.hist_tx_m, d.hist_rx_m, d.hist_valid)]
+    tool, yaw = np.asarray(d.tool_pos_m), np.float32(0.3)
+    f = dop_map(cfg, *args, tool, yaw)
+    assert isinstance(f, np.ndarray) and f.shape == (26,)
+    fj = dop_map(cfg, *(jnp.asarray(a) for a in args), jnp.asarray(tool), jnp.float32(yaw))
+    np.testing.assert_allclose(f, np.asarray(fj), atol=1e-4)
+    # the planner's σ (its Jacobian and ridge) at the same candidates
+    probe = clip_to_reach(cfg, tool + valid_map_offsets(cfg), tool[2])
+    tx_c, rx_c = antenna_positions(jnp.asarray(probe), jnp.float32(yaw), cfg.tool, jnp)
+    p = d.estimate_m
+    j = round_trip_jacobian(p, d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None]
+    h = j.T @ j + DOP_EPS * jnp.eye(3)  # the feature's ridge: see DOP_EPS
+    jc = round_trip_jacobian(p, tx_c, rx_c)
+    s = jnp.sqrt(trace_inv3(h[None] + jc[:, :, None] * jc[:, None, :]))
+    want = np.log2(np.clip(np.append(np.asarray(s), np.sqrt(trace_inv3(h))), 0.25, 16)) / 6
+    np.testing.assert_allclose(f, want, atol=1e-4)
+    assert (f[:-1] <= f[-1] + 1e-6).all()
+    offs = valid_map_offsets(cfg)
+    along = (np.abs(offs[:, 1]) < 1e-6) & (np.abs(offs[:, 0]) > 0)
+    across = (np.abs(offs[:, 0]) < 1e-6) & (np.abs(offs[:, 1]) >= 0.3)
+    assert along.sum() == 4 and across.sum() == 2
+    assert f[:-1][across].max() < f[:-1][along].min() - 0.05

@@ -297,6 +297,8 @@ def assimilate(
         prev_est_ok=data.estimate_ok & (data.n_vantage > 0),
         hist_tool_m=h_tool,
         taken=taken,
+        hist_tx_m=h_tx,
+        hist_rx_m=h_rx,
     )
     n_valid = xp.sum(xp.astype(h_val, xp.int32))
     stop = fusion.stop_rule(h_est, h_eok, n, n_distinct, cfg, n_valid, est.sigma_m)

@@ -56,18 +56,22 @@ def _policy_path(cfg: Any) -> str:
 
 def match_feature_layout(cfg: Any, policy_path: str) -> tuple[Any, str | None]:
     """``cfg`` with the env's optional features (``env.stop_features``,
-    ``env.valid_features``) on where the RFusion policy was trained with them, and a note
-    saying so; other policies (layout 1) then read the leading features, which the longer
-    layouts keep as they are (``policies.load_q``)."""
+    ``env.valid_features``, ``env.dop_features``) on where the RFusion policy was trained
+    with them, and a note saying so; other policies (layout 1) then read the leading
+    features, which the longer layouts keep as they are (``policies.load_q``)."""
     import dataclasses
 
     from rfusion_jax.eval.policies import resolve_policy_file
-    from rfusion_jax.fusion.features import STOP_FEATURES, VALID_MAP
+    from rfusion_jax.fusion.features import DOP_MAP, STOP_FEATURES, VALID_MAP
     from rfusion_jax.runtime.policy import load_policy
 
     meta = load_policy(resolve_policy_file(policy_path)).meta
     names = {str(x[0]) for x in (meta.get("feature_layout") or {}).get("layout", [])}
-    flags = {"stop_features": STOP_FEATURES[0][0], "valid_features": VALID_MAP}
+    flags = {
+        "stop_features": STOP_FEATURES[0][0],
+        "valid_features": VALID_MAP,
+        "dop_features": DOP_MAP,
+    }
     turn = [k for k, name in flags.items() if name in names and not getattr(cfg.env, k)]
     if not turn:
         return cfg, None

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from rfusion_jax.config import FusionConfig
-from rfusion_jax.fusion._util import adj3, det3, f32, norm
+from rfusion_jax.fusion._util import adj3, det3, f32, norm, trace_adj3
 from rfusion_jax.fusion.cloud import FusionState, candidate_bounds, candidates
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.fusion.locate import Estimate
@@ -52,6 +52,14 @@ _REL_SCALE_M = 0.5
 # ``env.valid_features``: P(valid range) (``fusion.validity``) from the tool moved by each
 # horizontal offset of the action grid (x, y sorted, z kept), from the estimate and the past views
 VALID_MAP = "valid_map"
+# ``env.dop_features``: the estimate's predicted σ after a range from each of those moves (the
+# same 25, in the same order), then its σ now, each as log2(σ / σ₀) / 6 with σ₀ the range noise
+DOP_MAP = "dop_map"
+# ridge on JᵀJ (each valid row adds ≈ 4 along its direction), so σ is defined before three
+# ranges pin a fit. The planner's 1e-3 (``agents.teacher.EPS_H``) leaves det(JᵀJ + εI) of one
+# range's rank-1 JᵀJ at 1.6e-5, under float32's rounding of its 4³-sized terms: noise, not σ
+DOP_EPS = 0.05
+_DOP_CLIP = (0.25, 16.0)  # σ / σ₀ the feature spans: 13 spread ranges ≈ 0.4, none ≈ 7.7
 
 
 def _stop_features_on(cfg: Any) -> bool:
@@ -60,6 +68,10 @@ def _stop_features_on(cfg: Any) -> bool:
 
 def _valid_features_on(cfg: Any) -> bool:
     return cfg is not None and bool(getattr(cfg.env, "valid_features", False))
+
+
+def _dop_features_on(cfg: Any) -> bool:
+    return cfg is not None and bool(getattr(cfg.env, "dop_features", False))
 
 
 def valid_map_offsets(cfg: Any) -> np.ndarray:
@@ -76,11 +88,18 @@ def feature_layout(cfg: Any = None) -> tuple[tuple[str, int], ...]:
     out = FEATURE_LAYOUT + (STOP_FEATURES if _stop_features_on(cfg) else ())
     if _valid_features_on(cfg):
         out = out + ((VALID_MAP, int(valid_map_offsets(cfg).shape[0])),)
+    if _dop_features_on(cfg):
+        out = out + ((DOP_MAP, int(valid_map_offsets(cfg).shape[0]) + 1),)
     return out
 
 
 def layout_version(cfg: Any = None) -> int:
-    return FEATURE_LAYOUT_VERSION + int(_stop_features_on(cfg)) + 2 * int(_valid_features_on(cfg))
+    return (
+        FEATURE_LAYOUT_VERSION
+        + int(_stop_features_on(cfg))
+        + 2 * int(_valid_features_on(cfg))
+        + 4 * int(_dop_features_on(cfg))
+    )
 
 
 def feature_slices(cfg: Any = None) -> dict[str, slice]:
@@ -169,6 +188,52 @@ def rf_dop(ant_m: Any, range_m: Any, valid: Any, x_u_m: Any, cap: float) -> tupl
     return sig, ok
 
 
+def range_information(p_m: Any, tx_m: Any, rx_m: Any, valid: Any, eps: float = DOP_EPS) -> Any:
+    """JᵀJ + εI (3, 3) of the valid round trips (T,) from antenna pairs ``tx_m``/``rx_m``
+    (T, 3) at the point ``p_m`` (3,): J the localizer's own residual Jacobian
+    (``fusion.locate._residuals``), so σ₀ · sqrt(trace((JᵀJ)⁻¹)) is the fit's predicted σ."""
+    from rfusion_jax.fusion.locate import _residuals
+
+    xp = xp_of(p_m, tx_m, rx_m)
+    zero = xp.zeros((tx_m.shape[0],), dtype=xp.float32)
+    _, jac = _residuals(xp, f32(xp, p_m)[None, :], f32(xp, tx_m), f32(xp, rx_m), zero)
+    j = jac[0] * xp.astype(xp.asarray(valid, dtype=xp.bool), xp.float32)[:, None]
+    return xp.matrix_transpose(j) @ j + eps * xp.eye(3, dtype=xp.float32)
+
+
+def sigma_ratio(h: Any) -> Any:
+    """sqrt(trace(h⁻¹)) (...) of positive definite (..., 3, 3): σ / σ₀."""
+    xp = xp_of(h)
+    tr = trace_adj3(xp, h) / xp.maximum(det3(xp, h), 1e-30)
+    return xp.sqrt(xp.maximum(tr, 0.0))
+
+
+def dop_map(
+    cfg: Any, est_m: Any, hist_tx_m: Any, hist_rx_m: Any, valid: Any, tool_m: Any, yaw: Any
+) -> Any:
+    """``DOP_MAP`` (K + 1,): the predicted σ (``sigma_ratio``) of a fit at the estimate after
+    one more valid range from the tool moved by each of the K horizontal grid moves
+    (``valid_map_offsets``, clipped to reach, the yaw kept), then with the ranges so far; as
+    log2(σ / σ₀) / 6 over ``_DOP_CLIP``. The planner (``agents.teacher``) ranks moves by
+    this σ plus λ · travel; the features' RF-DOP holds only the diagonal now."""
+    from rfusion_jax.env.actions import clip_to_reach
+    from rfusion_jax.fusion.locate import _residuals
+    from rfusion_jax.geometry import antenna_positions
+
+    xp = xp_of(est_m, hist_tx_m, tool_m)
+    p = f32(xp, est_m)
+    h = range_information(p, hist_tx_m, hist_rx_m, valid)
+    probe = f32(xp, tool_m)[None, :] + xp.asarray(valid_map_offsets(cfg))
+    probe = clip_to_reach(cfg, probe, probe[:, 2], xp)
+    tx_c, rx_c = antenna_positions(probe, f32(xp, yaw), cfg.tool, xp)
+    _, jc = _residuals(xp, p[None, :], tx_c, rx_c, xp.zeros((probe.shape[0],), dtype=xp.float32))
+    jc = jc[0]  # (K, 3)
+    h_c = h[None] + jc[:, :, None] * jc[:, None, :]
+    s = xp.concat([sigma_ratio(h_c), xp.reshape(sigma_ratio(h), (1,))])
+    lo, hi = _DOP_CLIP
+    return xp.log2(xp.clip(s, lo, hi)) / 6.0
+
+
 def bbox_extent(state: FusionState, cfg: Any) -> tuple[Any, Any]:
     """(ΔX, ΔY, ΔZ) (3,) m spanned by the candidate voxel centers (+ one voxel), and any ()."""
     xp = xp_of(state.vis)
@@ -205,6 +270,8 @@ def encode_features(
     prev_est_ok: Any = None,
     hist_tool_m: Any = None,
     taken: Any = None,
+    hist_tx_m: Any = None,
+    hist_rx_m: Any = None,
 ) -> Any:
     """The observation vector (F,) float32 in ``FEATURE_LAYOUT`` order. Never NaN/Inf.
 
@@ -214,7 +281,8 @@ def encode_features(
     With ``env.stop_features`` (layout 2), ``prev_est_m`` / ``prev_est_ok`` are the previous
     vantage point's estimate (none yet: ok False). With ``env.valid_features``,
     ``hist_tool_m`` (T, 3) / ``taken`` (T,) are the vantage points' tool positions and which
-    of them were visited (``valid`` their range flags).
+    of them were visited (``valid`` their range flags). With ``env.dop_features``,
+    ``hist_tx_m`` / ``hist_rx_m`` (T, 3) are the vantage points' antenna pairs.
     """
     xp = xp_of(state.vis, tool_pos_m, ant_m, range_m, estimate.pos_m)
     fc = cfg.fusion
@@ -273,6 +341,10 @@ def encode_features(
 
         probe = tool[None, :] + xp.asarray(valid_map_offsets(cfg))
         parts[VALID_MAP] = valid_prob(cfg, est, hist_tool_m, valid, taken, yaw, probe)
+    if _dop_features_on(cfg):
+        if hist_tx_m is None or hist_rx_m is None:
+            raise ValueError("env.dop_features: encode_features needs hist_tx_m, hist_rx_m")
+        parts[DOP_MAP] = dop_map(cfg, est, hist_tx_m, hist_rx_m, valid, tool, yaw)
     vec = xp.concat([f32(xp, xp.reshape(parts[name], (n,))) for name, n in layout])
     vec = xp.where(xp.isfinite(vec), vec, 0.0)
     if rf_only:
