@@ -275,6 +275,28 @@ def test_layout1_policy_reads_the_leading_features_of_a_layout2_env(cfg, tmp_pat
     assert c.env.stop_features and "layout 2" in note
 
 
+SHIPPED = sorted(Path(__file__).resolve().parents[1].glob("policies/**/policy.npz"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: str(p.parent.name))
+def test_each_shipped_policy_gets_its_own_layout_from_the_paper_eval(path):
+    """`rfusion eval` turns on exactly the optional features a shipped policy was trained
+    with, so its input size and feature names match; its metadata names no machine path."""
+    from rfusion_jax import fusion
+    from rfusion_jax.eval.cli import match_feature_layout
+    from rfusion_jax.runtime.policy import load_policy
+
+    root = Path(__file__).resolve().parents[1]
+    meta = load_policy(path).meta
+    c, _ = match_feature_layout(load_config(root / "configs/eval/paper.yaml"), str(path))
+    layout = [(str(n), int(k)) for n, k in meta["feature_layout"]["layout"]]
+    assert [(n, int(k)) for n, k in fusion.feature_layout(c)] == layout
+    assert fusion.feature_size(c) == meta["obs_size"]
+    assert fusion.layout_version(c) == meta["feature_layout"]["version"]
+    text = json.dumps(meta)
+    assert "/tmp/" not in text and "/home/" not in text and "/work/" not in text
+
+
 def test_fail_probability_is_monotone(cfg):
     from rfusion_jax.grasping import fail_probability
 
