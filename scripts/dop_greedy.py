@@ -95,7 +95,7 @@ def main() -> None:
     ap.add_argument(
         "--miss", type=float, default=None, help="_pv: travel (m) a view without a range costs"
     )
-    ap.add_argument("--out", default="reports/paper/dop_greedy.json")
+    ap.add_argument("--out", default="reports/paper-h100-cpu/dop_greedy.json")
     ap.add_argument("overrides", nargs="*", help="config overrides (key=value)")
     args = ap.parse_args()
     enable_compilation_cache()

@@ -297,6 +297,19 @@ def test_each_shipped_policy_gets_its_own_layout_from_the_paper_eval(path):
     assert "/tmp/" not in text and "/home/" not in text and "/work/" not in text
 
 
+def test_the_paper_config_names_shipped_policies_found_from_any_directory(tmp_path, monkeypatch):
+    from rfusion_jax.eval.cli import SHIPPED_POLICY, _policy_path
+    from rfusion_jax.eval.policies import resolve_policy_file
+
+    root = Path(__file__).resolve().parents[1]
+    c = load_config(root / "configs/eval/paper.yaml")
+    monkeypatch.chdir(tmp_path)
+    assert Path(_policy_path(c)) == root / "policies" / SHIPPED_POLICY / "policy.npz"
+    assert resolve_policy_file(c.eval.policy_rf_only) == root / c.eval.policy_rf_only / "policy.npz"
+    with pytest.raises(FileNotFoundError, match="no policy at policies/none"):
+        resolve_policy_file("policies/none")
+
+
 def test_fail_probability_is_monotone(cfg):
     from rfusion_jax.grasping import fail_probability
 

@@ -1,5 +1,6 @@
-# The full paper suite (§8-§9 in simulation): `rfusion eval --config configs/eval/paper.yaml
-# eval.policy=runs/paper [eval.policy_rf_only=runs/paper-rf-only]` on one GPU.
+# The full paper suite (§8-§9 in simulation): `rfusion eval --config configs/eval/paper.yaml`
+# (the shipped policies; or eval.policy=runs/paper eval.policy_rf_only=runs/paper-rf-only),
+# on one GPU.
 # Writes reports/paper/: REPORT.md, figures, results.npz, tables.json, summary.json.
 # World, sensors, fusion and env keep the defaults (the settings the paper policy is trained
 # with, configs/train/paper.yaml); change them only together with the policy.
@@ -8,8 +9,8 @@ eval:
   n_trials: 1000          # trials per cell: per scenario type (main runs, Table 2, Fig. 14),
                           # per tag angle and variant (Table 1), per injected error (Fig. 10)
   seed: 1                 # evaluation seed: scenes and trials never seen in training
-  policy: ""              # RFusion policy: run folder or policy.npz; empty: policies/h100/policy.npz
-  policy_rf_only: ""      # RL-no-vision policy (train.feature_mask=rf_only); empty: not run
+  policy: ""              # RFusion policy: run folder or policy.npz; empty: policies/dop-h200/policy.npz
+  policy_rf_only: policies/rf_only-cpu2  # RL-no-vision policy (train.feature_mask=rf_only); "": not run
   bank: ""                # §7 evaluation bank; empty: build n_scenes into out_dir once
   n_scenes: 500           # evaluation scenes (cycled over the 5 types: 100 each)
   out_dir: reports/paper  # the committed report

@@ -16,3 +16,4 @@ eval:
   batch_size: 8
   max_picks: 6
   out_dir: reports/small
+  policy_rf_only: ""      # the smoke skips the RL-no-vision ablation (paper.yaml names the shipped one)

@@ -20,6 +20,8 @@ import numpy as np
 from rfusion_jax.eval.report import OFF_5CM_M
 from rfusion_jax.world.sampling import SCENARIOS
 
+SHIPPED_POLICY = "dop-h200"  # the default eval.policy: reports/paper/'s RFusion policy
+
 
 def load_or_build_eval_bank(cfg: Any, out: Path, cell: Any) -> Any:
     """``eval.bank``, else the report folder's cached bank, else a new §7 bank (cached)."""
@@ -44,13 +46,13 @@ def load_or_build_eval_bank(cfg: Any, out: Path, cell: Any) -> Any:
 def _policy_path(cfg: Any) -> str:
     if cfg.eval.policy:
         return cfg.eval.policy
-    shipped = Path(__file__).resolve().parents[2] / "policies" / "h100" / "policy.npz"
+    shipped = Path(__file__).resolve().parents[2] / "policies" / SHIPPED_POLICY / "policy.npz"
     if shipped.exists():  # the GPU-trained policy the committed report evaluates
         return str(shipped)
     raise FileNotFoundError(
-        "eval.policy is empty and no shipped policy (policies/h100/policy.npz) exists: train "
-        "a policy (`rfusion train --config configs/train/paper.yaml train.out_dir=runs/paper`) "
-        "and pass eval.policy=runs/paper"
+        f"eval.policy is empty and no shipped policy (policies/{SHIPPED_POLICY}/policy.npz) "
+        "exists: train a policy (`rfusion train --config configs/train/paper.yaml "
+        "train.out_dir=runs/paper`) and pass eval.policy=runs/paper"
     )
 
 

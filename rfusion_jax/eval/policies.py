@@ -64,8 +64,13 @@ class Carry:
 
 
 def resolve_policy_file(path: str | Path) -> Path:
-    """A policy ``.npz``, or a run folder holding ``policy.npz``; an actionable error if none."""
+    """A policy ``.npz``, or a run folder holding ``policy.npz``; an actionable error if none.
+    A relative path not found from the working directory is looked up in the checkout (the
+    shipped ``policies/...`` that ``configs/eval/paper.yaml`` names)."""
     p = Path(path)
+    shipped = Path(__file__).resolve().parents[2] / p
+    if not p.exists() and not p.is_absolute() and shipped.exists():
+        p = shipped
     if p.is_dir():
         p = p / "policy.npz"
     if not p.exists():
