@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from rfusion_jax.fusion import validity
+from rfusion_jax.fusion.features import range_information, round_trip_jacobian, trace_inv3
 
 EPS_H = 1e-3  # ridge on JᵀJ: ranks the first moves (fewer than 3 ranges) by spread
 MISS_M = 0.3  # ``pvalid``: a vantage point without a valid range costs this much travel (m)
@@ -56,25 +57,6 @@ def valid_prob(cfg: Any, data: Any, p: Any, cand: Any) -> Any:
     return validity.valid_prob(
         cfg, p, data.hist_tool_m, data.hist_valid, taken, data.tool_yaw_rad, cand
     )
-
-
-def trace_inv3(h: Any) -> Any:
-    """trace(h⁻¹) of positive definite (..., 3, 3) matrices (fusion's adjugate trace)."""
-    from rfusion_jax.fusion._util import det3, trace_adj3
-
-    return trace_adj3(jnp, h) / jnp.maximum(det3(jnp, h), 1e-30)
-
-
-def round_trip_jacobian(p: Any, tx: Any, rx: Any) -> Any:
-    """∂(|p − tx| + |p − rx|)/∂p (..., 3) at one point ``p`` (3,) for antenna pairs (..., 3):
-    the localizer's own residual Jacobian (``fusion.locate._residuals``)."""
-    from rfusion_jax.fusion.locate import _residuals
-
-    shape = tx.shape[:-1]
-    flat = lambda a: a.reshape(-1, 3)  # noqa: E731
-    zero = jnp.zeros(flat(tx).shape[0], jnp.float32)
-    _, jac = _residuals(jnp, p[None], flat(tx), flat(rx), zero)
-    return jac[0].reshape(shape + (3,))
 
 
 def planner_action(
@@ -109,8 +91,7 @@ def planner_action(
     cand = apply_action(cfg, d.tool_pos_m, jnp.arange(n_act), d.z_min_m, offsets, jnp)
     tx_c, rx_c = antenna_positions(cand, d.tool_yaw_rad, cfg.tool, jnp)
 
-    j = round_trip_jacobian(p, d.hist_tx_m, d.hist_rx_m) * d.hist_valid[:, None].astype(jnp.float32)
-    h = j.T @ j + EPS_H * jnp.eye(3)
+    h = range_information(p, d.hist_tx_m, d.hist_rx_m, d.hist_valid, EPS_H)
     s0 = float(cfg.rf.noise_sigma_m)
     jc = round_trip_jacobian(p, tx_c, rx_c)  # (A, 3)
     h_c = h[None] + jc[:, :, None] * jc[:, None, :]

@@ -44,16 +44,11 @@ def load_or_build_eval_bank(cfg: Any, out: Path, cell: Any) -> Any:
 
 
 def _policy_path(cfg: Any) -> str:
-    if cfg.eval.policy:
-        return cfg.eval.policy
-    shipped = Path(__file__).resolve().parents[2] / "policies" / SHIPPED_POLICY / "policy.npz"
-    if shipped.exists():  # the GPU-trained policy the committed report evaluates
-        return str(shipped)
-    raise FileNotFoundError(
-        f"eval.policy is empty and no shipped policy (policies/{SHIPPED_POLICY}/policy.npz) "
-        "exists: train a policy (`rfusion train --config configs/train/paper.yaml "
-        "train.out_dir=runs/paper`) and pass eval.policy=runs/paper"
-    )
+    """``eval.policy``, else the shipped policy the committed report evaluates; an actionable
+    error, before any work, when there is none (``policies.resolve_policy_file``)."""
+    from rfusion_jax.eval.policies import resolve_policy_file
+
+    return str(resolve_policy_file(cfg.eval.policy or f"policies/{SHIPPED_POLICY}"))
 
 
 def match_feature_layout(cfg: Any, policy_path: str) -> tuple[Any, str | None]:

@@ -188,24 +188,40 @@ def rf_dop(ant_m: Any, range_m: Any, valid: Any, x_u_m: Any, cap: float) -> tupl
     return sig, ok
 
 
-def range_information(p_m: Any, tx_m: Any, rx_m: Any, valid: Any, eps: float = DOP_EPS) -> Any:
-    """JᵀJ + εI (3, 3) of the valid round trips (T,) from antenna pairs ``tx_m``/``rx_m``
-    (T, 3) at the point ``p_m`` (3,): J the localizer's own residual Jacobian
-    (``fusion.locate._residuals``), so σ₀ · sqrt(trace((JᵀJ)⁻¹)) is the fit's predicted σ."""
+def round_trip_jacobian(p_m: Any, tx_m: Any, rx_m: Any) -> Any:
+    """∂(|p − tx| + |p − rx|)/∂p (..., 3) at one point ``p_m`` (3,) for antenna pairs
+    ``tx_m``/``rx_m`` (..., 3): the localizer's own residual Jacobian
+    (``fusion.locate._residuals``)."""
     from rfusion_jax.fusion.locate import _residuals
 
     xp = xp_of(p_m, tx_m, rx_m)
-    zero = xp.zeros((tx_m.shape[0],), dtype=xp.float32)
-    _, jac = _residuals(xp, f32(xp, p_m)[None, :], f32(xp, tx_m), f32(xp, rx_m), zero)
-    j = jac[0] * xp.astype(xp.asarray(valid, dtype=xp.bool), xp.float32)[:, None]
+    shape = tuple(tx_m.shape[:-1])
+    tx, rx = (xp.reshape(f32(xp, a), (-1, 3)) for a in (tx_m, rx_m))
+    zero = xp.zeros((tx.shape[0],), dtype=xp.float32)
+    _, jac = _residuals(xp, xp.reshape(f32(xp, p_m), (1, 3)), tx, rx, zero)
+    return xp.reshape(jac[0], shape + (3,))
+
+
+def range_information(p_m: Any, tx_m: Any, rx_m: Any, valid: Any, eps: float = DOP_EPS) -> Any:
+    """JᵀJ + εI (3, 3) of the valid round trips (T,) from antenna pairs ``tx_m``/``rx_m``
+    (T, 3) at the point ``p_m`` (3,), J from :func:`round_trip_jacobian`, so
+    σ₀ · sqrt(trace((JᵀJ)⁻¹)) is the fit's predicted σ."""
+    xp = xp_of(p_m, tx_m, rx_m)
+    j = round_trip_jacobian(p_m, tx_m, rx_m)
+    j = j * xp.astype(xp.asarray(valid, dtype=xp.bool), xp.float32)[:, None]
     return xp.matrix_transpose(j) @ j + eps * xp.eye(3, dtype=xp.float32)
+
+
+def trace_inv3(h: Any) -> Any:
+    """trace(h⁻¹) (...) of positive definite (..., 3, 3) matrices (the adjugate's trace)."""
+    xp = xp_of(h)
+    return trace_adj3(xp, h) / xp.maximum(det3(xp, h), 1e-30)
 
 
 def sigma_ratio(h: Any) -> Any:
     """sqrt(trace(h⁻¹)) (...) of positive definite (..., 3, 3): σ / σ₀."""
     xp = xp_of(h)
-    tr = trace_adj3(xp, h) / xp.maximum(det3(xp, h), 1e-30)
-    return xp.sqrt(xp.maximum(tr, 0.0))
+    return xp.sqrt(xp.maximum(trace_inv3(h), 0.0))
 
 
 def dop_map(
@@ -217,7 +233,6 @@ def dop_map(
     log2(σ / σ₀) / 6 over ``_DOP_CLIP``. The planner (``agents.teacher``) ranks moves by
     this σ plus λ · travel; the features' RF-DOP holds only the diagonal now."""
     from rfusion_jax.env.actions import clip_to_reach
-    from rfusion_jax.fusion.locate import _residuals
     from rfusion_jax.geometry import antenna_positions
 
     xp = xp_of(est_m, hist_tx_m, tool_m)
@@ -226,8 +241,7 @@ def dop_map(
     probe = f32(xp, tool_m)[None, :] + xp.asarray(valid_map_offsets(cfg))
     probe = clip_to_reach(cfg, probe, probe[:, 2], xp)
     tx_c, rx_c = antenna_positions(probe, f32(xp, yaw), cfg.tool, xp)
-    _, jc = _residuals(xp, p[None, :], tx_c, rx_c, xp.zeros((probe.shape[0],), dtype=xp.float32))
-    jc = jc[0]  # (K, 3)
+    jc = round_trip_jacobian(p, tx_c, rx_c)  # (K, 3)
     h_c = h[None] + jc[:, :, None] * jc[:, None, :]
     s = xp.concat([sigma_ratio(h_c), xp.reshape(sigma_ratio(h), (1,))])
     lo, hi = _DOP_CLIP
