@@ -56,7 +56,7 @@ def _f(
 PRE_FIELD_VALUES: dict[str, dict] = {
     "rf": {"polarization_legs": 1},
     "fusion": {"stop_min_valid": 0, "stop_max_sigma_m": 0.0},
-    "eval": {"relocalize_check": "oracle"},
+    "eval": {"relocalize_check": "oracle", "relocalize_bare": False},
     "world": {"mjx_convex_collision": "mjx"},
 }
 
@@ -799,7 +799,22 @@ class EvalConfig:
         0.0,
         1.0,
     )
-    max_relocalizations: int = _f(3, "range check: re-localizations per trial at most", 0, 100)
+    max_relocalizations: int = _f(
+        3, "re-localizations per trial at most (range check and bare-mask check together)", 0, 100
+    )
+    relocalize_bare: bool = _f(
+        True,
+        "re-localize instead of grasping when the depth image shows bare table in the whole "
+        "attention mask (grasping.bare_mask): the tag is on an item, so the estimate is wrong; "
+        "a single range from above the estimate cannot see a horizontal error",
+    )
+    bare_table_m: float = _f(
+        0.006,
+        "bare-mask check: the mask's highest surface at most this far above the table (m); "
+        "the thinnest item (the notebook) stands 16 mm, depth noise at 0.4 m is 0.2 mm",
+        0.0,
+        0.1,
+    )
     moved_tol_m: float = _f(
         0.02,
         "oracle check: a target whose tag moved more than this after a pick is re-localized (m)",

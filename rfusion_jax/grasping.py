@@ -30,12 +30,15 @@ from rfusion_jax.xp import xp_of
 class Grasp(NamedTuple):
     """The chosen grasp: ``pixel`` () int flat index into the image (valid iff ``mask_px`` >
     0), ``quality`` () in [0, 1], ``grasp_m`` (3,) its world point (the estimate when the mask
-    is empty), ``mask_px`` () pixels in the attention mask."""
+    is empty), ``mask_px`` () pixels in the attention mask, ``mask_top_m`` () the highest
+    surface z in the mask (-inf when it is empty): at the table's height, the mask sees bare
+    table, so the estimate cannot be on an item (:func:`bare_mask`)."""
 
     pixel: Any
     quality: Any
     grasp_m: Any
     mask_px: Any
+    mask_top_m: Any = -math.inf
 
 
 def finger_offset_px(cfg: Any) -> int:
@@ -107,7 +110,17 @@ def choose_grasp(cfg: Any, depth: Any, cam_pos: Any, cam_rot: Any, estimate_m: A
         quality=xp.where(any_px, q[i], 0.0),
         grasp_m=xp.where(any_px, pts[i], estimate_m),
         mask_px=xp.sum(xp.astype(in_mask, xp.int32)),
+        mask_top_m=xp.max(xp.where(in_mask, pts[:, 2], -math.inf)),
     )
+
+
+def bare_mask(cfg: Any, mask_top_m: Any) -> Any:
+    """Whether the attention mask sees nothing but table (...,) bool: its highest surface
+    stands at most ``eval.bare_table_m`` above ``world.table_height_m`` (or it is empty). The
+    tag is on an item, so an estimate over bare table is wrong: with ``eval.relocalize_bare``
+    the robot re-localizes instead of closing the gripper on the table."""
+    top = float(cfg.world.table_height_m) + float(cfg.eval.bare_table_m)
+    return mask_top_m <= top
 
 
 def fail_probability(quality: Any, cfg: Any) -> np.ndarray:
@@ -121,4 +134,11 @@ def fail_probability(quality: Any, cfg: Any) -> np.ndarray:
     )
 
 
-__all__ = ["Grasp", "finger_offset_px", "grasp_quality", "choose_grasp", "fail_probability"]
+__all__ = [
+    "Grasp",
+    "finger_offset_px",
+    "grasp_quality",
+    "choose_grasp",
+    "bare_mask",
+    "fail_probability",
+]

@@ -151,14 +151,20 @@ def test_grasp_respects_mask_and_ignores_segmentation(cfg, env, small_eval_bank)
     assert ok[:4].any()
     assert np.all(dr[:4][ok[:4]] < 0.1), dr
     assert dr[4] > cfg.eval.check_tol_m, dr
+    # the depth-only bare-mask check: an estimate at the tag sees its item above the table
+    from rfusion_jax.grasping import bare_mask
+
+    assert not bare_mask(cfg, real["mask_top_m"][:4]).any(), real["mask_top_m"]
+    assert np.all(real["mask_top_m"][:4] >= scenes.tag_pos_m[:4, 2] - 0.01)
 
 
 # ------------------------------------------------------------------------- abort rule
 
 
-def _scripted_grasp(script, check_off=None):
+def _scripted_grasp(script, check_off=None, top=None):
     """A grasp function that returns scripted slots (one row per round) with quality 1;
-    ``check_off``: per-round (B,) range-check disagreement (m), else no valid check."""
+    ``check_off``: per-round (B,) range-check disagreement (m), else no valid check; ``top``:
+    per-round (B,) highest surface in the mask (m), else 5 cm (an item under the mask)."""
     calls = {"n": 0}
 
     def fn(scenes, est, keys):
@@ -168,11 +174,13 @@ def _scripted_grasp(script, check_off=None):
         off = np.zeros(b)
         if check_off is not None:
             off = np.asarray(check_off[min(r, len(check_off) - 1)])
+        mask_top = np.full(b, 0.05) if top is None else np.asarray(top[min(r, len(top) - 1)])
         return {
             "slot": np.asarray(script[min(r, len(script) - 1)], np.int32),
             "quality": np.ones(b, np.float32),
             "grasp_m": np.asarray(est),
             "mask_px": np.full(b, 10),
+            "mask_top_m": mask_top,
             "view_m": np.asarray(est) + 0.3,
             "check_range_m": 0.6 + off,
             "check_valid": np.full(b, check_off is not None),
@@ -217,6 +225,50 @@ def test_range_check_relocalizes_before_a_reattempt(cfg, small_eval_bank, small_
     assert out["aborted"].tolist() == [True, True]
     # trial 1: round 0 grasps, rounds 1-2 re-localize, rounds 3-4 grasp → aborted after 3
     assert out["failed_grasps"].tolist() == [3, 3] and out["attempts"].tolist() == [3, 3]
+
+
+def test_bare_mask_relocalizes_from_the_first_attempt(cfg, small_eval_bank, small_cell):
+    """A depth image with nothing but table under the mask re-localizes instead of grasping,
+    the first attempt too (at most eval.max_relocalizations times, shared with the range check);
+    an item under the mask, or eval.relocalize_bare=false, grasps."""
+    from rfusion_jax.eval.retrieval import retrieve
+    from rfusion_jax.grasping import bare_mask
+
+    table = float(cfg.world.table_height_m)
+    assert bare_mask(cfg, np.array([table, table + 0.005, -np.inf])).all()
+    assert not bare_mask(cfg, np.array([table + 0.01, table + 0.05])).any()
+    bank = small_eval_bank.take(np.array([0, 1]))
+    tgt = bank.target.astype(np.int64)
+    top = [[table, table + 0.05]]  # trial 0: bare table every round; trial 1: an item
+    for on, relocs, attempts in ((True, [2, 0], [3, 3]), (False, [0, 0], [3, 3])):
+        c = load_config(
+            data=to_dict(cfg),
+            overrides=[
+                "eval.grasp_fail_min=0.0",
+                "eval.max_picks=8",
+                "eval.max_relocalizations=2",
+                f"eval.relocalize_bare={str(on).lower()}",
+            ],
+        )
+        calls = []
+
+        def reloc(live, view, need, calls=calls):
+            calls.append(need.copy())
+            return np.full((2, 3), 0.5, np.float32)
+
+        out = retrieve(
+            c,
+            small_cell,
+            _scripted_grasp([[-1, -1]], top=top),
+            bank,
+            tgt,
+            np.zeros((2, 3)),
+            0,
+            reloc,
+        )
+        assert out["relocalizations"].tolist() == relocs
+        assert [n.tolist() for n in calls] == [[True, False]] * relocs[0]
+        assert out["attempts"].tolist() == attempts and out["aborted"].all()
 
 
 def test_abort_after_three_empty_grasps_wrong_item_is_a_pick(cfg, small_eval_bank, small_cell):
@@ -346,6 +398,21 @@ def test_resume_fingerprint_keys_on_bank_contents_not_its_path(
         shutil.copy(f, copy.parent / f.name)
     c_moved = cfg.replace(eval=dataclasses.replace(cfg.eval, policy=str(copy)))
     assert fingerprint(c_moved, [str(copy)], small_eval_bank) == fp("a/bank.npz", small_eval_bank)
+
+
+def test_localization_runs_do_not_key_on_the_retrieval_settings(cfg, small_eval_bank, policy_file):
+    """A changed grasp model re-runs only the retrieval runs (eval.resume); a changed env or
+    fusion setting re-runs everything."""
+    from rfusion_jax.eval.cli import run_fingerprints
+
+    base = run_fingerprints(cfg, [policy_file], small_eval_bank)
+    grasp = load_config(data=to_dict(cfg), overrides=["eval.grasp_fail_max=0.4"])
+    g = run_fingerprints(grasp, [policy_file], small_eval_bank)
+    assert g["main"] == base["main"] and g["table1"] == base["table1"]
+    assert g["*"] != base["*"]
+    env = load_config(data=to_dict(cfg), overrides=["env.max_rotations=3"])
+    e = run_fingerprints(env, [policy_file], small_eval_bank)
+    assert e["main"] != base["main"] and e["*"] != base["*"]
 
 
 # ------------------------------------------------------------------------- end to end

@@ -68,6 +68,62 @@ def test_rfid_check_tells_a_tag_in_the_gripper_from_one_in_the_pile():
         assert not holds_target(pile, tool, est)
 
 
+def test_loop_relocalizes_when_the_mask_shows_bare_table(monkeypatch):
+    """The NumPy loop does what the evaluation does: a depth image with nothing but table under
+    the mask starts a new localization instead of a grasp (the first attempt too)."""
+    from rfusion_jax import config
+    from rfusion_jax.grasping import Grasp
+    from rfusion_jax.runtime import loop
+
+    cfg = config.load_config(overrides=["eval.max_relocalizations=2"])
+    table = float(cfg.world.table_height_m)
+    ests = iter([[0.6, 0.3, 0.0], [0.5, 0.0, 0.05], [0.5, 0.0, 0.05]])
+    monkeypatch.setattr(
+        loop,
+        "localize",
+        lambda *a: {"estimate_m": np.array(next(ests), np.float32), "z_min_m": 0.3},
+    )
+    monkeypatch.setattr(loop, "orient_and_measure", lambda cfg, robot: (_reading(True), 0))
+
+    # valid readings agree with the item at x = 0.5 (round trip 1.0 m from the origin)
+    def grasp(cfg, depth, cam_pos, cam_rot, est):  # bare table away from the item
+        top = table if est[0] > 0.55 else table + 0.05
+        return Grasp(0, 1.0, np.asarray(est, np.float32), 10, top)
+
+    monkeypatch.setattr(loop, "choose_grasp", grasp)
+    monkeypatch.setattr(loop, "holds_target", lambda *a: True)
+
+    class Arm:
+        picks = 0
+
+        def pose(self):
+            return np.array([0.5, 0.0, 0.4], np.float32), 0.0
+
+        def move_to(self, pos, yaw):
+            pass
+
+        def depth(self):
+            return np.zeros((int(cfg.camera.height), int(cfg.camera.width)), np.float32)
+
+        def pick(self, g, lift):
+            Arm.picks += 1
+            return bool(g.mask_top_m > table + 0.01)
+
+        def set_aside(self):
+            pass
+
+    events = []
+    out = loop.retrieve(cfg, None, Arm(), log=events.append)
+    assert out["outcome"] == "success" and out["relocalizations"] == 1
+    assert Arm.picks == 1 and out["failed_grasps"] == 0
+    assert [e["event"] for e in events] == ["relocalize", "grasp", "rfid_check"]
+    off = config.load_config(overrides=["eval.relocalize_bare=false"])
+    ests = iter([[0.6, 0.3, 0.0]])
+    monkeypatch.setattr(loop, "orient_and_measure", lambda cfg, robot: (_reading(False), 0))
+    out = loop.retrieve(off, None, Arm(), log=lambda e: None)
+    assert out["outcome"] == "aborted" and out["relocalizations"] == 0
+
+
 @pytest.fixture(scope="module")
 def paper_twin_parts():
     from rfusion_jax.config import load_config

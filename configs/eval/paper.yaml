@@ -36,5 +36,7 @@ eval:
   relocalize_check: range         # §5: a new range at the grasp view before each re-attempt;
   check_tol_m: 0.06               # re-localize when it disagrees with the estimate by > 6 cm
   max_relocalizations: 3          # (the ring tolerance), at most 3 times per trial
+  relocalize_bare: true           # also re-localize when depth shows bare table under the whole
+  bare_table_m: 0.006             # mask (its top <= table + 6 mm): the tag is on an item
   moved_tol_m: 0.02               # relocalize_check: oracle: true tag moved more than this
   experiments: [fig8, fig9, fig10, fig11, fig12, fig13, fig14, table1, table2]

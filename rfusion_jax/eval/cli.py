@@ -357,10 +357,33 @@ def rotation_note(cfg: Any, suite: dict) -> str:
     return text
 
 
-def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
-    """Hash of everything a run's results depend on: the config (less report-only keys and
-    the bank's and policies' paths), the policy files' bytes and the evaluation bank's arrays
-    (so a bank or policy moved, or a bank rebuilt identically, still matches its cached runs)."""
+# eval keys only the retrieval (grasp, pick, re-localize) reads: the localization runs' cache
+# does not key on them, so a changed grasp model re-runs only the retrieval runs
+RETRIEVAL_KEYS = (
+    "mask_radius_m",
+    "finger_half_open_m",
+    "grasp_clearance_m",
+    "grasp_flat_m",
+    "grasp_fail_min",
+    "grasp_fail_max",
+    "grasp_fail_power",
+    "abort_after",
+    "max_picks",
+    "relocalize_check",
+    "check_tol_m",
+    "max_relocalizations",
+    "moved_tol_m",
+    "relocalize_bare",
+    "bare_table_m",
+)
+LOCALIZATION_RUNS = ("main", "fixed13", "table1")
+
+
+def fingerprint(cfg: Any, policy_paths: list, bank: Any = None, drop: tuple = ()) -> str:
+    """Hash of everything a run's results depend on: the config (less report-only keys, the
+    bank's and policies' paths and the eval keys ``drop``), the policy files' bytes and the
+    evaluation bank's arrays (so a bank or policy moved, or a bank rebuilt identically, still
+    matches its cached runs)."""
     import dataclasses
     import hashlib
     import json
@@ -370,6 +393,8 @@ def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
     d = cfg.to_dict()
     for k in ("out_dir", "experiments", "replot", "resume", "bank", "policy", "policy_rf_only"):
         d["eval"].pop(k, None)
+    for k in drop:
+        d["eval"].pop(k, None)
     h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
     for p in policy_paths:
         h.update(resolve_policy_file(p).read_bytes())
@@ -377,6 +402,13 @@ def fingerprint(cfg: Any, policy_paths: list, bank: Any = None) -> str:
         for f in dataclasses.fields(bank):
             h.update(np.ascontiguousarray(getattr(bank, f.name)).tobytes())
     return h.hexdigest()
+
+
+def run_fingerprints(cfg: Any, policy_paths: list, bank: Any = None) -> dict:
+    """{run name: fingerprint} for ``run_suite``'s cache: the localization runs leave out
+    :data:`RETRIEVAL_KEYS`; ``"*"`` (every other run) keys on the whole config."""
+    loc = fingerprint(cfg, policy_paths, bank, RETRIEVAL_KEYS)
+    return {"*": fingerprint(cfg, policy_paths, bank), **{r: loc for r in LOCALIZATION_RUNS}}
 
 
 def replot(cfg: Any, out: Path) -> int:
@@ -476,7 +508,7 @@ def main(cfg: Any, args: Any) -> int:
         notes,
     )
     paths = [policy_path] + ([ec.policy_rf_only] if ec.policy_rf_only else [])
-    fp = fingerprint(cfg, paths, bank)
+    fp = run_fingerprints(cfg, paths, bank)
     suite = run_suite(ctx, tuple(ec.experiments), out if ec.resume else None, fp)
     t = tables(suite, cfg)
     ch = checks(t)

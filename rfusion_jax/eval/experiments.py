@@ -488,14 +488,16 @@ def run_ceiling(ctx: Context) -> dict:
 
 
 def run_suite(
-    ctx: Context, experiments: tuple, cache_dir: Any = None, fingerprint: str = ""
+    ctx: Context, experiments: tuple, cache_dir: Any = None, fingerprint: str | dict = ""
 ) -> dict:
     """Run what ``experiments`` need; returns {run name: per-trial arrays} and wall times.
 
     ``cache_dir``: each finished run is saved there as ``run-NAME.npz`` (+ ``.json`` with
     ``fingerprint`` and its wall time) and reused by a later call with the same fingerprint,
     so a long suite can span several shorter calls (``eval.resume``), also on other machines:
-    each run keeps the device and commit it ran on (``device``, ``commit``: {run name: ...})."""
+    each run keeps the device and commit it ran on (``device``, ``commit``: {run name: ...}).
+    ``fingerprint`` may be {run name: fingerprint} with ``"*"`` for the rest
+    (``eval.cli.run_fingerprints``: localization runs do not key on the retrieval settings)."""
     import json
     from pathlib import Path
 
@@ -508,12 +510,17 @@ def run_suite(
     where: dict = {}
     made: dict = {}
 
+    def fp_of(name: str) -> str:
+        if isinstance(fingerprint, dict):
+            return str(fingerprint.get(name, fingerprint.get("*", "")))
+        return fingerprint
+
     def timed(name, fn):
         if cache_dir is not None:
             npz, man = Path(cache_dir) / f"run-{name}.npz", Path(cache_dir) / f"run-{name}.json"
             if npz.exists() and man.exists():
                 doc = json.loads(man.read_text())
-                if doc.get("fingerprint") == fingerprint:
+                if doc.get("fingerprint") == fp_of(name):
                     raw[name] = load_raw(npz)[name]
                     wall[name] = float(doc.get("wall_s", 0.0))
                     where[name] = str(doc.get("device", "unknown"))
@@ -526,7 +533,7 @@ def run_suite(
         if cache_dir is not None:
             save_raw(npz, {"raw": {name: raw[name]}})
             doc = {
-                "fingerprint": fingerprint,
+                "fingerprint": fp_of(name),
                 "wall_s": wall[name],
                 "device": where[name],
                 "commit": made[name],

@@ -31,6 +31,7 @@ def make_grasp(env: Any) -> Any:
     """Jitted ``grasp(scenes (B,), estimate_m (B, 3), keys (B,)) -> dict`` of (B, ...) arrays:
     ``slot`` int32 (what the chosen grasp closes on, -1 nothing), ``quality`` in [0, 1],
     ``grasp_m`` (3,) world point of the grasp, ``mask_px`` pixels in the attention mask,
+    ``mask_top_m`` its highest surface z (-inf when empty; ``grasping.bare_mask``),
     ``view_m`` (3,) tool position of the grasp view, and the view's RF measurement:
     ``check_range_m`` (round trip), ``check_valid``, ``check_expected_m`` (the round trip the
     estimate predicts from the same antennas)."""
@@ -58,6 +59,7 @@ def make_grasp(env: Any) -> Any:
             "quality": g.quality,
             "grasp_m": g.grasp_m,
             "mask_px": g.mask_px,
+            "mask_top_m": g.mask_top_m,
             "view_m": view,
             "check_range_m": rng,
             "check_valid": valid,

@@ -21,6 +21,12 @@ Re-localization (§5 "Recovering from errors"), per ``eval.relocalize_check``:
 * ``oracle``: after a wrong-item pick, re-localize when the true tag moved more than
   ``eval.moved_tol_m`` (what the simulation knows; the behaviour before the range check).
 
+With ``eval.relocalize_bare``, any attempt (the first too) whose depth image shows bare table
+in the whole attention mask (:func:`rfusion_jax.grasping.bare_mask`) re-localizes instead of
+closing the gripper on the table: the tag is on an item, so that estimate is wrong, and a range
+taken from above the estimate cannot see a horizontal error (it changes the round trip by only
+≈ d²/h). Both checks share ``eval.max_relocalizations``; once it is spent the trial grasps.
+
 Picks are counted as §8.3 and §9.3 do: only grasps that held *an* item (wrong or target)
 count; failed grasps are counted apart. A trial still running after ``eval.max_picks``
 attempts counts as failed (not aborted). ``last_empty_type`` is the object type the trial's
@@ -38,7 +44,7 @@ import numpy as np
 
 from rfusion_jax.eval.grasp import run_grasp
 from rfusion_jax.eval.policies import gather_scenes
-from rfusion_jax.grasping import fail_probability
+from rfusion_jax.grasping import bare_mask, fail_probability
 from rfusion_jax.world.bank import PileBank, bank_tag_pose, declutter
 from rfusion_jax.world.build import resolve_backend
 
@@ -142,15 +148,18 @@ def retrieve(
         g = run_grasp(grasp_fn, scenes, est, jax.random.split(keys[r], b))
         holds = (g["slot"] >= 0) & (rng.uniform(size=b) >= fail_probability(g["quality"], cfg))
         act = ~done
+        need = np.zeros(b, bool)
         if by_range and r > 0:  # the new distance measurement before re-attempting (§5)
             off = np.abs(g["check_range_m"] - g["check_expected_m"]) > float(ec.check_tol_m)
-            need = act & g["check_valid"].astype(bool) & off
-            need &= reloc < int(ec.max_relocalizations)
-            if need.any():
-                new = relocalize(live, g["view_m"], need)
-                est = np.where(need[:, None], new, est).astype(np.float32)
-                reloc += need
-                act = act & ~need  # this round went to re-localizing; grasp next round
+            need |= g["check_valid"].astype(bool) & off
+        if bool(ec.relocalize_bare):  # the depth image: nothing but table under the mask
+            need |= bare_mask(cfg, g["mask_top_m"])
+        need &= act & (reloc < int(ec.max_relocalizations))
+        if need.any():
+            new = relocalize(live, g["view_m"], need)
+            est = np.where(need[:, None], new, est).astype(np.float32)
+            reloc += need
+            act = act & ~need  # this round went to re-localizing; grasp next round
         got_t = act & holds & (g["slot"] == target)
         got_w = act & holds & (g["slot"] != target)
         none = act & ~holds

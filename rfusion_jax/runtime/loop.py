@@ -15,7 +15,9 @@ the env reads from the simulator, the loop measures:
   target is held when the round trip is closer to the one a tag between the fingers would give
   than to the one of a tag at the estimate;
 * **re-localization** (§5): before a re-attempt, a valid range that disagrees with the
-  estimate's by more than ``eval.check_tol_m`` starts a new localization from that view.
+  estimate's by more than ``eval.check_tol_m`` starts a new localization from that view; so
+  does (``eval.relocalize_bare``, any attempt) a depth image that shows bare table in the
+  whole attention mask (:func:`rfusion_jax.grasping.bare_mask`), as the evaluation does.
 
 No JAX import.
 """
@@ -39,7 +41,7 @@ from rfusion_jax.env.core import (
     wrap_angle,
 )
 from rfusion_jax.geometry import camera_pose, over_workspace
-from rfusion_jax.grasping import choose_grasp
+from rfusion_jax.grasping import bare_mask, choose_grasp
 from rfusion_jax.runtime.backends import FINGERTIP_M
 from rfusion_jax.sensors.rf import Measurement, round_trip_m
 
@@ -189,6 +191,13 @@ def retrieve(cfg: Any, policy: Any, robot: Any, seed: int = 0, log: Log = _no_lo
                     continue
         cam_pos, cam_rot = camera_pose(view, np.float32(yaw), cfg.tool, np)
         grasp = choose_grasp(cfg, robot.depth(), cam_pos, cam_rot, est)
+        if bool(ec.relocalize_bare) and bool(bare_mask(cfg, grasp.mask_top_m)):
+            if reloc < int(ec.max_relocalizations):
+                reloc += 1
+                log({"event": "relocalize", "bare_mask_top_m": float(grasp.mask_top_m)})
+                locs.append(localize(cfg, policy, robot, rng, log))
+                est, z_min = locs[-1]["estimate_m"], locs[-1]["z_min_m"]
+                continue
         lift = np.array([view[0], view[1], lo_z], np.float32)
         held = robot.pick(grasp, lift)
         log({"event": "grasp", "grasp_m": grasp.grasp_m, "quality": grasp.quality, "held": held})
