@@ -12,7 +12,9 @@ segmentation, and no pretrained GG-CNN is available here):
 
 The attention mask (§6.3) keeps the pixels whose world point lies within ``eval.
 mask_radius_m`` (a radius, DESIGN) of the estimate in x-y; the best-quality pixel in the mask
-is the grasp. No JAX import here.
+is the grasp. Ties go to the higher surface (:data:`TIE_PER_M`): when no pixel scores (the top
+of a slab wider than the fingers next to bare table), the gripper tries the item, not the
+table. No JAX import here.
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ import numpy as np
 from rfusion_jax import fusion
 from rfusion_jax.geometry import intrinsics_of
 from rfusion_jax.xp import xp_of
+
+# added to a pixel's quality per metre of its height above the table, to break ties only: a
+# 0.3 m pile adds 3e-5, far below any quality difference that matters
+TIE_PER_M = 1e-4
 
 
 class Grasp(NamedTuple):
@@ -103,7 +109,8 @@ def choose_grasp(cfg: Any, depth: Any, cam_pos: Any, cam_rot: Any, estimate_m: A
     in_mask = ok & (
         xp.sum((pts[:, :2] - estimate_m[:2]) ** 2, axis=-1) <= float(ec.mask_radius_m) ** 2
     )
-    i = xp.argmax(xp.where(in_mask, q, -1.0))
+    lift = xp.clip(pts[:, 2] - float(cfg.world.table_height_m), 0.0, 1.0)
+    i = xp.argmax(xp.where(in_mask, q + TIE_PER_M * lift, -1.0))
     any_px = xp.any(in_mask)
     return Grasp(
         pixel=i,
@@ -135,6 +142,7 @@ def fail_probability(quality: Any, cfg: Any) -> np.ndarray:
 
 
 __all__ = [
+    "TIE_PER_M",
     "Grasp",
     "finger_offset_px",
     "grasp_quality",

@@ -114,6 +114,37 @@ def test_grasp_quality_prefers_a_raised_flat_top():
     assert np.all(q_missing == 0.0)
 
 
+def test_grasp_tries_the_item_not_the_table_when_no_pixel_scores(cfg):
+    """A slab wider than the fingers fills half the mask, bare table the rest: no pixel has
+    clearance, and the grasp goes to the slab's top (the higher surface), not the table."""
+    from rfusion_jax import fusion
+    from rfusion_jax.geometry import camera_pose
+    from rfusion_jax.grasping import bare_mask, choose_grasp
+
+    table = float(cfg.world.table_height_m)
+    view = np.array([0.55, 0.0, table + 0.35], np.float32)
+    cam_pos, cam_rot = camera_pose(view, np.float32(0.0), cfg.tool, np)
+    h, w = int(cfg.camera.height), int(cfg.camera.width)
+    flat = np.full((h, w), 1.0, np.float32)
+    pts, _ = fusion.backproject(flat, cam_pos, cam_rot, cfg)
+    down = cam_rot @ np.array([0.0, 0.0, 1.0])
+    assert down[2] < -0.99  # the grasp view looks straight down
+    d_table = float(cam_pos[2] - table) / float(cam_pos[2] - pts[0, 2])  # depth to the table
+    depth = np.full((h, w), d_table, np.float32)
+    est = np.array([view[0], view[1], table], np.float32)
+    pts, _ = fusion.backproject(depth, cam_pos, cam_rot, cfg)
+    np.testing.assert_allclose(pts[:, 2], table, atol=1e-4)
+    for side in (1.0, -1.0):  # the slab on either side of the estimate (+x or -x half)
+        slab = (side * (pts[:, 0] - est[0]) > 0.0).reshape(h, w)
+        d = np.where(slab, d_table - 0.016, d_table).astype(np.float32)
+        g = choose_grasp(cfg, d, cam_pos, cam_rot, est)
+        gp = np.asarray(g.grasp_m)
+        assert gp[2] > table + 0.01 and side * (gp[0] - est[0]) > 0, gp
+        assert float(g.quality) == 0.0 and not bare_mask(cfg, g.mask_top_m)
+    g = choose_grasp(cfg, depth, cam_pos, cam_rot, est)
+    assert bare_mask(cfg, g.mask_top_m) and int(g.mask_px) > 0
+
+
 def test_grasp_respects_mask_and_ignores_segmentation(cfg, env, small_eval_bank):
     """The chosen grasp lies inside the mask; relabelling segmentation changes only which slot
     is picked, never the grasp (the choice uses depth only)."""
