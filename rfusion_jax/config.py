@@ -56,7 +56,11 @@ def _f(
 PRE_FIELD_VALUES: dict[str, dict] = {
     "rf": {"polarization_legs": 1},
     "fusion": {"stop_min_valid": 0, "stop_max_sigma_m": 0.0},
-    "eval": {"relocalize_check": "oracle", "relocalize_bare": False},
+    "eval": {
+        "relocalize_check": "oracle",
+        "relocalize_bare": False,
+        "grasp_noise_floor_m": 0.0,
+    },
     "world": {"mjx_convex_collision": "mjx"},
 }
 
@@ -773,6 +777,14 @@ class EvalConfig:
     )
     grasp_flat_m: float = _f(
         0.02, "grasp quality: 3x3 height range that scores 1/e (m)", 0.001, 0.5
+    )
+    grasp_noise_floor_m: float = _f(
+        0.001,
+        "grasp quality: clearance counts above this (m); under it is depth noise (the D415 "
+        "model's σ is 0.15-0.3 mm at grasp-view range), which made bare table outscore the "
+        "flat top of an item wider than the fingers",
+        0.0,
+        0.05,
     )
     # calibrated (DESIGN): retrieval from a paper-like estimate (true tag + 1.1 cm) over 100
     # §7 scenes of the five types aborts 3% of trials (paper: 2 of 50); 0.1/0.5 aborted 15%

@@ -5,8 +5,9 @@ Every pixel gets an analytic quality computed from **depth only** (a real camera
 segmentation, and no pretrained GG-CNN is available here):
 
 * *clearance*: the pixel's surface stands above the surface under both fingers (±``eval.
-  finger_half_open_m`` across the pixel, at four closing angles; the best angle wins), scaled
-  by ``eval.grasp_clearance_m`` and clipped to 1 — something the fingers can close around;
+  finger_half_open_m`` across the pixel, at four closing angles; the best angle wins), by more
+  than ``eval.grasp_noise_floor_m`` (depth noise), scaled by ``eval.grasp_clearance_m`` and
+  clipped to 1 — something the fingers can close around;
 * *flatness*: exp(−(height range of the 3 × 3 neighbourhood) / ``eval.grasp_flat_m``) — a
   suction-free parallel gripper wants a locally smooth top, not an edge.
 
@@ -64,10 +65,16 @@ def _shift(xp: Any, a: Any, di: int, dj: int) -> Any:
 
 
 def grasp_quality(
-    height_m: Any, valid: Any, offset_px: int, clearance_m: float, flat_m: float
+    height_m: Any,
+    valid: Any,
+    offset_px: int,
+    clearance_m: float,
+    flat_m: float,
+    floor_m: float = 0.0,
 ) -> Any:
     """Depth-only grasp quality (H, W) in [0, 1] from a height image (H, W) m (world z of
-    each pixel's surface point) and its valid mask (H, W); missing pixels score 0."""
+    each pixel's surface point) and its valid mask (H, W); missing pixels score 0. Clearance
+    counts from ``floor_m`` up: less is depth noise (bare table would otherwise score)."""
     xp = xp_of(height_m, valid)
     z = xp.where(valid, height_m, 0.0)
     o, od = offset_px, max(1, int(round(offset_px / math.sqrt(2.0))))
@@ -76,7 +83,7 @@ def grasp_quality(
         zp, zm = _shift(xp, z, di, dj), _shift(xp, z, -di, -dj)
         vp, vm = _shift(xp, valid, di, dj), _shift(xp, valid, -di, -dj)
         side = xp.maximum(xp.where(vp, zp, z), xp.where(vm, zm, z))
-        clear = xp.clip((z - side) / clearance_m, 0.0, 1.0) * (vp & vm)
+        clear = xp.clip((z - side - floor_m) / clearance_m, 0.0, 1.0) * (vp & vm)
         best = xp.maximum(best, clear)
     nb = xp.stack(
         [
@@ -103,6 +110,7 @@ def choose_grasp(cfg: Any, depth: Any, cam_pos: Any, cam_rot: Any, estimate_m: A
             finger_offset_px(cfg),
             float(ec.grasp_clearance_m),
             float(ec.grasp_flat_m),
+            float(ec.grasp_noise_floor_m),
         ),
         (-1,),
     )

@@ -115,8 +115,9 @@ def test_grasp_quality_prefers_a_raised_flat_top():
 
 
 def test_grasp_tries_the_item_not_the_table_when_no_pixel_scores(cfg):
-    """A slab wider than the fingers fills half the mask, bare table the rest: no pixel has
-    clearance, and the grasp goes to the slab's top (the higher surface), not the table."""
+    """A slab wider than the fingers fills half the mask, bare table the rest, both under the
+    camera's depth noise: no pixel has clearance above the noise floor, and the grasp goes to
+    the slab's top (the higher surface), not the table."""
     from rfusion_jax import fusion
     from rfusion_jax.geometry import camera_pose
     from rfusion_jax.grasping import bare_mask, choose_grasp
@@ -134,9 +135,13 @@ def test_grasp_tries_the_item_not_the_table_when_no_pixel_scores(cfg):
     est = np.array([view[0], view[1], table], np.float32)
     pts, _ = fusion.backproject(depth, cam_pos, cam_rot, cfg)
     np.testing.assert_allclose(pts[:, 2], table, atol=1e-4)
-    for side in (1.0, -1.0):  # the slab on either side of the estimate (+x or -x half)
+    rng = np.random.default_rng(0)
+    for side in (1.0, -1.0, 1.0, -1.0):  # the slab on either side of the estimate
         slab = (side * (pts[:, 0] - est[0]) > 0.0).reshape(h, w)
-        d = np.where(slab, d_table - 0.016, d_table).astype(np.float32)
+        d = np.where(slab, d_table - 0.016, d_table)
+        d = (d + rng.normal(size=d.shape) * float(cfg.camera.noise_z2_coef) * d**2).astype(
+            np.float32
+        )
         g = choose_grasp(cfg, d, cam_pos, cam_rot, est)
         gp = np.asarray(g.grasp_m)
         assert gp[2] > table + 0.01 and side * (gp[0] - est[0]) > 0, gp

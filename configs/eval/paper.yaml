@@ -27,6 +27,7 @@ eval:
   finger_half_open_m: 0.04        # grasp quality: Robotiq 2F-85 fingers ±4 cm
   grasp_clearance_m: 0.02         # grasp quality: 2 cm clearance under the fingers scores 1
   grasp_flat_m: 0.02              # grasp quality: 3x3 height range scoring 1/e
+  grasp_noise_floor_m: 0.001      # grasp quality: clearance under 1 mm is depth noise
   grasp_fail_min: 0.05            # grasp holds nothing: chance at quality 1 ... and at
   grasp_fail_max: 0.3             # quality 0; calibrated: from true tag + 1.1 cm, 100 §7
                                   # scenes abort 3% (paper 2/50); 0.1/0.5 aborted 15%

@@ -364,6 +364,7 @@ RETRIEVAL_KEYS = (
     "finger_half_open_m",
     "grasp_clearance_m",
     "grasp_flat_m",
+    "grasp_noise_floor_m",
     "grasp_fail_min",
     "grasp_fail_max",
     "grasp_fail_power",
