@@ -192,6 +192,14 @@ def test_twin_has_the_ur5e_reach_moves_stop_at_the_limit_grasps_beyond_hold_noth
     assert not tw.pick(Grasp(0, 1.0, out, 1), far)
     assert tw.unreachable_grasps == 1 and tw.held is None
     np.testing.assert_allclose(tw.pose()[0], before)
+    # a pick's lift can stop at the reach limit below the tool box; the RFID check's wrist
+    # turns there are allowed, a move to another point below the box is not
+    low = np.array([0.874, -0.251, z0 + 0.231], np.float32)
+    tw.pos = low.copy()
+    tw.move_to(low, 0.5)
+    assert tw.pose()[1] == 0.5
+    with pytest.raises(ValueError, match="outside the reachable box"):
+        tw.move_to(low - np.array([0.0, 0.0, 0.01], np.float32), 0.5)
 
 
 def test_run_cli_on_the_twin_localizes_retrieves_and_imports_no_jax(tmp_path):

@@ -81,7 +81,9 @@ class Twin:
     def move_to(self, pos_m: Any, yaw_rad: float) -> None:
         pos = np.asarray(pos_m, np.float32)
         lo, hi = tool_box(self.cfg)
-        if np.any(pos < lo - 1e-4) or np.any(pos > hi + 1e-4):
+        turn = bool(np.all(np.abs(pos - self.pos) <= 1e-6))  # a wrist turn where the tool is:
+        # allowed below the box too (after a pick whose lift stopped at the reach limit)
+        if not turn and (np.any(pos < lo - 1e-4) or np.any(pos > hi + 1e-4)):
             raise ValueError(f"tool target {pos.round(3).tolist()} is outside the reachable box")
         if self.reach == "ur5e":  # the real arm's rule (backends/ur5e.py): stop at the limit
             lim, clipped = limit_to_reach(pos, float(yaw_rad), self.pos, self.base_m)
