@@ -787,7 +787,8 @@ class EvalConfig:
         0.05,
     )
     # calibrated (DESIGN): retrieval from a paper-like estimate (true tag + 1.1 cm) over 100
-    # §7 scenes of the five types aborts 3% of trials (paper: 2 of 50); 0.1/0.5 aborted 15%
+    # §7 scenes of the five types aborts 3% of trials (paper: 2 of 50); 0.1/0.5 aborted 15%;
+    # with grasp_noise_floor_m, reports/paper's 5000 such trials abort 2.7% (1.4 of 50)
     grasp_fail_min: float = _f(0.05, "chance a grasp of quality 1 holds nothing", 0.0, 1.0)
     grasp_fail_max: float = _f(0.3, "chance a grasp of quality 0 holds nothing", 0.0, 1.0)
     grasp_fail_power: float = _f(

@@ -602,3 +602,39 @@ def test_travel_note_names_distinct_points_and_the_papers_own_ratio():
     assert "median of 10 vantage points (7 distinct)" in note
     assert "make 0.511×" in note  # 1.18 / 2.31 m, from paper_results.json
     assert explain({}, [{"check": "median travel RFusion / array", "pass": True}], suite) == []
+
+
+def test_the_committed_paper_report_is_consistent_and_complete():
+    """reports/paper (what users read first): its summary.json holds the issue's headline keys,
+    at >= 1000 trials per cell, and equals what report.summary makes from its own tables.json;
+    its per-scenario success counts add up to its per-trial results."""
+    from rfusion_jax.eval.report import load_raw, summary
+    from rfusion_jax.world.sampling import SCENARIOS
+
+    rep = Path(__file__).resolve().parents[1] / "reports" / "paper"
+    s = json.loads((rep / "summary.json").read_text())
+    t = json.loads((rep / "tables.json").read_text())
+    meta = json.loads((rep / "meta.json").read_text())["meta"]
+    for k in (
+        "travel_ratio_vs_array",
+        "median_error_cm",
+        "p90_error_cm_x",
+        "p90_error_cm_y",
+        "p90_error_cm_z",
+        "success_rate_min_scenario",
+        "ablation_travel_m",
+        "trials_per_cell",
+        "device",
+        "commit",
+    ):
+        assert k in s, k
+    assert s["trials_per_cell"] >= 1000
+    assert set(s["ablation_travel_m"]) >= {"no_rl_vision", "rl_no_vision"}
+    assert summary(t, meta) == s
+    raw = load_raw(rep / "results.npz")
+    ret, main = raw["retrieval"], raw["main"]["rfusion"]
+    for name, row in t["table2"].items():
+        sel = np.asarray(main["scenario_id"]) == SCENARIOS.index(name)
+        assert row["n"] == sel.sum() >= 1000
+        assert row["success"] == int(np.asarray(ret["success"])[sel].sum())
+        assert row["aborted"] == int(np.asarray(ret["aborted"])[sel].sum())

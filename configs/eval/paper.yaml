@@ -30,7 +30,8 @@ eval:
   grasp_noise_floor_m: 0.001      # grasp quality: clearance under 1 mm is depth noise
   grasp_fail_min: 0.05            # grasp holds nothing: chance at quality 1 ... and at
   grasp_fail_max: 0.3             # quality 0; calibrated: from true tag + 1.1 cm, 100 §7
-                                  # scenes abort 3% (paper 2/50); 0.1/0.5 aborted 15%
+                                  # scenes abort 3% (paper 2/50); 0.1/0.5 aborted 15%;
+                                  # reports/paper's 5000 ceiling trials: 2.7%
   grasp_fail_power: 1.0
   abort_after: 3                  # §9.5: abort after 3 consecutive grasps holding nothing
   max_picks: 15                   # attempts before a trial counts as failed

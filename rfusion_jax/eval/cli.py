@@ -284,6 +284,21 @@ def _ceiling_note(t: dict) -> str:
     if not cs:
         return ""
     worst = min(cs, key=lambda k: cs[k]["rate"])
+    ours = t.get("table2", {})
+    gap = ""
+    both = [k for k in cs if k in ours]
+    if both:
+        d = {k: cs[k]["rate"] - ours[k]["rate"] for k in both}
+        big = max(d, key=d.get)
+        se = max(np.sqrt(v["rate"] * (1 - v["rate"]) / max(v["n"], 1)) for v in cs.values())
+        gap = (
+            f" RFusion's own estimates come within {max(d[big], 0.0):.1%} of it in every "
+            f"scenario (largest gap: {big}; at or above it in "
+            f"{sum(v <= 0 for v in d.values())} of {len(d)}; one ceiling rate's standard "
+            f"error is up to {se:.1%}): what fails is the grasp, not the localization."
+            if d[big] <= 3 * se
+            else f" RFusion's own estimates fall {d[big]:.1%} below it in {big}."
+        )
     return (
         f" From the true tag + {ceil['error_cm']:g} cm (the ceiling columns) the same trials "
         f"succeed in {min(v['rate'] for v in cs.values()):.1%}–"
@@ -292,7 +307,7 @@ def _ceiling_note(t: dict) -> str:
         f"{cs[worst]['failed_grasps_mean']:.2f} empty grasps per trial): the grasp-failure "
         "model is calibrated so that about 2 of 50 paper-like trials abort (the project's "
         "reading of §9.5; the paper had 48 of 50), and a scenario whose covering items grasp "
-        "poorly stays below that from any estimate. The model is not tuned down to pass."
+        "poorly stays below that from any estimate. The model is not tuned down to pass." + gap
     )
 
 
