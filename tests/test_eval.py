@@ -454,6 +454,27 @@ def test_localization_runs_do_not_key_on_the_retrieval_settings(cfg, small_eval_
 # ------------------------------------------------------------------------- end to end
 
 
+# the summary.json keys
+HEADLINE_KEYS = (
+    "travel_ratio_vs_array",
+    "median_error_cm",
+    "p90_error_cm_x",
+    "p90_error_cm_y",
+    "p90_error_cm_z",
+    "success_rate_min_scenario",
+    "ablation_travel_m",
+    "trials_per_cell",
+    "device",
+    "commit",
+)
+
+
+def assert_headline_keys(s: dict) -> None:
+    missing = [k for k in HEADLINE_KEYS if k not in s]
+    assert not missing, missing
+    assert set(s["ablation_travel_m"]) >= {"no_rl_vision", "rl_no_vision"}
+
+
 def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_file, tmp_path):
     from rfusion_jax.eval.cli import main
     from rfusion_jax.world.bank import save_bank
@@ -502,20 +523,7 @@ def test_small_eval_writes_every_table_and_plot(cfg, small_eval_bank, policy_fil
     ):
         assert (out / f"{png}.png").stat().st_size > 1000, png
     s = json.loads((out / "summary.json").read_text())
-    for k in (
-        "travel_ratio_vs_array",
-        "median_error_cm",
-        "p90_error_cm_x",
-        "p90_error_cm_y",
-        "p90_error_cm_z",
-        "success_rate_min_scenario",
-        "ablation_travel_m",
-        "trials_per_cell",
-        "device",
-        "commit",
-    ):
-        assert k in s, k
-    assert set(s["ablation_travel_m"]) >= {"no_rl_vision", "rl_no_vision"}
+    assert_headline_keys(s)
     with np.load(out / "results.npz") as z:
         names = set(z.files)
         travel = z["main/array/travel_m"]
@@ -615,21 +623,8 @@ def test_the_committed_paper_report_is_consistent_and_complete():
     s = json.loads((rep / "summary.json").read_text())
     t = json.loads((rep / "tables.json").read_text())
     meta = json.loads((rep / "meta.json").read_text())["meta"]
-    for k in (
-        "travel_ratio_vs_array",
-        "median_error_cm",
-        "p90_error_cm_x",
-        "p90_error_cm_y",
-        "p90_error_cm_z",
-        "success_rate_min_scenario",
-        "ablation_travel_m",
-        "trials_per_cell",
-        "device",
-        "commit",
-    ):
-        assert k in s, k
+    assert_headline_keys(s)
     assert s["trials_per_cell"] >= 1000
-    assert set(s["ablation_travel_m"]) >= {"no_rl_vision", "rl_no_vision"}
     assert summary(t, meta) == s
     raw = load_raw(rep / "results.npz")
     ret, main = raw["retrieval"], raw["main"]["rfusion"]
