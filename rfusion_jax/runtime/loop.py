@@ -194,7 +194,14 @@ def retrieve(cfg: Any, policy: Any, robot: Any, seed: int = 0, log: Log = _no_lo
         if bool(ec.relocalize_bare) and bool(bare_mask(cfg, grasp.mask_top_m)):
             if reloc < int(ec.max_relocalizations):
                 reloc += 1
-                log({"event": "relocalize", "bare_mask_top_m": float(grasp.mask_top_m)})
+                top = float(grasp.mask_top_m)  # -inf: the mask holds no depth pixel
+                log(
+                    {
+                        "event": "relocalize",
+                        "bare_mask_top_m": top if np.isfinite(top) else None,
+                        "mask_px": int(grasp.mask_px),
+                    }
+                )
                 locs.append(localize(cfg, policy, robot, rng, log))
                 est, z_min = locs[-1]["estimate_m"], locs[-1]["z_min_m"]
                 continue
