@@ -616,7 +616,7 @@ def test_the_committed_paper_report_is_consistent_and_complete():
     """reports/paper (what users read first): its summary.json holds the issue's headline keys,
     at >= 1000 trials per cell, and equals what report.summary makes from its own tables.json;
     its per-scenario success counts add up to its per-trial results."""
-    from rfusion_jax.eval.report import load_raw, summary
+    from rfusion_jax.eval.report import load_raw, results_digest, summary
     from rfusion_jax.world.sampling import SCENARIOS
 
     rep = Path(__file__).resolve().parents[1] / "reports" / "paper"
@@ -633,3 +633,8 @@ def test_the_committed_paper_report_is_consistent_and_complete():
         assert row["n"] == sel.sum() >= 1000
         assert row["success"] == int(np.asarray(ret["success"])[sel].sum())
         assert row["aborted"] == int(np.asarray(ret["aborted"])[sel].sum())
+    # the runs on other devices it names made the same per-trial results (README)
+    other = json.loads((rep / "other-devices.json").read_text())["runs"]
+    digest = results_digest(rep / "results.npz")
+    assert other and all(r["results_digest"] == digest for r in other)
+    assert {r["device"] for r in other}.isdisjoint({s["device"]})

@@ -335,6 +335,19 @@ def save_raw(path: Path, suite: dict) -> None:
     atomic_write(path, buf.getvalue())
 
 
+def results_digest(path: str | Path) -> str:
+    """SHA-256 over a ``results.npz``'s array names and bytes (not the zip's own bytes): two
+    runs, on any devices, made the same per-trial results iff their digests match."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with np.load(path) as z:
+        for k in sorted(z.files):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(z[k]).tobytes())
+    return h.hexdigest()
+
+
 def load_raw(path: str | Path) -> dict:
     """Inverse of :func:`save_raw`: ``results.npz`` back into nested per-trial dicts."""
     raw: dict = {}
@@ -383,6 +396,7 @@ def write_report(
 
 
 __all__ = [
+    "results_digest",
     "paper_results",
     "tables",
     "checks",
