@@ -138,6 +138,33 @@ def bare_mask(cfg: Any, mask_top_m: Any) -> Any:
     return mask_top_m <= top
 
 
+def wants_relocalization(
+    cfg: Any,
+    attempt: int,
+    check_valid: Any,
+    check_range_m: Any,
+    check_expected_m: Any,
+    mask_top_m: Any,
+) -> Any:
+    """The retrieval's re-localization rule (§5 "Recovering from errors"), (...,) bool, the
+    same for the evaluation (``eval/retrieval.py``, batched) and the robot loop
+    (``runtime/loop.py``): at grasp attempt ``attempt``, re-localize instead of grasping when
+
+    * ``eval.relocalize_check`` is ``range``, this is a re-attempt (``attempt`` > 0) and the
+      view's valid round trip differs from the one the estimate predicts by more than
+      ``eval.check_tol_m``; or
+    * ``eval.relocalize_bare`` and the mask sees bare table (:func:`bare_mask`).
+
+    The caller applies ``eval.max_relocalizations``."""
+    ec = cfg.eval
+    off = abs(check_range_m - check_expected_m) > float(ec.check_tol_m)
+    by_range = str(ec.relocalize_check) == "range" and int(attempt) > 0
+    need = check_valid & off & by_range
+    if bool(ec.relocalize_bare):
+        need = need | bare_mask(cfg, mask_top_m)
+    return need
+
+
 def fail_probability(quality: Any, cfg: Any) -> np.ndarray:
     """Chance (...,) that a grasp of quality ``quality`` (...,) in [0, 1] holds nothing:
     ``fail_min + (fail_max - fail_min) * (1 - quality) ** fail_power`` (``eval.grasp_*``)."""
@@ -156,5 +183,6 @@ __all__ = [
     "grasp_quality",
     "choose_grasp",
     "bare_mask",
+    "wants_relocalization",
     "fail_probability",
 ]

@@ -407,9 +407,8 @@ def fingerprint(cfg: Any, policy_paths: list, bank: Any = None, drop: tuple = ()
     from rfusion_jax.eval.policies import resolve_policy_file
 
     d = cfg.to_dict()
-    for k in ("out_dir", "experiments", "replot", "resume", "bank", "policy", "policy_rf_only"):
-        d["eval"].pop(k, None)
-    for k in drop:
+    report_only = ("out_dir", "experiments", "replot", "resume", "bank", "policy", "policy_rf_only")
+    for k in report_only + tuple(drop):
         d["eval"].pop(k, None)
     h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
     for p in policy_paths:

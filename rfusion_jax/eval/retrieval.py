@@ -44,7 +44,7 @@ import numpy as np
 
 from rfusion_jax.eval.grasp import run_grasp
 from rfusion_jax.eval.policies import gather_scenes
-from rfusion_jax.grasping import bare_mask, fail_probability
+from rfusion_jax.grasping import fail_probability, wants_relocalization
 from rfusion_jax.world.bank import PileBank, bank_tag_pose, declutter
 from rfusion_jax.world.build import resolve_backend
 
@@ -148,12 +148,14 @@ def retrieve(
         g = run_grasp(grasp_fn, scenes, est, jax.random.split(keys[r], b))
         holds = (g["slot"] >= 0) & (rng.uniform(size=b) >= fail_probability(g["quality"], cfg))
         act = ~done
-        need = np.zeros(b, bool)
-        if by_range and r > 0:  # the new distance measurement before re-attempting (§5)
-            off = np.abs(g["check_range_m"] - g["check_expected_m"]) > float(ec.check_tol_m)
-            need |= g["check_valid"].astype(bool) & off
-        if bool(ec.relocalize_bare):  # the depth image: nothing but table under the mask
-            need |= bare_mask(cfg, g["mask_top_m"])
+        need = wants_relocalization(
+            cfg,
+            r,
+            g["check_valid"].astype(bool),
+            g["check_range_m"],
+            g["check_expected_m"],
+            g["mask_top_m"],
+        )
         need &= act & (reloc < int(ec.max_relocalizations))
         if need.any():
             new = relocalize(live, g["view_m"], need)

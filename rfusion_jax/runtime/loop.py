@@ -41,7 +41,7 @@ from rfusion_jax.env.core import (
     wrap_angle,
 )
 from rfusion_jax.geometry import camera_pose, over_workspace
-from rfusion_jax.grasping import bare_mask, choose_grasp
+from rfusion_jax.grasping import choose_grasp, wants_relocalization
 from rfusion_jax.runtime.backends import FINGERTIP_M
 from rfusion_jax.sensors.rf import Measurement, round_trip_m
 
@@ -180,31 +180,28 @@ def retrieve(cfg: Any, policy: Any, robot: Any, seed: int = 0, log: Log = _no_lo
         robot.move_to(view, yaw)
         reading, _ = orient_and_measure(cfg, robot)
         view, yaw = robot.pose()
-        if attempt and str(ec.relocalize_check) == "range" and reading.valid:
-            expect = float(round_trip_m(est, reading.tx_m, reading.rx_m))
-            if abs(float(reading.range_m) - expect) > float(ec.check_tol_m):
-                if reloc < int(ec.max_relocalizations):
-                    reloc += 1
-                    log({"event": "relocalize", "expected_m": expect, "range_m": reading.range_m})
-                    locs.append(localize(cfg, policy, robot, rng, log))
-                    est, z_min = locs[-1]["estimate_m"], locs[-1]["z_min_m"]
-                    continue
         cam_pos, cam_rot = camera_pose(view, np.float32(yaw), cfg.tool, np)
         grasp = choose_grasp(cfg, robot.depth(), cam_pos, cam_rot, est)
-        if bool(ec.relocalize_bare) and bool(bare_mask(cfg, grasp.mask_top_m)):
-            if reloc < int(ec.max_relocalizations):
-                reloc += 1
-                top = float(grasp.mask_top_m)  # -inf: the mask holds no depth pixel
-                log(
-                    {
-                        "event": "relocalize",
-                        "bare_mask_top_m": top if np.isfinite(top) else None,
-                        "mask_px": int(grasp.mask_px),
-                    }
-                )
-                locs.append(localize(cfg, policy, robot, rng, log))
-                est, z_min = locs[-1]["estimate_m"], locs[-1]["z_min_m"]
-                continue
+        expect = float(round_trip_m(est, reading.tx_m, reading.rx_m))
+        need = wants_relocalization(
+            cfg, attempt, bool(reading.valid), float(reading.range_m), expect, grasp.mask_top_m
+        )
+        if bool(need) and reloc < int(ec.max_relocalizations):
+            reloc += 1
+            top = float(grasp.mask_top_m)  # -inf: the mask holds no depth pixel
+            log(
+                {
+                    "event": "relocalize",
+                    "expected_m": expect,
+                    "range_m": reading.range_m,
+                    "range_valid": reading.valid,
+                    "mask_top_m": top if np.isfinite(top) else None,
+                    "mask_px": int(grasp.mask_px),
+                }
+            )
+            locs.append(localize(cfg, policy, robot, rng, log))
+            est, z_min = locs[-1]["estimate_m"], locs[-1]["z_min_m"]
+            continue
         lift = np.array([view[0], view[1], lo_z], np.float32)
         held = robot.pick(grasp, lift)
         log({"event": "grasp", "grasp_m": grasp.grasp_m, "quality": grasp.quality, "held": held})
