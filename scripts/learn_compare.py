@@ -60,6 +60,33 @@ VARIANTS = {
         ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"],
         {"pqn-l0.9-dop": {}},
     ),
+    # the discount: the §4.2 reward comes once, at the end, so γ < 1 charges every extra
+    # vantage point γ^k of the whole reward: with γ 0.9 a step costs as much as ~0.4 m of travel
+    "pqn-gamma": (
+        "configs/train/rfusion.yaml",
+        ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"],
+        {
+            "pqn-dop-g0.9": {"gamma": 0.9},
+            "pqn-dop-g0.97": {"gamma": 0.97},
+            "pqn-dop-g0.99": {"gamma": 0.99},
+            "pqn-dop-g1": {"gamma": 1.0},
+        },
+    ),
+    "pqn-teacher-gamma": (
+        "configs/train/rfusion.yaml",
+        [
+            "train.lam=0.9",
+            "env.valid_features=true",
+            "env.dop_features=true",
+            "train.teacher_frac=0.5",
+            "train.teacher_margin_w=1",
+            "train.teacher_margin=0.5",
+            "train.teacher_lam=0.05",
+            "train.teacher_togo=2",
+            "train.teacher_pvalid=true",
+        ],
+        {"pqn-dop-margin-g0.99": {"gamma": 0.99}, "pqn-dop-margin-g1": {"gamma": 1.0}},
+    ),
     "dqn-dop": (
         "configs/train/gpu.yaml",
         ["env.valid_features=true", "env.dop_features=true"],
