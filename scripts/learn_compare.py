@@ -87,6 +87,28 @@ VARIANTS = {
         ],
         {"pqn-dop-margin-g0.99": {"gamma": 0.99}, "pqn-dop-margin-g1": {"gamma": 1.0}},
     ),
+    # the planner only as a bootstrap: its margin loss fades out over the first half
+    "pqn-teacher-decay": (
+        "configs/train/rfusion.yaml",
+        [
+            "train.lam=0.9",
+            "env.valid_features=true",
+            "env.dop_features=true",
+            "train.teacher_frac=0.5",
+            "train.teacher_margin_w=1",
+            "train.teacher_margin=0.5",
+            "train.teacher_margin_decay=0.5",
+            "train.teacher_lam=0.05",
+            "train.teacher_togo=2",
+            "train.teacher_pvalid=true",
+        ],
+        {"pqn-dop-fade-g0.99": {"gamma": 0.99}, "pqn-dop-fade-g1": {"gamma": 1.0}},
+    ),
+    "pqn-gamma2": (
+        "configs/train/rfusion.yaml",
+        ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"],
+        {"pqn-dop-g0.9": {"gamma": 0.9}, "pqn-dop-g1": {"gamma": 1.0}},
+    ),
     "dqn-dop": (
         "configs/train/gpu.yaml",
         ["env.valid_features=true", "env.dop_features=true"],

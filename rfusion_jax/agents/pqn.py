@@ -228,20 +228,23 @@ class PQNTrainer(program.QProgram):
             )
             return ts, (row, s.metrics)
 
-        def loss_fn(params: Any, batch: Rollout, target: jax.Array) -> tuple:
+        decay = float(tc.teacher_margin_decay)
+
+        def loss_fn(params: Any, batch: Rollout, target: jax.Array, frac: jax.Array) -> tuple:
             q = self.q_values(params, batch.obs)
             q_a = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
             loss = 0.5 * jnp.mean((q_a - target) ** 2)
             if margin_w > 0.0:
-                loss = loss + margin_w * jnp.mean(margin_loss(q, batch.expert, margin))
+                w = margin_w * (jnp.clip(1.0 - frac / decay, 0.0, 1.0) if decay > 0.0 else 1.0)
+                loss = loss + w * jnp.mean(margin_loss(q, batch.expert, margin))
             return loss, jnp.mean(q_a)
 
         def sgd_step(ts: PQNState, mb: tuple) -> tuple[PQNState, tuple]:
             batch, target = self._split_batch(mb)
-            (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                ts.params, batch, target
-            )
             frac = jnp.clip(ts.step.astype(jnp.float32) / ts.hp.total_steps, 0.0, 1.0)
+            (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                ts.params, batch, target, frac
+            )
             lr = ts.hp.lr * (1.0 - ts.hp.lr_decay * frac)
             params, opt_state = self._apply_grads(ts, grads, lr)
             ts = ts.replace(params=params, opt_state=opt_state, n_updates=ts.n_updates + 1)

@@ -166,6 +166,13 @@ class TrainConfig:
     teacher_margin: float = setting(
         0.8, "that loss's margin: how far (reward units) other actions must stay below", 0.0, 100.0
     )
+    teacher_margin_decay: float = setting(
+        0.0,
+        "PQN: the margin loss's weight falls linearly to 0 over this fraction of training, so "
+        "the planner only bootstraps and RL alone shapes the final policy; 0: constant weight",
+        0.0,
+        1.0,
+    )
     init_policy: str = setting(
         "",
         "policy .npz (from `rfusion train`) whose Q-network starts the online and target "
