@@ -248,6 +248,7 @@ def test_retrieve_runs_on_a_robot_of_fakes(cfg, cell, robotiq, tmp_path):
             return super().measure()
 
     robot.ranger = RidingTag(cfg, robot.arm.pose, tag)
+    cell.speed_up = 1000.0  # async moves take time (0.1 m at 0.1 m/s: 1.3 ms) and are watched
     robot.move_to(np.array([0.55, 0.0, 0.65], np.float32), 0.0)
     res = retrieve(cfg, policy, robot, seed=0)
     robot.disconnect()
@@ -257,6 +258,22 @@ def test_retrieve_runs_on_a_robot_of_fakes(cfg, cell, robotiq, tmp_path):
     assert 2 <= loc["vantage_points"] <= cfg.env.max_vantage_points
     poses = np.array([p for p, _, _ in cell.movel])
     assert poses[:, 2].min() >= FINGERTIP_M - 1e-6  # never below the table (base on it)
+    # no recorded call ever left the limits: every moveL async within the speed and
+    # acceleration caps, its whole path in reach (the fake checks it and refuses otherwise),
+    # every target inside the cell's box; the run ended with one stopL, then the script stopped
+    lo, hi = robot.arm.box
+    moves = [args for _, name, args in cell.calls if name == "moveL"]
+    assert len(moves) == len(cell.movel) > 10 and cell.violations == []
+    start = [0.55, 0.0, 0.5, np.pi, 0.0, 0.0]
+    before = [start] + [m[0] for m in moves[:-1]]  # each move starts where the last one ended
+    for (pose, speed, accel, asynchronous), prev in zip(moves, before, strict=True):
+        assert asynchronous is True and 0 < speed <= 1.0 and 0 < accel <= 3.0
+        assert cell.path_violation(prev, pose) is None
+        tool, _ = robot.arm.tool_pose(pose)
+        assert np.all(tool >= lo - 1e-6) and np.all(tool <= hi + 1e-6), tool
+    names = cell.names()
+    assert names.count("stopL") == 1 and names.index("stopL") < names.index("stopScript")
+    assert all(0 < args[0] <= 10.0 for _, name, args in cell.calls if name == "stopL")
     assert "SET POS 255 SPE 255 FOR 100 GTO 1" in robotiq.lines  # closed
     assert robotiq.vars["PRE"] == 0  # and opened again at the drop
 

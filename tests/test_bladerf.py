@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hw_fakes import FakeBladeRFBinding
 
 from rfusion_jax.config import load_config
 from rfusion_jax.geometry import antenna_positions
@@ -152,84 +153,8 @@ def test_imports_no_jax():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-class _Binding:
-    """A stand-in for ``bladerf._bladerf`` with the signatures of Nuand's binding; each board
-    loops its transmit burst back to its receiver (at 0.5, ``skew`` samples late) on a
-    timestamp counter."""
-
-    RX, TX = 0, 1
-    ChannelLayout = SimpleNamespace(RX_X1=0, TX_X1=1)
-    Format = SimpleNamespace(SC16_Q11=0, SC16_Q11_META=1)
-    GainMode = SimpleNamespace(Manual=1)
-    ClockSelect = SimpleNamespace(External=1)
-    BladeRFError = RuntimeError
-
-    def __init__(self):
-        self.boards, self.ffi = {}, SimpleNamespace(new=self._new)
-        self.libbladeRF = SimpleNamespace(
-            BLADERF_RX=0, BLADERF_TX=1, bladerf_get_timestamp=self._get_timestamp
-        )
-        binding = self
-
-        class BladeRF:
-            def __init__(self, device_identifier=None, devinfo=None):
-                self.dev, self.calls, self.burst = [self], [], (0, np.zeros(0, np.complex64))
-                self.clock, self.skew = 1000, 7
-                binding.boards[device_identifier] = self
-
-            def __getattr__(self, name):  # the configuration calls: recorded
-                return lambda *a, **kw: self.calls.append((name, a, kw))
-
-            def sync_config(self, layout, fmt, num_buffers, buffer_size, num_transfers,
-                            stream_timeout):  # fmt: skip
-                self.calls.append(("sync_config", layout, fmt))
-
-            def sync_tx(self, buf, num_samples, timeout_ms=None, meta=None):
-                iq = np.frombuffer(bytes(buf), np.int16).astype(np.float32) / 2048.0
-                self.burst = (meta.timestamp, iq[0::2] + 1j * iq[1::2])
-                assert len(self.burst[1]) == num_samples and meta.flags == 3
-
-            def sync_rx(self, buf, num_samples, timeout_ms=None, meta=None):
-                t0, x = self.burst
-                t = meta.timestamp + np.arange(num_samples) - self.skew - t0
-                y = np.where((t >= 0) & (t < len(x)), 0.5 * x[np.clip(t, 0, len(x) - 1)], 0.02)
-                iq = np.empty(2 * num_samples, np.int16)
-                iq[0::2], iq[1::2] = np.round(y.real * 2048), np.round(y.imag * 2048)
-                buf[:] = iq.tobytes()
-                meta.actual_count = num_samples
-
-        self.BladeRF = BladeRF
-
-    @staticmethod
-    def CHANNEL_RX(ch):
-        return ch << 1
-
-    @staticmethod
-    def CHANNEL_TX(ch):
-        return (ch << 1) | 1
-
-    @staticmethod
-    def _check_error(err):
-        if err < 0:
-            raise RuntimeError(err)
-
-    @staticmethod
-    def get_device_list():
-        return [SimpleNamespace(serial_str="aaa"), SimpleNamespace(serial_str="bbb")]
-
-    @staticmethod
-    def _new(ctype):
-        if ctype == "bladerf_timestamp *":
-            return [0]
-        return SimpleNamespace(timestamp=0, flags=0, status=0, actual_count=0)
-
-    def _get_timestamp(self, dev, direction, ts):
-        ts[0] = dev.clock + (dev.skew if direction == 0 else 0)
-        return 0
-
-
 def test_bladerf_pair_drives_the_binding_and_aligns_on_leakage(monkeypatch):
-    binding = _Binding()
+    binding = FakeBladeRFBinding()
     monkeypatch.setitem(sys.modules, "bladerf", SimpleNamespace(_bladerf=binding))
 
     with pytest.raises(ValueError, match="aaa"):  # the roles must be named
@@ -247,3 +172,48 @@ def test_bladerf_pair_drives_the_binding_and_aligns_on_leakage(monkeypatch):
     assert len(hop) == len(tx) + 2 * pair.hopper_margin
     pair.tune_hopper(977e6)
     assert binding.boards["*:serial=bbb"].calls[-1][:2] == ("set_frequency", (1, 977000000))
+
+
+def test_the_binding_fake_is_strict_and_an_old_binding_says_what_to_update(monkeypatch):
+    binding = FakeBladeRFBinding()
+    monkeypatch.setitem(sys.modules, "bladerf", SimpleNamespace(_bladerf=binding))
+    board = binding.BladeRF(device_identifier="*:serial=aaa")
+    with pytest.raises(AttributeError):
+        board.set_clock_source(True)  # not a name of Nuand's binding
+    with pytest.raises(TypeError):
+        board.sync_config(0, 1)  # the binding's signature has six arguments
+    del binding.BladeRF.set_clock_output  # a binding from before the clock-output call
+    with pytest.raises(RuntimeError, match="set_clock_output / set_clock_select"):
+        BladeRFPair("aaa", "bbb", FS, 910e6, np.array([950e6]), 30, 20)
+
+
+@pytest.mark.parametrize("acks_in_time", [True, False])
+def test_without_acks_in_time_the_rn16_alone_starts_the_sweep(acks_in_time):
+    """The bench's path (``BladeRFPair.acks_in_time`` is False): no ACK is sent, no EPC is
+    read back, and the Select's mask alone keeps the replies to the target's."""
+    pose = Pose([0.5, 0.0, 0.45], 0.3)
+    fake = FakeRadios(pose, seed=4)
+    fake.acks_in_time = acks_in_time
+    ranger = _ranger(fake, calibration_m=fake.cable_m)
+    assert ranger.read_epc is acks_in_time
+    m = ranger.measure()
+    assert m.valid and abs(float(m.range_m) - pose.round_trip_m()) < 0.02
+    hops = len(CFG.rf.hops_mhz)
+    assert fake.exchanges == hops + (2 if acks_in_time else 1)  # the inventory, with its ACK
+    if acks_in_time:
+        np.testing.assert_array_equal(ranger.last_epc, bits_from_hex(EPC))
+    else:
+        assert ranger.last_epc is None
+
+
+def test_a_ranger_on_the_pair_reads_no_epc_and_releases_both_boards(monkeypatch):
+    binding = FakeBladeRFBinding()
+    monkeypatch.setitem(sys.modules, "bladerf", SimpleNamespace(_bladerf=binding))
+    pose = Pose([0.5, 0.0, 0.45], 0.3)
+    ranger = BladeRFRanger(CFG, pose, "aaa", "bbb", sample_rate_hz=FS, epc=EPC, link=LINK)
+    assert ranger.read_epc is False  # BladeRFPair cannot ACK within T2 over USB
+    m = ranger.measure()  # the boards only hear their own leakage: no tag decodes
+    assert not m.valid and np.isfinite(m.range_m)
+    ranger.close()
+    for board in binding.boards.values():
+        assert board.closed and ("enable_module", (0, False), {}) in board.calls

@@ -3,7 +3,8 @@
 # rfusion_jax/geometry.py: world = the UR5e base frame moved to world.ur5e.base_position
 # (the origin, on the table), metres, radians: the workspace (world.workspace_center_xy_m,
 # 0.55 m along +x by default) is in the pendant's Base frame, so put the pile there. Every
-# target pose is checked with the UR5e IK before it is sent; keep the emergency stop at hand.
+# straight move is checked along its path (UR5e IK, table, box) before it is sent, and Ctrl-C
+# stops the arm (stopL) first; keep the emergency stop at hand.
 
 arm:                       # UR5e over RTDE (ur_rtde: pip install -e '.[robot]')
   host: 192.168.1.10       # the UR controller's IP address (e-Series: Remote Control mode)
@@ -15,6 +16,11 @@ arm:                       # UR5e over RTDE (ur_rtde: pip install -e '.[robot]')
                            # pendant's TCP offset is zero; a TCP 0.15 m out: [0, 0, -0.15, 0, 0, 0]
   on_unreachable: clip     # a move out of the arm's reach: clip (stop on its straight line at the
                            # reach limit, as the twin does; the loop reads the pose reached) or raise
+  stop_decel_m_s2: 3.0     # stopL deceleration of a safe stop (Ctrl-C, an error, a timeout), at most 10
+  control_period_s: 0.008  # how often a running move is watched (s)
+  timeout_margin_s: 2.0    # a move's timeout: 1.5 x its nominal duration + this (s)
+  box_m: null              # [[x, y, z], [x, y, z]] the tool stays in (world, m); null: the workspace
+                           # + 5 cm, fingertips on the table up to the top tool height, and the drop pose
 
 camera:                    # RealSense (pyrealsense2), mounted at tool.camera_offset_m, axes as the tool's
   serial: null             # which camera (its serial number as a string); null: the first one found

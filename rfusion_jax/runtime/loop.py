@@ -79,6 +79,18 @@ def pile_top_m(cfg: Config, depth: Any, pos_m: Any, yaw_rad: float) -> float:
     return max(table, float(pts[keep, 2].max())) if keep.any() else table
 
 
+def fusion_view(cfg: Config, data: Any, km_draws: Any) -> dict:
+    """What the log's 3-D panel shows of the fusion after a vantage point (not used by any
+    decision): the candidate voxel centers (N, 3) m and the non-empty k-means centers (k', 3)
+    m, recomputed from ``data.fusion`` with the vantage point's own k-means draws."""
+    pts, mask = fusion.candidates(data.fusion, cfg)
+    cl = fusion.cluster_candidates(data.fusion, cfg, km_draws)
+    return {
+        "candidates_m": np.asarray(pts)[np.asarray(mask)],
+        "centers_m": np.asarray(cl.centers_m)[np.asarray(cl.mask)],
+    }
+
+
 def localize(
     cfg: Config, policy: Policy, robot: Any, rng: np.random.Generator, log: Log = _no_log
 ) -> dict:
@@ -120,24 +132,27 @@ def localize(
         )
         path.append(np.asarray(pos, np.float32))
         n = int(data.n_vantage)
-        log(
-            {
-                "event": "vantage_point",
-                "n": n,
-                "tool_m": pos,
-                "yaw_rad": yaw,
-                "rotations": k_rot,
-                "range_m": reading.range_m,
-                "snr_db": reading.snr_db,
-                "valid": reading.valid,
-                "estimate_m": data.estimate_m,
-                "estimate_ok": data.estimate_ok,
-            }
-        )
-        if bool(done):
+        a = None if bool(done) else int(policy.act(obs))
+        event = {
+            "event": "vantage_point",
+            "n": n,
+            "tool_m": pos,
+            "yaw_rad": yaw,
+            "rotations": k_rot,
+            "tx_m": reading.tx_m,
+            "rx_m": reading.rx_m,
+            "range_m": reading.range_m,
+            "snr_db": reading.snr_db,
+            "valid": reading.valid,
+            "estimate_m": data.estimate_m,
+            "estimate_ok": data.estimate_ok,
+            "stop": bool(done),
+            "action": a,
+        }
+        log(event if log is _no_log else {**event, "viz": fusion_view(cfg, data, km)})
+        if a is None:
             stopped = n < int(cfg.env.max_vantage_points)
             break
-        a = int(policy.act(obs))
         nxt = apply_action(cfg, data.tool_pos_m, np.asarray(a), data.z_min_m, offsets, np)
         robot.move_to(nxt, float(data.tool_yaw_rad))
     leg = last_leg_m(cfg, data.estimate_m, data.tool_pos_m, np)
@@ -206,7 +221,16 @@ def retrieve(cfg: Config, policy: Policy, robot: Any, seed: int = 0, log: Log = 
             continue
         lift = np.array([view[0], view[1], lo_z], np.float32)
         held = robot.pick(grasp, lift)
-        log({"event": "grasp", "grasp_m": grasp.grasp_m, "quality": grasp.quality, "held": held})
+        log(
+            {
+                "event": "grasp",
+                "grasp_m": grasp.grasp_m,
+                "quality": grasp.quality,
+                "held": held,
+                "estimate_m": est,
+                "mask_px": int(grasp.mask_px),
+            }
+        )
         if not held:
             empty += 1
             consec += 1
@@ -235,4 +259,11 @@ def retrieve(cfg: Config, policy: Policy, robot: Any, seed: int = 0, log: Log = 
     }
 
 
-__all__ = ["orient_and_measure", "pile_top_m", "localize", "holds_target", "retrieve"]
+__all__ = [
+    "orient_and_measure",
+    "pile_top_m",
+    "fusion_view",
+    "localize",
+    "holds_target",
+    "retrieve",
+]

@@ -26,6 +26,7 @@ from rfusion_jax.config import Config, ConfigError, read_yaml_file
 from rfusion_jax.runtime.backends.bladerf import BladeRFRanger
 from rfusion_jax.runtime.backends.realsense import RealSenseCamera
 from rfusion_jax.runtime.backends.rtde import ArmGripper, RobotiqGripper, UR5eArm
+from rfusion_jax.runtime.backends.ur_safety import as_box, cell_box
 from rfusion_jax.sensors.rf import Measurement, measure_tag
 
 
@@ -55,9 +56,19 @@ class Robot:
     def set_aside(self) -> None:
         self.gripper.set_aside()
 
+    def stop(self) -> bool:
+        """Bring the arm to rest now (``stopL`` with its configured deceleration); False when
+        it could not be told (use the emergency stop). The first thing every abort does."""
+        fn = getattr(self.arm, "stop", None)
+        return True if fn is None else bool(fn())
+
     def disconnect(self) -> None:
-        """Disconnect every part that can (all are tried; the first error is raised after)."""
+        """Stop the arm first, then release the ranger, the gripper and the camera, and the
+        arm's control script and connection last (all are tried; the first error is raised
+        after)."""
         errors = []
+        if not self.stop():
+            errors.append(getattr(self.arm, "stop_error", None) or RuntimeError("stopL failed"))
         parts = (self.ranger, getattr(self.gripper, "hand", self.gripper), self.camera, self.arm)
         for part in parts:
             fn = getattr(part, "disconnect", None)
@@ -103,7 +114,11 @@ class TwinRFRanger:
 
 
 # The YAML's schema: section -> (required keys, optional keys)
-_ARM = ({"host"}, {"speed_m_s", "accel_m_s2", "base_m", "tcp_from_tool", "on_unreachable"})
+_ARM = (
+    {"host"},
+    {"speed_m_s", "accel_m_s2", "base_m", "tcp_from_tool", "on_unreachable", "stop_decel_m_s2"}
+    | {"control_period_s", "timeout_margin_s", "box_m", "path_step_m"},
+)
 _CAMERA = (set(), {"serial", "width", "height", "fps", "timeout_ms"})
 _HAND = {"host", "port", "speed", "force", "timeout_s"}  # RobotiqGripper
 _PICK = {"drop_m", "drop_yaw_rad", "floor_clearance_m"}  # ArmGripper
@@ -178,6 +193,13 @@ def robot_from_yaml(cfg: Config, path: str | Path) -> Robot:
     spec = load_robot_spec(path)
     a, c, g = spec["arm"], spec["camera"], spec["gripper"]
     made: list = []
+    if a.get("box_m") is None:  # the workspace, grown to hold the drop pose
+        a = {**a, "box_m": np.stack(cell_box(cfg, [g["drop_m"]]))}
+    else:
+        lo, hi = as_box(a["box_m"])
+        drop = np.asarray(g["drop_m"], np.float64)
+        if np.any(drop < lo) or np.any(drop > hi):
+            raise ConfigError(f"{path}: gripper.drop_m {drop.tolist()} is outside arm.box_m")
     try:
         arm = UR5eArm(cfg, **a)
         made.append(arm)

@@ -1,16 +1,20 @@
 """A real UR5e and a Robotiq 2F gripper behind the runtime's ``Arm`` and ``Gripper`` Protocols.
 
-* :class:`UR5eArm`: straight-line tool moves with ``ur_rtde`` (``RTDEControlInterface.moveL``,
-  ``RTDEReceiveInterface.getActualTCPPose``). The world frame is the robot's base frame
-  translated to ``world.ur5e.base_position`` (no rotation); the tool looks down
-  (``geometry.tool_rotation``). Every target is checked with the UR5e IK and against the table
-  before anything is sent.
+* :class:`UR5eArm`: straight-line tool moves with ``ur_rtde``, sent asynchronously
+  (``RTDEControlInterface.moveL(..., asynchronous=True)``) and watched every
+  ``control_period_s`` (``getAsyncOperationProgress``, the connection, the safety mode) until
+  they end or their timeout (from the move's length, speed and acceleration) passes; any
+  exception there, Ctrl-C included, sends ``stopL(stop_decel_m_s2)`` before it goes on. The
+  controller's robot mode and safety mode are checked before every move, and the whole
+  straight path is checked before it is sent (``ur_safety``: IK along it, the table, the
+  cell's box). The world frame is the robot's base frame translated to
+  ``world.ur5e.base_position`` (no rotation); the tool looks down (``geometry.tool_rotation``).
 * :class:`RobotiqGripper`: the Robotiq URCap's ASCII socket server on the controller (port
   63352: ``SET POS 255 SPE 255 FOR 100 GTO 1`` → ``ack``, ``GET OBJ`` → ``OBJ 2``).
 * :class:`ArmGripper`: the ``Gripper`` of the loop (pick, set aside) from the two.
 
 Install with ``pip install -e '.[robot]'``; these are tested against fakes of the vendor APIs
-(``tests/test_backends_hw.py``), not on hardware. No JAX import.
+(``tests/test_backends_hw.py``, ``tests/test_safe_stop.py``), not on hardware. No JAX import.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from rfusion_jax.config import Config, WorldConfig
 from rfusion_jax.runtime.backends import FINGERTIP_M
+from rfusion_jax.runtime.backends import ur_safety as us
 from rfusion_jax.world.ur5e import base_position, down_pose, limit_to_reach, reachable
 
 _INSTALL = "pip install 'rfusion_jax[robot]' (or pip install -e '.[robot]' in a checkout)"
@@ -35,10 +40,7 @@ def _as_transform(pose6: Any, name: str) -> np.ndarray:
     p = np.asarray(pose6, np.float64).reshape(-1)
     if p.shape != (6,) or not np.all(np.isfinite(p)):
         raise ValueError(f"{name} must be 6 finite numbers [x, y, z, rx, ry, rz], got {pose6!r}")
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(p[3:]).as_matrix()
-    T[:3, 3] = p[:3]
-    return T
+    return us.tcp_transform(p)
 
 
 def _as_pose6(T: np.ndarray) -> list[float]:
@@ -46,6 +48,12 @@ def _as_pose6(T: np.ndarray) -> list[float]:
     pi, where every downward tool pose lies (trace of ``tool_rotation`` = -1)."""
     rv = Rotation.from_matrix(T[:3, :3]).as_rotvec()
     return [float(v) for v in (*T[:3, 3], *rv)]
+
+
+def _in_range(name: str, v: float, hi: float, hint: str = "") -> float:
+    if not 0.0 < float(v) <= hi:
+        raise ValueError(f"{name}={v} must be in (0, {hi:g}]{hint}")
+    return float(v)
 
 
 class UR5eArm:
@@ -57,9 +65,14 @@ class UR5eArm:
     project's tool frame (camera and antenna offsets are given in it, ``world.ur5e``: the
     flange) as a pose [x, y, z, rx, ry, rz] in the controller's active TCP frame; zero when
     the TCP offset on the pendant is zero. Example: a pendant TCP 0.15 m out at the fingertips
-    gives ``tcp_from_tool = [0, 0, -0.15, 0, 0, 0]``. ``on_unreachable``: a target out of reach
-    either ends the straight move at the reach limit (``clip``, as the twin does: the loop
+    gives ``tcp_from_tool = [0, 0, -0.15, 0, 0, 0]``. ``on_unreachable``: a move whose straight
+    path leaves the reach either ends where it leaves it (``clip``, as the twin does: the loop
     reads the pose the arm reached) or raises (``raise``) before anything is sent.
+    ``stop_decel_m_s2``: the stopL deceleration of a safe stop. ``control_period_s``: how often
+    a running move is watched. ``timeout_margin_s``: added to 1.5 × a move's nominal duration
+    for its timeout. ``box_m``: [[lo], [hi]] world m the tool stays in (default
+    ``ur_safety.cell_box``: the workspace, down to the fingertips on the table).
+    ``path_step_m``: the path check's sample spacing.
     """
 
     def __init__(
@@ -71,24 +84,36 @@ class UR5eArm:
         base_m: Any = None,
         tcp_from_tool: Any = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
         on_unreachable: str = "clip",
+        stop_decel_m_s2: float = 3.0,
+        control_period_s: float = 0.008,
+        timeout_margin_s: float = 2.0,
+        box_m: Any = None,
+        path_step_m: float = 0.01,
     ):
         if on_unreachable not in ("clip", "raise"):
             raise ValueError(f"on_unreachable={on_unreachable!r} must be 'clip' or 'raise'")
         self.on_unreachable = on_unreachable
         self.clipped_moves = 0  # moves stopped short at the reach limit
-        if not 0.0 < float(speed_m_s) <= 1.0:
-            raise ValueError(f"speed_m_s={speed_m_s} must be in (0, 1] m/s (0.1 is a safe start)")
-        if not 0.0 < float(accel_m_s2) <= 3.0:
-            raise ValueError(f"accel_m_s2={accel_m_s2} must be in (0, 3] m/s^2")
+        self.speed_m_s = _in_range("speed_m_s", speed_m_s, us.MAX_SPEED_M_S, " m/s (0.1 is safe)")
+        self.accel_m_s2 = _in_range("accel_m_s2", accel_m_s2, us.MAX_ACCEL_M_S2, " m/s^2")
+        self.stop_decel_m_s2 = _in_range(
+            "stop_decel_m_s2", stop_decel_m_s2, us.MAX_STOP_DECEL_M_S2, " m/s^2"
+        )
+        self.control_period_s = _in_range("control_period_s", control_period_s, 0.1, " s")
+        self.timeout_margin_s = _in_range("timeout_margin_s", timeout_margin_s, 60.0, " s")
+        self.path_step_m = _in_range("path_step_m", path_step_m, 0.05, " m")
         self.cfg, self.host = cfg, str(host)
-        self.speed_m_s, self.accel_m_s2 = float(speed_m_s), float(accel_m_s2)
         self.base_m = base_position(cfg) if base_m is None else np.asarray(base_m, np.float64)
         if self.base_m.shape != (3,):
             raise ValueError(f"base_m must be 3 numbers (m, world frame), got {base_m!r}")
+        self.box = us.cell_box(cfg) if box_m is None else us.as_box(box_m)
         self.tcp_from_tool = _as_transform(tcp_from_tool, "tcp_from_tool")
         self.tool_from_tcp = np.linalg.inv(self.tcp_from_tool)
+        self.table_z_m = float(cfg.world.table_height_m)
         # the fingertips never go below the table top
-        self.min_tool_z_m = float(cfg.world.table_height_m) + FINGERTIP_M
+        self.min_tool_z_m = self.table_z_m + FINGERTIP_M
+        self.stopped = True  # no move sent since the last stopL
+        self.stop_error: Exception | None = None  # why the last stopL failed, if it did
         try:
             import rtde_control
             import rtde_receive
@@ -103,6 +128,15 @@ class UR5eArm:
                 "the IP address, that the arm is powered on with brakes released and, on "
                 "e-Series, in Remote Control mode"
             ) from e
+        try:
+            self.check_ready()  # before anything else moves (the gripper's activation does)
+        except BaseException:
+            for fn in (self.control.disconnect, self.receive.disconnect):
+                try:
+                    fn()
+                except Exception:  # noqa: BLE001, S110 - report why it would not start
+                    pass
+            raise
 
     # ------------------------------------------------------------ pose conversion
     def tcp_pose(self, pos_m: Any, yaw_rad: float) -> list[float]:
@@ -118,18 +152,46 @@ class UR5eArm:
         return pos, float(math.atan2(T[1, 0], T[0, 0]))
 
     # ------------------------------------------------------------------------ Arm
-    def pose(self) -> tuple[np.ndarray, float]:
+    def _tcp_now(self) -> list[float]:
         tcp = list(self.receive.getActualTCPPose())
         if len(tcp) != 6:
             raise RuntimeError(
                 f"the UR controller at {self.host} sent no TCP pose ({tcp!r}): is the RTDE "
                 "receive interface still connected?"
             )
-        return self.tool_pose(tcp)
+        return tcp
+
+    def pose(self) -> tuple[np.ndarray, float]:
+        return self.tool_pose(self._tcp_now())
+
+    def check_ready(self) -> None:
+        """RuntimeError, with what to do on the pendant, unless the controller runs (robot
+        mode 7), its safety mode is normal or reduced and the RTDE control script runs."""
+        mode = int(self.receive.getRobotMode())
+        if mode != us.ROBOT_MODE_RUNNING:
+            raise RuntimeError(
+                f"the UR5e at {self.host} is in robot mode {us.mode_name(us.ROBOT_MODES, mode)},"
+                " not 7 (running): power it on and release the brakes on the pendant (e-Series: "
+                "Remote Control mode), then start again; nothing was sent to the arm"
+            )
+        safety = int(self.receive.getSafetyMode())
+        if safety not in us.SAFETY_OK:
+            raise RuntimeError(
+                f"the UR5e at {self.host} is in safety mode "
+                f"{us.mode_name(us.SAFETY_MODES, safety)}: clear it on the pendant (release "
+                "the emergency stop, unlock the protective stop) and start again; nothing was "
+                "sent to the arm"
+            )
+        if not self.control.isProgramRunning():
+            raise RuntimeError(
+                f"the RTDE control script is not running on the UR5e at {self.host} (stopped "
+                "from the pendant or by a protective stop): restart the run; nothing was sent"
+            )
 
     def check_reach(self, pos_m: Any, yaw_rad: float, reach: bool = True) -> np.ndarray:
-        """``pos_m`` as (3,) float64 if it is a finite pose with the fingertips above the table
-        and (``reach``) within the UR5e's reach; ValueError naming it if not."""
+        """``pos_m`` as (3,) float64 if it is a finite pose with the fingertips above the
+        table, inside the cell's box and (``reach``) within the UR5e's reach; ValueError naming
+        it if not."""
         pos = np.asarray(pos_m, np.float64).reshape(-1)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)) or not math.isfinite(yaw_rad):
             raise ValueError(f"tool target {pos_m!r}, yaw {yaw_rad!r} is not a finite pose")
@@ -145,29 +207,149 @@ class UR5eArm:
                 "m): nothing was sent to the arm; move the workspace "
                 "(world.workspace_center_xy_m) or the base (arm.base_m) closer"
             )
+        lo, hi = self.box
+        if np.any(pos < lo - 1e-6) or np.any(pos > hi + 1e-6):
+            raise ValueError(
+                f"{where} is outside the cell's box {np.round(lo, 3).tolist()}.."
+                f"{np.round(hi, 3).tolist()} m (arm.box_m): nothing was sent to the arm"
+            )
         return pos
 
+    def check_path(self, tcp_from: Any, tcp_to: Any) -> tuple[list[float] | None, bool]:
+        """The TCP target to send for the straight move ``tcp_from`` → ``tcp_to`` and whether it
+        was cut short: every ``path_step_m`` of the path is checked (``ur_safety``); a path
+        that leaves the reach ends where it leaves it (``clip``; None: not even a step) or
+        raises (``raise``); one that goes below the table or out of the box raises."""
+        T, s = us.tool_path(tcp_from, tcp_to, self.tcp_from_tool, self.path_step_m)
+        problem = us.path_problem(T, self.base_m, self.table_z_m, self.box)
+        if problem is None:
+            return list(tcp_to), False
+        kind, i = problem
+        pos, _ = self.tool_pose(tcp_to)
+        at = np.round(T[i, :3, 3] + self.base_m, 4).tolist()
+        where = f"the straight move to {np.round(pos, 4).tolist()} m"
+        if kind == "reach" and i == 0:
+            raise ValueError(
+                f"the arm's current tool pose {at} m is outside the UR5e's reach model (an IK "
+                "branch with the elbow up, clear of the base column): jog it over the "
+                "workspace, tool down, and start again; nothing was sent"
+            )
+        if kind != "reach" or self.on_unreachable == "raise":
+            what = {
+                "reach": "leaves the UR5e's reach",
+                "table": "takes the fingertips below the table",
+                "box": "leaves the cell's box (arm.box_m)",
+            }[kind]
+            raise ValueError(f"{where} {what} at {at} m: nothing was sent to the arm")
+        s_end = us.last_reachable_s(tcp_from, tcp_to, self.tcp_from_tool, s[i - 1], s[i])
+        if s_end <= 0.0:
+            return None, True
+        Ts, _ = us.tool_path(tcp_from, tcp_to, self.tcp_from_tool, 1.0, [s_end])
+        _, yaw = self.tool_pose(tcp_to)
+        cut = self.tcp_pose(Ts[0, :3, 3] + self.base_m, yaw)  # the target yaw, stopped short
+        T2, _ = us.tool_path(tcp_from, cut, self.tcp_from_tool, self.path_step_m)
+        if us.path_problem(T2, self.base_m, self.table_z_m, self.box) is not None:
+            raise ValueError(f"{where} leaves the UR5e's reach at {at} m: nothing was sent")
+        return cut, True
+
     def move_to(self, pos_m: Any, yaw_rad: float) -> None:
-        pos = self.check_reach(pos_m, float(yaw_rad), reach=False)
-        if not reachable(pos, float(yaw_rad), self.base_m):
-            if self.on_unreachable == "raise":
-                self.check_reach(pos, float(yaw_rad))  # raises, naming the pose
-            here, _ = self.pose()  # clip: stop the straight move at the reach limit
-            pos, _ = limit_to_reach(pos, float(yaw_rad), here, self.base_m, known_unreachable=True)
-            self.clipped_moves += 1
-        target = self.tcp_pose(pos, float(yaw_rad))
-        ok = self.control.moveL(target, self.speed_m_s, self.accel_m_s2)
-        if ok is False:
+        """Check, send and watch one straight move (blocking until it ends)."""
+        # an end out of reach raises here, naming it, unless the move is to be clipped
+        pos = self.check_reach(pos_m, float(yaw_rad), reach=self.on_unreachable == "raise")
+        self.check_ready()
+        here = self._tcp_now()
+        target, clipped = self.check_path(here, self.tcp_pose(pos, float(yaw_rad)))
+        self.clipped_moves += int(clipped)
+        if target is not None:
+            self._send(here, target)
+
+    def move_timeout_s(self, tcp_from: Any, tcp_to: Any) -> float:
+        """1.5 × the move's nominal duration at the controller's speed scaling, plus
+        ``timeout_margin_s``."""
+        length, angle = us.move_extent(tcp_from, tcp_to)
+        scaling = max(float(self.receive.getSpeedScaling()), 0.05)  # the pendant's slider
+        t = us.move_time_s(length, angle, self.speed_m_s * scaling, self.accel_m_s2)
+        return 1.5 * t + self.timeout_margin_s
+
+    def _send(self, here: list[float], target: list[float]) -> None:
+        timeout = self.move_timeout_s(here, target)
+        before = int(self.control.getAsyncOperationProgress())
+        t0 = time.monotonic()
+        try:
+            self.stopped = False
+            ok = self.control.moveL(target, self.speed_m_s, self.accel_m_s2, True)
+            if ok is False:
+                raise RuntimeError(
+                    f"the UR controller refused moveL to {np.round(target, 4).tolist()}: check "
+                    "the pendant for a protective stop or a safety limit, then restart"
+                )
+            self._watch(before, t0, timeout, target)
+        except BaseException:  # Ctrl-C, a timeout, a lost connection, anything: stop first
+            self.stop()
+            raise
+
+    def _watch(self, before: int, t0: float, timeout_s: float, target: list[float]) -> None:
+        """Poll every ``control_period_s`` until the controller reports the async move done
+        (``getAsyncOperationProgress`` < 0 and toggled, or seen running); raise on a lost
+        connection, a safety mode other than normal/reduced, or the timeout."""
+        running = False
+        while True:
+            if not (self.control.isConnected() and self.receive.isConnected()):
+                raise ConnectionError(
+                    f"lost the RTDE connection to the UR5e at {self.host} during a move: check "
+                    "the network cable and the pendant"
+                )
+            progress = int(self.control.getAsyncOperationProgress())
+            if progress >= 0:
+                running = True
+            elif running or progress != before:
+                break
+            safety = int(self.receive.getSafetyMode())
+            if safety not in us.SAFETY_OK:
+                raise RuntimeError(
+                    f"the UR5e went into safety mode {us.mode_name(us.SAFETY_MODES, safety)} "
+                    "during a move: clear it on the pendant, then restart the run"
+                )
+            if time.monotonic() - t0 > timeout_s:
+                raise TimeoutError(
+                    f"moveL to {np.round(target, 4).tolist()} did not end within {timeout_s:.1f}"
+                    " s: the arm was stopped (stopL); check the pendant for what held it"
+                )
+            time.sleep(self.control_period_s)
+        got = np.asarray(self._tcp_now()[:3])
+        if np.linalg.norm(got - np.asarray(target[:3])) > 0.005:
             raise RuntimeError(
-                f"the UR controller did not complete moveL to {np.round(target, 4).tolist()}: "
-                "check the pendant for a protective stop or a safety limit, then restart"
+                f"the move ended at {np.round(got, 4).tolist()}, not at its target "
+                f"{np.round(target[:3], 4).tolist()} (base frame): check the pendant"
             )
 
+    def stop(self) -> bool:
+        """``stopL(stop_decel_m_s2)``: bring the tool to rest (unless nothing was sent since
+        the last stop). False when the controller could not be told (``stop_error`` says
+        why): use the emergency stop."""
+        if self.stopped:
+            return True
+        try:
+            self.control.stopL(self.stop_decel_m_s2)
+        except Exception as e:  # noqa: BLE001 - the caller goes on releasing, and reports it
+            self.stop_error = e
+            return False
+        self.stopped = True
+        return True
+
     def disconnect(self) -> None:
-        """Stop the RTDE control script on the controller and close both interfaces."""
-        self.control.stopScript()
-        self.control.disconnect()
-        self.receive.disconnect()
+        """Stop the tool (stopL) unless it is stopped, stop the RTDE control script on the
+        controller and close both interfaces (each is tried; the first error is raised)."""
+        errors: list[Exception] = []
+        if not self.stop() and self.stop_error is not None:
+            errors.append(self.stop_error)
+        for fn in (self.control.stopScript, self.control.disconnect, self.receive.disconnect):
+            try:
+                fn()
+            except Exception as e:  # noqa: BLE001 - the rest must still be released
+                errors.append(e)
+        if errors:
+            raise errors[0]
 
 
 # Robotiq URCap object status (GET OBJ): 0 moving, 1 stopped on an object while opening,
