@@ -12,6 +12,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, Protocol
@@ -21,6 +22,29 @@ from rfusion_jax import __version__
 # Paths whose edits do not change what the code computes (a run's commit stays clean).
 _NOT_CODE = ("bench/results", "reports", "policies", "docs", "README.md", "tests")
 _ARTIFACTS = tuple(f":(top,exclude){d}" for d in _NOT_CODE)
+
+
+_IMPORTED_AT = time.time()  # the fallback start of the process where /proc is not there
+
+
+def process_wall_s() -> float:
+    """Seconds since this process started (Linux: from /proc; elsewhere: since this module was
+    imported), so a run's wall time includes imports, bank building and compilation."""
+    try:
+        ticks = os.sysconf("SC_CLK_TCK")
+        start = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19]) / ticks
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - start)
+    except (OSError, ValueError, IndexError):
+        return time.time() - _IMPORTED_AT
+
+
+def command_line() -> str:
+    """The command this process runs, as a user would type it (``rfusion ...`` for the CLI)."""
+    argv = list(sys.argv)
+    if argv and (argv[0].endswith("__main__.py") or Path(argv[0]).name == "rfusion"):
+        argv = ["rfusion", *argv[1:]]
+    return " ".join(a if a and all(c not in a for c in " '\"$") else repr(a) for a in argv)
 
 
 def git_commit(short: bool = False) -> str:

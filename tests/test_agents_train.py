@@ -5,6 +5,8 @@ Compiled programs are shared through module fixtures (compile time dominates on 
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -226,6 +228,14 @@ def test_rfusion_train_cli_end_to_end(env, tmp_path, monkeypatch, capsys):
     ):
         assert (tmp_path / name).exists(), name
     assert "eval success_mean" in capsys.readouterr().out
+    meta = json.loads((tmp_path / "policy.json").read_text())
+    assert meta["command"].startswith("rfusion train ") or "train" in meta["command"]
+    assert meta["seed"] == 0 and meta["agent"] == 0 and meta["n_agents"] == 1
+    assert meta["device"] and 0 < meta["wall_s"] < 3600 and meta["env_steps"] > 0
+    assert (
+        meta["held_out"]["success_mean"]
+        == json.loads((tmp_path / "eval.json").read_text())["success_mean"]
+    )
     assert cli.main(args) == 1  # the folder holds a run: refuses to overwrite it
     assert "--resume" in capsys.readouterr().err
     assert cli.main([*args, "--resume"]) == 0  # finished run: resumes to the end, re-exports
@@ -251,3 +261,18 @@ def test_margin_loss_pulls_the_greedy_action_to_the_teacher(cfg, env, tr1):
     for st, want in ((state, True), (plain, False)):
         greedy = jnp.argmax(tr.q_values(jax.tree.map(lambda x: x[0], st.params), obs), -1)
         assert bool(jnp.mean((greedy == 2).astype(jnp.float32)) > 0.95) is want
+
+
+def test_every_seed_of_a_vmapped_run_is_exported(cfg, env, tr1, tmp_path):
+    from rfusion_jax.policy_file import read_policy
+    from rfusion_jax.training import train as train_run
+
+    st = tr1.init(dqn.agent_keys(0, 1), tr1.default_hparams())
+    two = jax.tree.map(lambda x: jnp.concatenate([x, x + 1.0]), st.params)  # 2 distinct agents
+    path, ev = train_run._finish(cfg, tr1, st.replace(params=two), tmp_path, None, env_steps=64)
+    assert path == tmp_path / "policy.npz" and ev is None
+    metas = [read_policy(tmp_path / n).meta for n in ("policy.npz", "policy-seed1.npz")]
+    assert [m["agent"] for m in metas] == [0, 1] and all(m["n_agents"] == 2 for m in metas)
+    assert all(m["env_steps"] == 64 and m["config"]["train"]["seed"] == 0 for m in metas)
+    w = [read_policy(tmp_path / n).weights[0][0] for n in ("policy.npz", "policy-seed1.npz")]
+    np.testing.assert_allclose(w[1], w[0] + 1.0, rtol=1e-6)

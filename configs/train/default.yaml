@@ -37,12 +37,14 @@ train:
   out_dir: runs/default  # run folder: config, metrics.jsonl, checkpoints, curves.png, policy
   init_policy: ""        # policy .npz whose Q-network starts training (fine-tuning); empty: random
   max_wall_s: 0          # stop (checkpoint + exported policy) after this many seconds; 0: no limit
+  tensorboard: true      # TensorBoard scalars of every metrics line in out_dir/tb/ (no dependency)
   teacher_frac: 0.0      # share of ε-exploratory actions from the geometry planner (rfusion_jax/planner)
   teacher_lam: 0.05      # the planner's λ: m of predicted σ per m of travel
   teacher_togo: 0.0      # the planner also charges λ · this · the last leg left to the grasp point
   teacher_pvalid: false  # the planner ranks moves by expected cost under its tag-read model
   teacher_margin_w: 0.0  # weight of the large-margin loss toward the planner's action (DQfD); 0: off
   teacher_margin: 0.8    # that loss's margin (reward units)
+  teacher_margin_decay: 0.0  # PQN: the margin weight falls to 0 over this fraction of training; 0: constant
   layer_norm: false      # PQN: LayerNorm before each hidden ReLU
   rollout_steps: 16      # PQN: vectorized steps per rollout (the Q(λ) horizon)
   lam: 0.65              # PQN: λ of the Q(λ) targets (0: one-step, 1: Monte Carlo)

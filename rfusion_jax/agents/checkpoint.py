@@ -46,6 +46,7 @@ RESUME_FREE = (
     "train.out_dir",
     "train.total_steps",
     "train.max_wall_s",
+    "train.tensorboard",
     "train.checkpoint_every",
     "train.eval_episodes",
     "train.n_devices",

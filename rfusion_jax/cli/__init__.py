@@ -29,6 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run an exported policy on the MuJoCo digital twin, or a real UR5e with --robot "
         "(NumPy runtime, no JAX)",
     ),
+    "replay": (
+        "rfusion_jax.cli.replay",
+        "re-run a run's log.mcap offline and check it takes the same decisions (no JAX)",
+    ),
     "sweep": ("rfusion_jax.cli.sweep", "run a config sweep (vmapped variants, jobs, Ray)"),
     "bench": ("rfusion_jax.cli.bench", "benchmarks (write bench/results/NAME-DEVICE.json)"),
     "config": (

@@ -185,6 +185,11 @@ class TrainConfig:
         0.0,
         1e9,
     )
+    tensorboard: bool = setting(
+        True,
+        "also write each metrics.jsonl line as TensorBoard scalars to <out_dir>/tb/ (a small "
+        "events file written without any dependency: training/tensorboard.py)",
+    )
     layer_norm: bool = setting(
         False, "PQN: LayerNorm before each hidden ReLU of the Q-network (the DQN's has none)"
     )

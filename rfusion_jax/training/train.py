@@ -1,10 +1,10 @@
 """One training run: the jitted DQN chunk by chunk into a run folder, with checkpoints and resume.
 
 A run folder (``train.out_dir``) holds ``config.yaml`` (the resolved config), ``metrics.jsonl``
-(one record per chunk), ``checkpoints/ckpt-<chunk>.npz`` (the whole train state, the newest
-two kept), ``curves.png`` and, at the end (or when ``train.max_wall_s`` stops it),
-``policy.npz``/``policy.json`` (the exported policy of agent 0) and ``eval.json`` (greedy
-episodes on held-out scenes).
+(one record per chunk; also TensorBoard scalars in ``tb/``), ``checkpoints/ckpt-<chunk>.npz``
+(the whole train state, the newest two kept), ``curves.png`` and, at the end (or when
+``train.max_wall_s`` stops it), ``policy.npz``/``policy.json`` (the exported policy of agent
+0) and ``eval.json`` (greedy episodes on held-out scenes).
 
 ``--resume`` restores the newest intact checkpoint (a damaged newer one is named and skipped)
 and continues: because the train state holds every key and the replay buffer, the resumed run
@@ -32,10 +32,11 @@ from rfusion_jax.agents import checkpoint as ckpt
 from rfusion_jax.agents import dqn
 from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, max_episode_steps, summarize
 from rfusion_jax.agents.learners import make_trainer
-from rfusion_jax.common import atomic_write
+from rfusion_jax.common import atomic_write, command_line, device_name, process_wall_s
 from rfusion_jax.config import Config
 from rfusion_jax.policy_file import export_policy
 from rfusion_jax.training.curves import plot_curves, read_metrics
+from rfusion_jax.training.tensorboard import ScalarWriter
 from rfusion_jax.training.warm_start import warm_start
 
 
@@ -167,6 +168,8 @@ def run_training(
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(metrics_path, "")
     atomic_write(out / "config.yaml", cfg.to_yaml())
+    kept_step = records[-1]["env_steps"] if records else -1  # tb/ keeps what metrics.jsonl does
+    tb = ScalarWriter(out / "tb", kept_step) if cfg.train.tensorboard else None
     end = sizes.n_chunks if max_chunks is None else min(sizes.n_chunks, start + max_chunks)
     boxed = False  # stopped by train.max_wall_s
     bar = _bar(sizes.total_env_steps, start * sizes.env_steps_per_chunk, "train")
@@ -189,6 +192,8 @@ def run_training(
         records.append(rec)
         with open(metrics_path, "a") as f:
             f.write(json.dumps(rec) + "\n")
+        if tb is not None:
+            tb.add_record(rec)
         return rec
 
     # (chunks done by the state, the state, that chunk's metrics, its start time), stored as one
@@ -242,7 +247,9 @@ def run_training(
     plot_curves(records, out / "curves.png", title=f"DQN · {out.name}")
     result = RunResult(state=state, records=records, out_dir=out, checkpoint=last)
     if end == sizes.n_chunks or boxed:  # done, or time-boxed: a usable policy either way
-        result.policy, result.eval = _finish(cfg, tr, state, out, eval_env)
+        result.policy, result.eval = _finish(
+            cfg, tr, state, out, eval_env, env_steps=end * sizes.env_steps_per_chunk
+        )
     return result
 
 
@@ -266,16 +273,43 @@ def kept_chunk(path: Path | None, default: int = 0) -> int:
 
 
 def _finish(
-    cfg: Config, tr: dqn.Trainer, state: Any, out: Path, eval_env: Any
+    cfg: Config, tr: dqn.Trainer, state: Any, out: Path, eval_env: Any, env_steps: int
 ) -> tuple[Path, dict | None]:
-    params = jax.tree.map(lambda x: x[0], state.params)
-    policy = export_policy(out / "policy.npz", params, cfg, tr.env, obs_mask=tr.obs_mask)
-    ev = None
+    """Export every agent's greedy policy (agent 0: ``policy.npz``, agent i > 0:
+    ``policy-seed<i>.npz``), each with its provenance (command, commit and resolved config via
+    ``artifact_meta``, seed, device, wall time), and evaluate each on the held-out scenes
+    (``eval.json``, ``eval-seed<i>.json``); returns agent 0's (policy path, eval)."""
+    n_agents = int(jax.tree.leaves(state.params)[0].shape[0])
     n = cfg.train.eval_episodes
+    roll = None
     if eval_env is not None and n > 0:
         roll = make_rollout(
             eval_env, greedy_policy(tr.q_values), n, max_episode_steps(eval_env, cfg.env)
         )
-        ev = summarize(roll(params, jax.random.PRNGKey(cfg.eval.seed)))
-        atomic_write(out / "eval.json", json.dumps(ev, indent=1) + "\n")
-    return policy, ev
+    first: tuple[Path, dict | None] | None = None
+    for i in range(n_agents):
+        params = jax.tree.map(lambda x, i=i: x[i], state.params)
+        tag = "" if i == 0 else f"-seed{i}"
+        ev = None
+        if roll is not None:
+            ev = summarize(roll(params, jax.random.PRNGKey(cfg.eval.seed)))
+            atomic_write(out / f"eval{tag}.json", json.dumps(ev, indent=1) + "\n")
+        provenance = {
+            "command": command_line(),
+            "seed": int(cfg.train.seed),
+            "agent": i,
+            "agent_key": f"fold_in(PRNGKey({int(cfg.train.seed)}), {i})",
+            "n_agents": n_agents,
+            "device": device_name(),
+            "n_devices": len(jax.devices()),
+            "env_steps": env_steps,
+            "wall_s": round(process_wall_s(), 1),
+            "held_out": ev,
+        }
+        path = export_policy(
+            out / f"policy{tag}.npz", params, cfg, tr.env, obs_mask=tr.obs_mask, **provenance
+        )
+        if first is None:
+            first = (path, ev)
+    assert first is not None
+    return first
