@@ -19,6 +19,7 @@ BENCHES: dict[str, str] = {
     "train": "rfusion_jax.bench.train",
     "sweep": "rfusion_jax.bench.sweep",
     "fusion": "rfusion_jax.bench.fusion",
+    "runtime": "rfusion_jax.bench.runtime",
 }
 
 
