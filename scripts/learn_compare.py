@@ -1,7 +1,7 @@
 """Which learner earns its samples? The DQN of gpu.yaml beside PQN variants, on one device.
 
     python scripts/learn_compare.py --out DIR [--steps N] [--variants dqn,pqn,pqn-teacher]
-        [--eval-episodes 1024] [--points 8] [--deadline-s 510] [--quick] [key=value ...]
+        [--eval-episodes 1024] [--points 8] [--deadline-s 510] [--quick] [--export] [key=value ...]
 
 Each variant trains from random initialization for ``--steps`` env steps per agent (agents of
 one variant that differ only in per-agent hyperparameters, e.g. PQN's λ, train as one vmapped
@@ -146,6 +146,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--points", type=int, default=8, help="evaluations per variant (log-spaced)")
     p.add_argument("--deadline-s", type=float, default=510.0, help="stop training after this")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
+    p.add_argument("--export", action="store_true", help="write each agent's final policy")
     p.add_argument("overrides", nargs="*", help="dotted overrides for every variant")
     a = p.parse_args(argv)
     a.variants = [v.strip() for v in a.variants.split(",") if v.strip()]
@@ -195,6 +196,7 @@ def main(argv: list[str]) -> int:
     from rfusion_jax.bench.train import array_rollout
     from rfusion_jax.common import enable_compilation_cache, write_bench
     from rfusion_jax.config import load_config
+    from rfusion_jax.policy_file import export_policy
     from rfusion_jax.training.envs import build_envs
 
     enable_compilation_cache()
@@ -270,8 +272,12 @@ def main(argv: list[str]) -> int:
         steps_done = c * sizes.env_steps_per_chunk * len(agents)  # after the first chunk
         rec["env_steps_per_s_all_agents"] = steps_done / train_s if train_s > 0 else -1.0
         rec.update(train_s=train_s, eval_s=eval_s, wall_s=time.perf_counter() - t_train)
-        for a in agents:
+        for i, a in enumerate(agents):
             rec["agents"][a]["final"] = rec["agents"][a]["curve"][-1]
+            if args.export:  # the final greedy policy, for `rfusion eval` on the paper suite
+                params = jax.tree.map(lambda x, i=i: x[i], state.params)
+                f = export_policy(out / f"{a}.npz", params, cfg, tr.env, obs_mask=tr.obs_mask)
+                rec["agents"][a]["policy"] = f.name
         del state
         doc["wall_s"] = time.perf_counter() - t_start
         _write(doc, out, write_bench)
