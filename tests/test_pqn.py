@@ -59,6 +59,13 @@ def test_q_lambda_targets_by_hand(lam):
     np.testing.assert_allclose(np.asarray(got), np.asarray(HAND[lam]), rtol=1e-6)
 
 
+def test_margin_weight_fades_linearly_to_zero():
+    frac = jnp.array([0.0, 0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(pqn.margin_weight(2.0, frac, 0.5), [2.0, 1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(pqn.margin_weight(2.0, frac, 1.0), [2.0, 1.5, 1.0, 0.5, 0.0])
+    np.testing.assert_allclose(pqn.margin_weight(2.0, frac, 0.0), 2.0)  # no decay: constant
+
+
 def test_sizes_need_whole_minibatches():
     cfg = load_config(overrides=[*TOY, "train.batch_size=48"])
     with pytest.raises(ValueError, match="train.batch_size=48 must divide"):

@@ -168,6 +168,15 @@ def derive_sizes(train_cfg: TrainConfig, n_devices: int) -> PQNSizes:
     )
 
 
+def margin_weight(weight: float, frac: jax.Array, decay: float) -> jax.Array:
+    """The planner margin loss's weight at training fraction ``frac`` in [0, 1]: ``weight``
+    falling linearly to 0 at ``frac = decay`` (``train.teacher_margin_decay``); constant for
+    ``decay`` 0."""
+    if decay <= 0.0:
+        return jnp.asarray(weight, jnp.float32)
+    return weight * jnp.clip(1.0 - frac / decay, 0.0, 1.0)
+
+
 class PQNTrainer(program.QProgram):
     """What :func:`make_train` returns: sizes, jitted ``init`` / ``run_chunk`` / ``train``.
 
@@ -235,7 +244,7 @@ class PQNTrainer(program.QProgram):
             q_a = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
             loss = 0.5 * jnp.mean((q_a - target) ** 2)
             if margin_w > 0.0:
-                w = margin_w * (jnp.clip(1.0 - frac / decay, 0.0, 1.0) if decay > 0.0 else 1.0)
+                w = margin_weight(margin_w, frac, decay)
                 loss = loss + w * jnp.mean(margin_loss(q, batch.expert, margin))
             return loss, jnp.mean(q_a)
 
