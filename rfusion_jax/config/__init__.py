@@ -29,6 +29,7 @@ from rfusion_jax.config.schema import (
     RFConfig,
     ToolConfig,
     TrainConfig,
+    TruthConfig,
     WorldConfig,
     to_dict,
 )
@@ -48,6 +49,7 @@ __all__ = [
     "EnvConfig",
     "TrainConfig",
     "EvalConfig",
+    "TruthConfig",
     "load_config",
     "load_yaml",
     "read_yaml_file",

@@ -73,6 +73,12 @@ class EnvConfig:
         "of the action grid, and now, from the full JᵀJ of the valid ranges: the quantity "
         "the planner teacher ranks moves by)",
     )
+    noise_features: bool = setting(
+        False,
+        "show the policy the ranging noise it meets (feature noise, appended last: "
+        "log2(online σ / rf.noise_sigma_m) clipped to ±2, and the residual degrees of freedom "
+        "behind it / the history capacity; fusion/noise.py)",
+    )
 
     def validate(self) -> None:
         check_len("env.action_extent_m", self.action_extent_m, 3)
@@ -394,12 +400,40 @@ class EvalConfig:
         "rebuild the report (tables, PNGs, REPORT.md) from eval.out_dir's "
         "results.npz and meta.json without running anything",
     )
+    target_min_tilt_deg: float = setting(
+        0.0,
+        "§7 trials only on scenes whose target tag's dipole tilts at least this far from the "
+        "table plane (deg); 0: every scene",
+        0.0,
+        90.0,
+    )
+    scene_piles: int = setting(
+        -1,
+        "piles per §7 evaluation scene (the target's first); -1: each scenario type's own "
+        "(0, 1, 1, 2, 2)",
+        -1,
+        8,
+    )
+    stress_cells: tuple = setting(
+        (),
+        "the stress suite's cells (eval.experiments=[stress], docs/stress.md): each "
+        "'NAME KEY=VALUE ...', one world-only perturbation of this config",
+    )
 
     def validate(self) -> None:
         known = ("fig8", "fig9", "fig10", "fig11", "fig12", "fig13", "fig14", "table1", "table2")
-        bad = [e for e in self.experiments if e not in known]
+        bad = [e for e in self.experiments if e not in known + ("stress",)]
         if bad:
-            raise ConfigError(f"eval.experiments has unknown {bad}; choose from {list(known)}")
+            raise ConfigError(
+                f"eval.experiments has unknown {bad}; choose from {list(known) + ['stress']}"
+            )
+        if "stress" in self.experiments and (len(self.experiments) > 1 or not self.stress_cells):
+            raise ConfigError(
+                "eval.experiments=[stress] runs alone and needs eval.stress_cells "
+                "(configs/eval/stress.yaml)"
+            )
+        if self.scene_piles == 0:
+            raise ConfigError("eval.scene_piles must be -1 (the scenario's own) or 1-8")
         if self.grasp_fail_min > self.grasp_fail_max:
             raise ConfigError("eval.grasp_fail_min must be ≤ eval.grasp_fail_max")
         if any(not float(lam) >= 0.0 for lam in self.planner_lams):

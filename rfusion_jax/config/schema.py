@@ -1,10 +1,11 @@
 """The configuration's schema: one frozen dataclass per stage, its defaults the paper's numbers.
 
 Every stage reads one section (``cfg.world``, ``cfg.camera`` ...). The sections live by stage:
-``cell_schema`` (world, tool, camera), ``sensing_schema`` (rf, fusion) and ``learning_schema``
-(env, train, eval), each field built with ``fields.setting`` (its help text and range, which
-the loader, ``config/load.py``, checks values against). Cross-field checks live in each
-section's ``validate`` method; this module joins the sections into :class:`Config`.
+``cell_schema`` (world, tool, camera), ``sensing_schema`` (rf, fusion), ``learning_schema``
+(env, train, eval) and ``truth_schema`` (the world's true parameters, apart from the
+calibration), each field built with ``fields.setting`` (its help text and range, which the
+loader, ``config/load.py``, checks values against). Cross-field checks live in each section's
+``validate`` method; this module joins the sections into :class:`Config`.
 
 No module of this package imports JAX (the NumPy runtime uses it too).
 """
@@ -21,6 +22,7 @@ from rfusion_jax.config.cell_schema import OBJECT_TYPE_NAMES, CameraConfig, Tool
 from rfusion_jax.config.fields import ConfigError, setting
 from rfusion_jax.config.learning_schema import EnvConfig, EvalConfig, TrainConfig
 from rfusion_jax.config.sensing_schema import FusionConfig, RFConfig
+from rfusion_jax.config.truth_schema import TruthConfig
 
 SCHEMA_VERSION = 1
 
@@ -43,6 +45,7 @@ class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    truth: TruthConfig = field(default_factory=TruthConfig)  # the world apart from the beliefs
     schema_version: int = setting(SCHEMA_VERSION, "config schema version", 1, None)
 
     def validate(self) -> None:
@@ -55,6 +58,7 @@ class Config:
             v = getattr(self, f.name)
             if dataclasses.is_dataclass(v) and hasattr(v, "validate"):
                 v.validate()
+        self.truth.check_world(self.rf)  # the world's RF level takes only some truth keys
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -88,5 +92,6 @@ __all__ = [
     "EnvConfig",
     "TrainConfig",
     "EvalConfig",
+    "TruthConfig",
     "to_dict",
 ]

@@ -261,6 +261,19 @@ class FusionConfig:
         0.0,
         1.0,
     )
+    stop_sigma: str = setting(
+        "calibrated",
+        "the σ the stop rule's predicted σ is built on: calibrated (rf.noise_sigma_m) or online "
+        "(estimated from the fit's own residuals, robust to its outliers: fusion/noise.py)",
+        choices=("calibrated", "online"),
+    )
+    noise_prior_ranges: float = setting(
+        4.0,
+        "the online noise estimate's prior: the calibration counts as this many ranges "
+        "(residual degrees of freedom) while few ranges exist",
+        0.0,
+        100.0,
+    )
 
     def validate(self) -> None:
         if self.ring_tol_wide_m < self.ring_tol_m:

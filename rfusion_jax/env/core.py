@@ -27,6 +27,7 @@ from rfusion_jax import fusion
 from rfusion_jax.config import Config, ConfigError, WorldConfig
 from rfusion_jax.geometry import camera_pose, orientation_yaws, over_workspace
 from rfusion_jax.sensors.rf import Blockers, RangeDraws, measure
+from rfusion_jax.sensors.truth import WorldDraw, standoff_tag_m, world_config
 from rfusion_jax.world.bank import PileBank, world_tag_pose
 from rfusion_jax.world.objects import TAG_LENGTH_M, TAG_WIDTH_M
 from rfusion_jax.world.scene import Cell, geom_poses
@@ -67,7 +68,8 @@ class EnvData(NamedTuple):
     the tool above this scene's pile; n_vantage () int32 vantage points taken; travel_m ()
     between vantage points; rotations () int32 orientation-module rotations; fusion: the
     voxel grid; hist_* (T, ...) measurement and estimate history; estimate_m (3,),
-    estimate_ok (); n_distinct () distinct vantage points.
+    estimate_ok (); n_distinct () distinct vantage points; world: the episode's drawn world
+    (``sensors.truth.WorldDraw``, what the simulated sensors measure; None: the calibration's).
     """
 
     key: Any
@@ -90,6 +92,7 @@ class EnvData(NamedTuple):
     estimate_m: Any
     estimate_ok: Any
     n_distinct: Any
+    world: Any = None
 
     def replace(self, **changes: Any) -> EnvData:
         return self._replace(**changes)
@@ -128,9 +131,16 @@ METRIC_NAMES = (
 
 
 def empty_data(
-    cfg: Config, xp: Any, key: Any, scene: Scene, init_pos_m: Any, z_min_m: Any
+    cfg: Config,
+    xp: Any,
+    key: Any,
+    scene: Scene,
+    init_pos_m: Any,
+    z_min_m: Any,
+    world: WorldDraw | None = None,
 ) -> EnvData:
-    """Episode data before the first vantage point (nothing measured, nothing fused)."""
+    """Episode data before the first vantage point (nothing measured, nothing fused);
+    ``world`` the episode's drawn world (:func:`world_scene` places its tag)."""
     t = int(cfg.env.max_vantage_points)
     f32, i32 = xp.float32, xp.int32
     z3 = xp.zeros((t, 3), dtype=f32)
@@ -155,7 +165,18 @@ def empty_data(
         estimate_m=xp.asarray(init_pos_m, dtype=f32),
         estimate_ok=xp.zeros((), dtype=bool),
         n_distinct=xp.zeros((), dtype=i32),
+        world=world,
     )
+
+
+def world_scene(scene: Scene, world: WorldDraw | None) -> Scene:
+    """The scene as the drawn world has it: the tag ``world.tag_standoff_m`` off its item's
+    surface along the outward normal (the true tag, which the RF measures and the metrics
+    score against); ``scene`` itself when ``world`` is None."""
+    if world is None:
+        return scene
+    tag = standoff_tag_m(scene.tag_pos_m, scene.tag_axis, scene.tag_width_axis, world)
+    return scene.replace(tag_pos_m=tag)
 
 
 def tag_offset(point_m: Any, center_m: Any, axis: Any, width_axis: Any, xp: Any) -> Any:
@@ -171,12 +192,20 @@ def wrap_angle(a: Any, xp: Any) -> Any:
 
 
 def sense_rf(
-    cfg: Config, scene: Scene, pos_m: Any, yaw_rad: Any, draws: RangeDraws, xp: Any
+    cfg: Config,
+    scene: Scene,
+    pos_m: Any,
+    yaw_rad: Any,
+    draws: RangeDraws,
+    xp: Any,
+    world: WorldDraw | None = None,
 ) -> RFReading:
     """Orientation module + RF measurement at ``pos_m``.
 
     draws: ``RangeDraws`` with batch shape (K + 1,), one per attempted yaw. Returns the first
-    valid reading (none valid: the last) as an :class:`RFReading`.
+    valid reading (none valid: the last) as an :class:`RFReading`. ``cfg``: the simulator's
+    (``sensors.truth.world_config``); ``world`` the drawn world (None: the calibrated one):
+    its tx_m, rx_m are the calibrated antenna positions (what the system believes).
     """
     yaws = orientation_yaws(cfg.env, yaw_rad, xp)
     n = yaws.shape[0]
@@ -189,6 +218,7 @@ def sense_rf(
         Blockers(scene.obj_pos, scene.obj_radius_m, scene.active, scene.target),
         draws,
         cfg,
+        world,
     )
     anyv = xp.any(m.valid)
     k = xp.where(anyv, xp.argmax(xp.astype(m.valid, xp.int32)), n - 1)
@@ -221,15 +251,21 @@ def visit(
 
     rf_draws: (K + 1,) ``RangeDraws``; km_draws (k,) uniforms for k-means; cam_noise: what
     ``render`` needs for depth noise (a JAX key or a NumPy Generator; unused with noise off).
-    ``render(cam_noise, scene, tool_pos_m, yaw_rad) -> depth (H, W)``.
-    ``allow_stop`` gates the stop rule; ``force_stop`` ends the episode after this point.
+    ``render(cam_noise, scene, tool_pos_m, yaw_rad[, world]) -> depth (H, W)`` (``world`` passed
+    only when ``data.world`` is set). ``allow_stop`` gates the stop rule; ``force_stop`` ends
+    the episode after this point. The sensors simulate the world (``data.world`` and
+    ``sensors.truth.world_config(cfg)``); everything after them reads the calibration, ``cfg``.
     Returns (data, obs (F,), reward (), done (), metrics dict of () float32).
     """
     pos = xp.asarray(target_pos_m, dtype=xp.float32)
+    world = data.world
     tx, rx, rng, valid, _, yaw, k_rot = sense_rf(
-        cfg, data.scene, pos, data.tool_yaw_rad, rf_draws, xp
+        world_config(cfg), data.scene, pos, data.tool_yaw_rad, rf_draws, xp, world
     )
-    depth = render(cam_noise, data.scene, pos, yaw)
+    if world is None:
+        depth = render(cam_noise, data.scene, pos, yaw)
+    else:
+        depth = render(cam_noise, data.scene, pos, yaw, world)
     data, obs, done = assimilate(
         cfg, data, pos, yaw, k_rot, tx, rx, rng, valid, depth, km_draws, xp, allow_stop, force_stop
     )
@@ -488,6 +524,7 @@ __all__ = [
     "RFReading",
     "METRIC_NAMES",
     "empty_data",
+    "world_scene",
     "tag_offset",
     "orientation_yaws",
     "sense_rf",

@@ -15,6 +15,7 @@ noise off gives images equal to the JAX renderer's within float32 rounding.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -33,8 +34,9 @@ from rfusion_jax.actions import (
 )
 from rfusion_jax.config import CameraConfig, Config
 from rfusion_jax.env.core import EnvData, Scene, bank_tables, empty_data, pick_scene, visit
-from rfusion_jax.geometry import camera_pose, pixel_rays_of
+from rfusion_jax.geometry import pixel_rays_of
 from rfusion_jax.sensors.rf import draw_noise
+from rfusion_jax.sensors.truth import true_camera_pose, world_config
 from rfusion_jax.world.bank import PileBank
 from rfusion_jax.world.scene import GEOM_GROUP_OBJECTS, GEOM_GROUP_TABLE, Cell, build_cell
 
@@ -129,19 +131,27 @@ class CpuReferenceEnv:
             d.qpos[a + 3 : a + 7] = scene.obj_quat[i]
         mujoco.mj_kinematics(m, d)
 
-    def render(self, rng: Any, scene: Scene, tool_pos_m: Any, yaw_rad: Any) -> np.ndarray:
-        """Depth (H, W) float32 m (0 missing) by ``mj_multiRay``; noise per ``camera.noise``."""
+    def render(
+        self, rng: Any, scene: Scene, tool_pos_m: Any, yaw_rad: Any, world: Any = None
+    ) -> np.ndarray:
+        """Depth (H, W) float32 m (0 missing) by ``mj_multiRay``; noise per ``camera.noise``;
+        from the camera's true pose and noise in ``world`` (``sensors.truth``; None: as
+        calibrated)."""
         cfg, c = self.cfg, self.cell
         loc = self._mj()
         m, d = loc.model, loc.data
         self._write_scene(m, d, scene)
         slot = c.geom_slot
-        cam_pos, cam_rot = camera_pose(
-            np.asarray(tool_pos_m, np.float32), np.asarray(yaw_rad, np.float32), cfg.tool, np
+        cam_pos, cam_rot = true_camera_pose(
+            np.asarray(tool_pos_m, np.float32), np.asarray(yaw_rad, np.float32), cfg.tool, world, np
         )
         rot = np.asarray(cam_rot, np.float64)
         vec = self.rays @ rot.T
         cc = cfg.camera
+        if world is not None:  # the world's depth noise
+            cc = dataclasses.replace(
+                cc, noise_z2_coef=cc.noise_z2_coef * float(world.depth_noise_scale)
+            )
         noisy = bool(cc.noise)
         margin = 4.0 * cc.noise_z2_coef * cc.max_range_m**2 if noisy else 0.0
         n = vec.shape[0]
@@ -191,7 +201,7 @@ class CpuReferenceEnv:
     def draws(self, rng: np.random.Generator) -> tuple:
         """NumPy draws of one vantage point: (RF draws (K + 1,), k-means uniforms, camera rng)."""
         cfg = self.cfg
-        rf = draw_noise(rng, (int(cfg.env.max_rotations) + 1,), cfg)
+        rf = draw_noise(rng, (int(cfg.env.max_rotations) + 1,), world_config(cfg))
         return rf, rng.random(int(cfg.fusion.n_clusters)).astype(np.float32), rng
 
     def visit(

@@ -16,6 +16,10 @@ step), ``obs`` (F,) float32 in ``fusion.FEATURE_LAYOUT`` order, ``reward`` () fl
 (``terminal_obs``; ``step`` carries the other entries of ``info`` over, so wrappers may keep
 their bookkeeping there). Wrap with ``wrappers.AutoReset`` to start a fresh scene on done.
 
+Each reset also draws the episode's world from ``cfg.truth`` (``sensors.truth``, a key folded
+off the episode key; none at the calibrated world), kept in ``data.world``: the sensors measure
+it, everything after them reads the calibration (docs/calibration.md).
+
 The env satisfies Brax's ``Env`` interface (``observation_size``, ``action_size``,
 ``reset(rng)``, ``step(state, action)``), so Brax's ``VmapWrapper`` and ``EpisodeWrapper`` run
 it unchanged; see :class:`RetrievalEnv` for what is left out and why.
@@ -40,9 +44,24 @@ from rfusion_jax.actions import (
     tool_box,
 )
 from rfusion_jax.config import Config, ConfigError
-from rfusion_jax.env.core import EnvData, Scene, bank_tables, empty_data, pick_scene, visit
+from rfusion_jax.env.core import (
+    EnvData,
+    Scene,
+    bank_tables,
+    empty_data,
+    pick_scene,
+    visit,
+    world_scene,
+)
 from rfusion_jax.sensors.camera import geoms_from_cell, make_camera
 from rfusion_jax.sensors.rf import draw_noise
+from rfusion_jax.sensors.truth import (
+    WORLD_STREAM,
+    WorldDraw,
+    draw_world,
+    world_config,
+    world_varies,
+)
 from rfusion_jax.world.bank import PileBank
 from rfusion_jax.world.scene import Cell, build_cell, geom_poses
 
@@ -60,9 +79,10 @@ class State:
 def visit_draws(cfg: Config, key: jax.Array) -> tuple:
     """The random inputs of one vantage point from the episode key: (next key, RF draws
     (K + 1,) for the orientation module's yaws, k-means uniforms (k,), camera-noise key).
-    The CPU reference's parity test replays these."""
+    The CPU reference's parity test replays these. The RF draws are the world's RF level's
+    (``sensors.truth.world_config``)."""
     key, k_rf, k_km, k_cam = jax.random.split(key, 4)
-    rf_draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
+    rf_draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), world_config(cfg))
     km = jax.random.uniform(k_km, (int(cfg.fusion.n_clusters),))
     return key, rf_draws, km, k_cam
 
@@ -95,7 +115,9 @@ class RetrievalEnv:
         self.tables = {k: jnp.asarray(v) for k, v in self.tables_np.items()}
         self.n_scenes = int(bank.n_scenes)
         self.geoms = geoms_from_cell(self.cell)
-        self.camera = make_camera(cfg.camera, cfg.tool, self.geoms)
+        self.camera = make_camera(
+            cfg.camera, cfg.tool, self.geoms, noise_scale_max=float(cfg.truth.depth_noise_scale[1])
+        )
         self.offsets = jnp.asarray(action_offsets(cfg.env))
         self.num_actions = num_actions(cfg.env)
         self.obs_size = fusion.feature_size(cfg)
@@ -113,14 +135,27 @@ class RetrievalEnv:
         return jnp.where(jnp.asarray(slot >= 0), active[np.maximum(slot, 0)], True)
 
     def render(
-        self, key: jax.Array, scene: Scene, tool_pos_m: jax.Array, yaw_rad: jax.Array
+        self,
+        key: jax.Array,
+        scene: Scene,
+        tool_pos_m: jax.Array,
+        yaw_rad: jax.Array,
+        world: WorldDraw | None = None,
     ) -> jax.Array:
-        """Depth image (H, W) m of ``scene`` from the wrist camera (noise per camera config)."""
+        """Depth image (H, W) m of ``scene`` from the wrist camera (noise per camera config),
+        from the camera's true pose in ``world`` (None: the calibrated camera)."""
         xpos, xmat = geom_poses(self.cell, scene.obj_pos, scene.obj_quat, scene.geom_size)
-        depth, _ = self.camera(
-            key, xpos, xmat, scene.geom_size, self.geom_active(scene.active), tool_pos_m, yaw_rad
-        )
+        active = self.geom_active(scene.active)
+        depth, _ = self.camera(key, xpos, xmat, scene.geom_size, active, tool_pos_m, yaw_rad, world)
         return depth
+
+    def draw_world(self, key: jax.Array) -> WorldDraw | None:
+        """The episode's world (``sensors.truth``) from the episode key, by a key folded off
+        it (the scene, pose and per-step streams are untouched); None at the calibrated world,
+        where nothing is drawn."""
+        if not world_varies(self.cfg.truth):
+            return None
+        return draw_world(self.cfg, jax.random.fold_in(key, WORLD_STREAM))
 
     def _visit(
         self, data: EnvData, pos_m: jax.Array, allow_stop: Any = True, force_stop: Any = False
@@ -187,16 +222,21 @@ class RetrievalEnv:
         return clip_to_reach(self.cfg, pos, z_min, jnp), z_min
 
     def reset_to(self, key: jax.Array, scene: Scene, init_pos_m: jax.Array) -> State:
-        """Start an episode in a given scene at a given tool position (clipped), yaw 0."""
+        """Start an episode in a given scene at a given tool position (clipped), yaw 0, in a
+        world drawn from ``key`` (``cfg.truth``)."""
         z_min = min_tool_height(self.cfg, scene.pile_top_m, jnp)
         pos = clip_to_reach(self.cfg, init_pos_m, z_min, jnp)
-        return self._visit(empty_data(self.cfg, jnp, key, scene, pos, z_min), pos)
+        world = self.draw_world(key)
+        data = empty_data(self.cfg, jnp, key, world_scene(scene, world), pos, z_min, world)
+        return self._visit(data, pos)
 
     def _reset_input(self, key: jax.Array) -> tuple:
+        world = self.draw_world(key)
         key, k_scene, k_pos = jax.random.split(key, 3)
         scene = self.draw_scene(k_scene)
         pos, z_min = self.initial_pose(k_pos, scene.pile_top_m)
-        return empty_data(self.cfg, jnp, key, scene, pos, z_min), pos
+        scene = world_scene(scene, world)
+        return empty_data(self.cfg, jnp, key, scene, pos, z_min, world), pos
 
     def _step_input(self, state: State, action: jax.Array) -> tuple:
         d = state.data

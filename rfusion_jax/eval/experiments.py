@@ -46,7 +46,7 @@ from rfusion_jax.eval.planner_rows import (
     row_name,
 )
 from rfusion_jax.eval.results import load_raw, save_raw
-from rfusion_jax.world.bank import PileBank
+from rfusion_jax.world.bank import PileBank, bank_tag_pose
 from rfusion_jax.world.sampling import SCENARIOS, fix_tag_orientation
 from rfusion_jax.world.scene import Cell
 
@@ -169,19 +169,36 @@ def localize(
     return {k: np.concatenate([p[k] for p in parts]) for k in keys_out}
 
 
+def target_tilt_deg(bank: PileBank) -> np.ndarray:
+    """(S,) each scene's target tag dipole tilt from the table plane (deg, 0-90) at rest; NaN
+    for a scene without a target."""
+    rows = np.arange(bank.n_scenes)
+    _, axis, _ = bank_tag_pose(bank, rows, np.maximum(bank.target, 0).astype(np.int64))
+    ax = np.asarray(axis, np.float64)
+    sin = np.clip(np.abs(ax[:, 2]) / np.linalg.norm(ax, axis=1), 0.0, 1.0)
+    return np.where(bank.target >= 0, np.degrees(np.arcsin(sin)), np.nan)
+
+
 def main_trials(ctx: Context) -> tuple[np.ndarray, np.ndarray]:
     """Scene index and target of the main run: ``eval.n_trials`` per scenario type present in
-    the bank (scenes of each type cycled)."""
+    the bank (scenes of each type cycled); with ``eval.target_min_tilt_deg`` > 0 only the
+    scenes whose target tag tilts at least that far (a type with none is left out)."""
     sc = ctx.bank.scenario
+    keep = np.ones(sc.shape, bool)
+    min_tilt = float(ctx.cfg.eval.target_min_tilt_deg)
+    if min_tilt > 0:
+        keep = target_tilt_deg(ctx.bank) >= min_tilt
     idx = []
     for s in range(len(SCENARIOS)):
-        rows = np.flatnonzero(sc == s)
+        rows = np.flatnonzero((sc == s) & keep)
         if rows.size:
             idx.append(rows[np.arange(int(ctx.cfg.eval.n_trials)) % rows.size])
     if not idx:
+        tilt = f" whose target tilts ≥ {min_tilt:g}° (eval.target_min_tilt_deg)"
         raise ValueError(
-            "the evaluation bank has no §7 scenario scenes (scenario ids 0-4); "
-            "build it with `rfusion scenes --eval`"
+            "the evaluation bank has no §7 scenario scenes (scenario ids 0-4)"
+            + (tilt if min_tilt > 0 else "")
+            + "; build it with `rfusion scenes --eval`"
         )
     idx = np.concatenate(idx)
     return idx, ctx.bank.target[idx]
@@ -306,11 +323,13 @@ def retrieval_trials(
     tag: int,
     inject_m: float | None = None,
     desc: str = "retrieval",
+    kind: str = "rfusion",
 ) -> dict:
     """Retrieval (``eval.batched_retrieval.retrieve``) of trials on scenes ``idx`` from
     ``estimate_m`` (n, 3), in batches. ``inject_m``: Fig. 10 mode, the estimate (and every
     re-localization) is the true tag plus an error of this size in a random horizontal
-    direction; otherwise a moved target is re-localized by RFusion from the current pose."""
+    direction; otherwise a moved target is re-localized from the current pose by the policy
+    ``kind`` (of ``policies.KINDS``; with ``ctx.planner(λ)``, ``rfusion`` is the planner)."""
     cfg = ctx.cfg
     b = int(cfg.eval.batch_size)
     n = idx.size
@@ -335,7 +354,7 @@ def retrieval_trials(
                 rows,
                 _tgt[rows],
                 take_keys(trial_keys(cfg.eval.seed, tag * 1000 + _s, _tgt.size), rows),
-                "rfusion",
+                kind,
                 init_pos_m=view_m[rows].astype(np.float32),
                 use_init=np.ones(rows.size, bool),
                 desc="re-localize",
@@ -413,6 +432,32 @@ def run_ceiling(ctx: Context) -> dict:
     return out
 
 
+def cached_run(cache_dir: Any, name: str, fingerprint: str, fn: Any) -> tuple:
+    """``fn()`` (nested per-trial arrays) as run ``name``: reused from ``cache_dir``'s
+    ``run-NAME.npz`` (+ ``.json``) when its fingerprint matches, else run and saved there
+    (no cache when ``cache_dir`` is None). Returns (arrays, wall s, device, commit)."""
+    if cache_dir is not None:
+        npz, man = Path(cache_dir) / f"run-{name}.npz", Path(cache_dir) / f"run-{name}.json"
+        if npz.exists() and man.exists():
+            doc = json.loads(man.read_text())
+            if doc.get("fingerprint") == fingerprint:
+                return (
+                    load_raw(npz)[name],
+                    float(doc.get("wall_s", 0.0)),
+                    str(doc.get("device", "unknown")),
+                    str(doc.get("commit", "unknown")),
+                )
+    t0 = time.perf_counter()
+    out = fn()
+    wall, where, made = time.perf_counter() - t0, device_name(), git_commit()
+    if cache_dir is not None:
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
+        save_raw(npz, {"raw": {name: out}})
+        doc = {"fingerprint": fingerprint, "wall_s": wall, "device": where, "commit": made}
+        atomic_write(man, json.dumps(doc))
+    return out, wall, where, made
+
+
 def run_suite(
     ctx: Context, experiments: tuple, cache_dir: Any = None, fingerprint: str | dict = ""
 ) -> dict:
@@ -437,29 +482,8 @@ def run_suite(
         return fingerprint
 
     def timed(name, fn):
-        if cache_dir is not None:
-            npz, man = Path(cache_dir) / f"run-{name}.npz", Path(cache_dir) / f"run-{name}.json"
-            if npz.exists() and man.exists():
-                doc = json.loads(man.read_text())
-                if doc.get("fingerprint") == fp_of(name):
-                    raw[name] = load_raw(npz)[name]
-                    wall[name] = float(doc.get("wall_s", 0.0))
-                    where[name] = str(doc.get("device", "unknown"))
-                    made[name] = str(doc.get("commit", "unknown"))
-                    return
-        t0 = time.perf_counter()
-        raw[name] = fn(ctx)
-        wall[name] = time.perf_counter() - t0
-        where[name], made[name] = device_name(), git_commit()
-        if cache_dir is not None:
-            save_raw(npz, {"raw": {name: raw[name]}})
-            doc = {
-                "fingerprint": fp_of(name),
-                "wall_s": wall[name],
-                "device": where[name],
-                "commit": made[name],
-            }
-            atomic_write(man, json.dumps(doc))
+        out = cached_run(cache_dir, name, fp_of(name), lambda: fn(ctx))
+        raw[name], wall[name], where[name], made[name] = out
 
     if exps & {"fig11", "fig12", "fig13", "fig14", "table2"}:
         timed("main", run_main)
@@ -491,6 +515,7 @@ __all__ = [
     "trial_keys",
     "take_keys",
     "localize",
+    "target_tilt_deg",
     "main_trials",
     "run_main",
     "run_planner",
@@ -503,5 +528,6 @@ __all__ = [
     "horizontal_error",
     "injected_retrieval",
     "run_fig10",
+    "cached_run",
     "run_suite",
 ]

@@ -22,10 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from rfusion_jax.actions import clip_to_reach, min_tool_height
-from rfusion_jax.env.core import grasp_point, sense_rf
+from rfusion_jax.env.core import grasp_point, sense_rf, world_scene
 from rfusion_jax.geometry import camera_pose
 from rfusion_jax.grasping import choose_grasp
 from rfusion_jax.sensors.rf import draw_noise, round_trip_m
+from rfusion_jax.sensors.truth import WORLD_STREAM, draw_world, world_config
 from rfusion_jax.world.scene import geom_poses
 
 
@@ -43,14 +44,19 @@ def make_grasp(env: Any) -> Any:
         z_min = min_tool_height(cfg, scene.pile_top_m, jnp)
         view = clip_to_reach(cfg, grasp_point(cfg, est, jnp), z_min, jnp)
         yaw = jnp.zeros((), jnp.float32)
+        # the world the sensors see (sensors.truth; None at the calibrated world): drawn from
+        # this view's own key, so a direction-drawn offset need not be the localization's
+        world = draw_world(cfg, jax.random.fold_in(key, WORLD_STREAM))
         key, k_rf = jax.random.split(key)
-        draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), cfg)
-        tx, rx, rng, valid, _, _, _ = sense_rf(cfg, scene, view, yaw, draws, jnp)
+        draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), world_config(cfg))
+        seen = world_scene(scene, world)
+        tx, rx, rng, valid, _, _, _ = sense_rf(
+            world_config(cfg), seen, view, yaw, draws, jnp, world
+        )
         expect = round_trip_m(est, tx, rx)
         xpos, xmat = geom_poses(env.cell, scene.obj_pos, scene.obj_quat, scene.geom_size)
-        depth, seg = env.camera(
-            key, xpos, xmat, scene.geom_size, env.geom_active(scene.active), view, yaw
-        )
+        active = env.geom_active(scene.active)
+        depth, seg = env.camera(key, xpos, xmat, scene.geom_size, active, view, yaw, world)
         cam_pos, cam_rot = camera_pose(view, yaw, cfg.tool, jnp)
         g = choose_grasp(cfg, depth, cam_pos, cam_rot, est)
         any_px = g.mask_px > 0

@@ -75,7 +75,17 @@ REPORT_ONLY_KEYS = (
     "bank",
     "policy",
     "policy_rf_only",
+    "stress_cells",
 )
+
+
+def eval_scene_keys(cfg: Config) -> dict:
+    """The keys that choose a run's §7 evaluation scenes (the bank fingerprint's ``scenes``):
+    ``eval.n_scenes``, ``eval.seed`` and, when set, ``eval.scene_piles``."""
+    keys = {"eval.n_scenes": cfg.eval.n_scenes, "eval.seed": cfg.eval.seed}
+    if cfg.eval.scene_piles >= 0:
+        keys["eval.scene_piles"] = cfg.eval.scene_piles
+    return keys
 
 
 def load_or_build_eval_bank(cfg: Config, out: Path, cell: Cell) -> PileBank:
@@ -88,9 +98,7 @@ def load_or_build_eval_bank(cfg: Config, out: Path, cell: Cell) -> PileBank:
             print(f"rfusion eval: warning: {note}", file=sys.stderr)
         return bank
     cache = out / "bank-eval.npz"
-    want = bank_fingerprint(
-        cfg, True, {"eval.n_scenes": cfg.eval.n_scenes, "eval.seed": cfg.eval.seed}
-    )
+    want = bank_fingerprint(cfg, True, eval_scene_keys(cfg))
     bank, why = load_cached_bank(cache, cfg, want)
     if bank is not None:
         return bank
@@ -101,7 +109,10 @@ def load_or_build_eval_bank(cfg: Config, out: Path, cell: Cell) -> PileBank:
         f"into {cache}; pass eval.bank=PATH to reuse a bank",
         file=sys.stderr,
     )
-    bank = build_bank(cfg, cfg.eval.n_scenes, seed=cfg.eval.seed, eval=True, cell=cell)
+    piles = cfg.eval.scene_piles if cfg.eval.scene_piles >= 0 else None
+    bank = build_bank(
+        cfg, cfg.eval.n_scenes, seed=cfg.eval.seed, eval=True, cell=cell, n_piles=piles
+    )
     save_bank(cache, bank, cfg, fingerprint=want)
     return bank
 
@@ -251,6 +262,7 @@ __all__ = [
     "RETRIEVAL_KEYS",
     "LOCALIZATION_RUNS",
     "PLANNER_KEYS",
+    "eval_scene_keys",
     "load_or_build_eval_bank",
     "fingerprint",
     "run_fingerprints",

@@ -12,7 +12,7 @@ import dataclasses
 from pathlib import Path
 
 from rfusion_jax.config import Config, EvalConfig, load_config, with_pre_field_values
-from rfusion_jax.fusion.features import DOP_MAP, STOP_FEATURES, VALID_MAP
+from rfusion_jax.fusion.features import DOP_MAP, NOISE_FEATURES, STOP_FEATURES, VALID_MAP
 from rfusion_jax.runtime.policy import load_policy
 
 SHIPPED_POLICY = "dop-h200"  # the default eval.policy: reports/paper/'s RFusion policy
@@ -55,6 +55,7 @@ def match_feature_layout(cfg: Config, policy_path: str) -> tuple[Config, str | N
         "stop_features": STOP_FEATURES[0][0],
         "valid_features": VALID_MAP,
         "dop_features": DOP_MAP,
+        "noise_features": NOISE_FEATURES[0][0],
     }
     turn = [k for k, name in flags.items() if name in names and not getattr(cfg.env, k)]
     if not turn:

@@ -6,7 +6,8 @@ arguments, shapes are static and counts are masks. Importing this package never 
 
 Per vantage point: ``fuse`` (depth image + one range into the voxel grid) → ``candidates`` →
 ``cluster_candidates`` (k-means centers C) → ``locate_fused`` (robust trilateration) →
-``encode_features`` (the observation) → ``stop_rule``.
+``encode_features`` (the observation) → ``stop_rule``. ``estimate_noise`` reads the ranging
+noise from the fit's own residuals (``fusion.stop_sigma=online``, ``env.noise_features``).
 """
 
 from rfusion_jax.fusion.cloud import (
@@ -27,6 +28,7 @@ from rfusion_jax.fusion.clusters import Clusters, cluster_candidates, kmeans
 from rfusion_jax.fusion.features import (
     FEATURE_LAYOUT,
     FEATURE_LAYOUT_VERSION,
+    NOISE_FEATURES,
     STOP_FEATURES,
     VISUAL_FEATURES,
     bbox_extent,
@@ -54,11 +56,14 @@ from rfusion_jax.fusion.locate import (
     stop_rule,
     workspace_starts,
 )
+from rfusion_jax.fusion.noise import NoiseEstimate, estimate_noise, noise_constants, noise_feature
 from rfusion_jax.fusion.plane import Plane, backproject, fit_plane
 
 __all__ = [
     "FEATURE_LAYOUT",
     "FEATURE_LAYOUT_VERSION",
+    "NOISE_FEATURES",
+    "NoiseEstimate",
     "STOP_FEATURES",
     "VISUAL_FEATURES",
     "Clusters",
@@ -101,4 +106,7 @@ __all__ = [
     "feature_layout",
     "layout_version",
     "stop_progress",
+    "estimate_noise",
+    "noise_constants",
+    "noise_feature",
 ]

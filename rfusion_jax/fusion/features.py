@@ -3,9 +3,11 @@ the rest of the state, as one flat, named, versioned feature vector.
 
 Every export records ``layout_meta(cfg)``; a policy runs only on its own layout, or (in
 ``rfusion eval``) on one that extends it: layout 1 plus ``STOP_FEATURES``
-(``env.stop_features``) and then ``valid_map`` (``env.valid_features``) at the end, the
-version 1 + 1 (stop) + 2 (valid). Scales are O(1): lengths are divided by the workspace size (box),
-by 0.5 m (relative vectors), DOP sigmas enter as log10(σ)/log10(cap).
+(``env.stop_features``), then ``valid_map`` (``env.valid_features``), ``dop_map``
+(``env.dop_features``) and ``noise`` (``env.noise_features``) at the end, the version
+1 + 1 (stop) + 2 (valid) + 4 (dop) + 8 (noise). Scales are O(1): lengths are divided by
+the workspace size (box), by 0.5 m (relative vectors), DOP sigmas enter as
+log10(σ)/log10(cap).
 
 RL-no-vision (``rf_only=True``): the same vector, visual entries (``VISUAL_FEATURES``) zeroed,
 and the DOP center x_u / displacement taken from the range-only estimate instead of the
@@ -25,6 +27,7 @@ from rfusion_jax.fusion._util import adj3, det3, f32, norm, trace_adj3
 from rfusion_jax.fusion.cloud import FusionState, candidate_bounds, candidates
 from rfusion_jax.fusion.clusters import Clusters
 from rfusion_jax.fusion.locate import Estimate, _residuals
+from rfusion_jax.fusion.noise import NoiseEstimate, noise_feature
 from rfusion_jax.fusion.validity import valid_prob
 from rfusion_jax.geometry import antenna_positions, workspace_bounds
 from rfusion_jax.xp import xp_of
@@ -62,6 +65,9 @@ DOP_MAP = "dop_map"
 # range's rank-1 JᵀJ at 1.6e-5, under float32's rounding of its 4³-sized terms: noise, not σ
 DOP_EPS = 0.05
 _DOP_CLIP = (0.25, 16.0)  # σ / σ₀ the feature spans: 13 spread ranges ≈ 0.4, none ≈ 7.7
+# ``env.noise_features``: the ranging noise the fit meets (``fusion.noise``): log2(σ̂ / σ_cal)
+# clipped to ±2, and the residual degrees of freedom behind σ̂ / T (0 while σ̂ is the prior)
+NOISE_FEATURES: tuple[tuple[str, int], ...] = (("noise", 2),)
 
 
 def _stop_features_on(cfg: Config | None) -> bool:
@@ -74,6 +80,10 @@ def _valid_features_on(cfg: Config | None) -> bool:
 
 def _dop_features_on(cfg: Config | None) -> bool:
     return cfg is not None and bool(cfg.env.dop_features)
+
+
+def _noise_features_on(cfg: Config | None) -> bool:
+    return cfg is not None and bool(cfg.env.noise_features)
 
 
 def valid_map_offsets(env_cfg: EnvConfig) -> np.ndarray:
@@ -91,6 +101,8 @@ def feature_layout(cfg: Config | None = None) -> tuple[tuple[str, int], ...]:
         out = out + ((VALID_MAP, int(valid_map_offsets(cfg.env).shape[0])),)
     if _dop_features_on(cfg):
         out = out + ((DOP_MAP, int(valid_map_offsets(cfg.env).shape[0]) + 1),)
+    if _noise_features_on(cfg):
+        out = out + NOISE_FEATURES
     return out
 
 
@@ -100,6 +112,7 @@ def layout_version(cfg: Config | None = None) -> int:
         + int(_stop_features_on(cfg))
         + 2 * int(_valid_features_on(cfg))
         + 4 * int(_dop_features_on(cfg))
+        + 8 * int(_noise_features_on(cfg))
     )
 
 
@@ -300,7 +313,8 @@ def encode_features(
     vantage point's estimate (none yet: ok False). With ``env.valid_features``,
     ``hist_tool_m`` (T, 3) / ``taken`` (T,) are the vantage points' tool positions and which
     of them were visited (``valid`` their range flags). With ``env.dop_features``,
-    ``hist_tx_m`` / ``hist_rx_m`` (T, 3) are the vantage points' antenna pairs.
+    ``hist_tx_m`` / ``hist_rx_m`` (T, 3) are the vantage points' antenna pairs. With
+    ``env.noise_features``, the block ``noise`` reads the estimate's own noise estimate.
     """
     xp = xp_of(state.vis, tool_pos_m, ant_m, range_m, estimate.pos_m)
     fc = cfg.fusion
@@ -362,6 +376,9 @@ def encode_features(
         if hist_tx_m is None or hist_rx_m is None:
             raise ValueError("env.dop_features: encode_features needs hist_tx_m, hist_rx_m")
         parts[DOP_MAP] = dop_map(cfg, est, hist_tx_m, hist_rx_m, valid, tool, yaw)
+    if _noise_features_on(cfg):
+        noise = NoiseEstimate(estimate.noise_sigma_m, estimate.noise_dof)
+        parts["noise"] = noise_feature(noise, int(ant_m.shape[0]), cfg.rf)
     vec = xp.concat([f32(xp, xp.reshape(parts[name], (n,))) for name, n in layout])
     vec = xp.where(xp.isfinite(vec), vec, 0.0)
     if rf_only:

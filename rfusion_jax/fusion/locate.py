@@ -8,7 +8,9 @@ is kept only if it lowers the cost (LM damping adapts), iterates stay inside a b
 workspace, or the candidates' box), and the start with the lowest truncated cost wins. Fixed
 iteration counts, fixed shapes; ``ok`` says whether the estimate is determined (≥ 3 inlying
 ranges from ≥ 3 distinct vantage points and a well-conditioned normal matrix). Outputs are
-always finite.
+always finite. Every estimate carries the online ranging-noise estimate of its own residuals
+(``fusion.noise``); with ``fusion.stop_sigma=online`` its predicted σ (the stop rule's) is
+built on that σ̂ instead of the calibration's ``rf.noise_sigma_m``.
 
 ``locate_fused`` is the RF-visual version: starts at the cluster centers (and the previous
 estimate), box = the candidates' bounding box, then the height is limited to the candidate
@@ -41,6 +43,7 @@ from rfusion_jax.fusion.cloud import (
     voxel_index,
 )
 from rfusion_jax.fusion.clusters import Clusters
+from rfusion_jax.fusion.noise import NoiseEstimate, estimate_noise
 from rfusion_jax.geometry import workspace_bounds
 from rfusion_jax.xp import xp_of
 
@@ -56,6 +59,8 @@ class Estimate(NamedTuple):
     cost: Any  # () truncated-Huber cost at pos_m
     rms_m: Any  # () RMS of inlier residuals (m)
     sigma_m: Any  # () predicted 3D std (m) of pos_m from its inliers' geometry (predicted_sigma)
+    noise_sigma_m: Any  # () online ranging σ̂ (m) from the valid ranges' residuals (fusion.noise)
+    noise_dof: Any  # () residual degrees of freedom behind noise_sigma_m (0: the calibration)
 
 
 def _weighted_normal(xp: Any, jac: tuple, w: Any) -> tuple[Any, Any]:
@@ -76,33 +81,46 @@ def _normal_matrix(xp: Any, jac: Any, inliers: Any) -> tuple[Any, Any, Any]:
     return h, xp.sum(w), well
 
 
-def _sigma_of(xp: Any, h: Any, n_in: Any, well: Any, rf_cfg: RFConfig) -> Any:
+def _sigma_of(xp: Any, h: Any, n_in: Any, well: Any, rf_cfg: RFConfig, sigma0_m: Any = None) -> Any:
     det = det3(xp, h)
     ok_geom = well & (n_in >= 3)
     var = trace_adj3(xp, h) / xp.where(ok_geom, det, xp.ones_like(det))
     ok = ok_geom & xp.isfinite(var) & (var > 0)
-    sig = float(rf_cfg.noise_sigma_m) * xp.sqrt(xp.where(ok, var, xp.ones_like(var)))
+    s0 = float(rf_cfg.noise_sigma_m) if sigma0_m is None else f32(xp, sigma0_m)
+    sig = s0 * xp.sqrt(xp.where(ok, var, xp.ones_like(var)))
     return xp.where(ok, sig, xp.asarray(SIGMA_UNDEFINED_M, dtype=xp.float32))
 
 
-def predicted_sigma(jac: Any, inliers: Any, rf_cfg: RFConfig) -> Any:
+def _stop_sigma0(noise: NoiseEstimate, cfg: Config) -> Any:
+    """The σ the stop rule's predicted σ is built on: None (``rf.noise_sigma_m``, the
+    calibration) or, with ``fusion.stop_sigma=online``, the online estimate σ̂."""
+    return noise.sigma_m if cfg.fusion.stop_sigma == "online" else None
+
+
+def predicted_sigma(jac: Any, inliers: Any, rf_cfg: RFConfig, sigma0_m: Any = None) -> Any:
     """Predicted 3D standard deviation () m of a range fit: σ·sqrt(trace((JᵀJ)⁻¹)) over the
     inlying rows of the Jacobian ``jac`` (T, 3) (∂ round trip / ∂ position), σ = the noise
-    core ``rf.noise_sigma_m``. It is the geometric dilution of precision of the vantage points
-    actually used (the stop rule's ``fusion.stop_max_sigma_m`` gate); ``SIGMA_UNDEFINED_M``
-    (finite, like every output here) with < 3 inliers or a singular geometry."""
+    core ``rf.noise_sigma_m`` (or ``sigma0_m`` () m, given: the online estimate). It is the
+    geometric dilution of precision of the vantage points actually used (the stop rule's
+    ``fusion.stop_max_sigma_m`` gate); ``SIGMA_UNDEFINED_M`` (finite, like every output here)
+    with < 3 inliers or a singular geometry."""
     xp = xp_of(jac, inliers)
-    return _sigma_of(xp, *_normal_matrix(xp, jac, inliers), rf_cfg)
+    return _sigma_of(xp, *_normal_matrix(xp, jac, inliers), rf_cfg, sigma0_m)
 
 
 def fit_sigma(pos_m: Any, tx_m: Any, rx_m: Any, range_m: Any, valid: Any, cfg: Config) -> Any:
     """:func:`predicted_sigma` of an estimate ``pos_m`` (3,) from its ranges (T,) (inliers:
-    valid and |residual| ≤ ``fusion.outlier_m``, as :func:`locate` counts them)."""
+    valid and |residual| ≤ ``fusion.outlier_m``, as :func:`locate` counts them), on the σ
+    ``fusion.stop_sigma`` names (online: σ̂ of the valid ranges' residuals at ``pos_m``)."""
     xp = xp_of(pos_m, tx_m, rx_m, range_m, valid)
     p = f32(xp, pos_m)
     r, jac = _residuals(xp, p[None, :], f32(xp, tx_m), f32(xp, rx_m), f32(xp, range_m))
-    inl = xp.asarray(valid, dtype=xp.bool) & (xp.abs(r[0]) <= float(cfg.fusion.outlier_m))
-    return predicted_sigma(jac[0], inl, cfg.rf)
+    v = xp.asarray(valid, dtype=xp.bool)
+    inl = v & (xp.abs(r[0]) <= float(cfg.fusion.outlier_m))
+    s0 = None
+    if cfg.fusion.stop_sigma == "online":
+        s0 = estimate_noise(r[0], v, cfg.rf, cfg.fusion).sigma_m
+    return predicted_sigma(jac[0], inl, cfg.rf, s0)
 
 
 def _residuals_xyz(xp: Any, p: tuple, tx: tuple, rx: tuple, d: Any) -> tuple[Any, tuple]:
@@ -251,14 +269,18 @@ def locate(
     rms = xp.sqrt(xp.sum(res * res * wi) / xp.maximum(n_in, 1.0))
     ok = (n_in >= 3) & (n_pts >= 3) & cond_ok & finite & xp.any(smask)
     best_cost = xp.take(cost, best)
+    res = xp.where(xp.isfinite(res), res, 0.0)
+    noise = estimate_noise(res, vm, cfg.rf, fc)
     return Estimate(
         pos_m=pos,
         ok=ok,
-        residuals_m=xp.where(xp.isfinite(res), res, 0.0),
+        residuals_m=res,
         inliers=inl,
         cost=xp.where(xp.isfinite(best_cost), best_cost, _BIG),
         rms_m=xp.where(xp.isfinite(rms), rms, 0.0),
-        sigma_m=_sigma_of(xp, h, n_in, cond_ok, cfg.rf),
+        sigma_m=_sigma_of(xp, h, n_in, cond_ok, cfg.rf, _stop_sigma0(noise, cfg)),
+        noise_sigma_m=noise.sigma_m,
+        noise_dof=noise.dof,
     )
 
 
@@ -383,7 +405,9 @@ def stop_rule(
     """§8.2 stop rule (X, k×): the last k estimates are valid and pairwise within X, there
     are ≥ ``fusion.stop_min_points`` distinct vantage points and (given ``n_valid``, the valid
     ranges so far) ≥ ``fusion.stop_min_valid`` valid ranges, and (given ``sigma_m``, the latest
-    estimate's :func:`predicted_sigma`) σ ≤ ``fusion.stop_max_sigma_m``.
+    estimate's :func:`predicted_sigma`, on the calibrated σ or, with
+    ``fusion.stop_sigma=online``, on the online σ̂ of ``fusion.noise``: :func:`locate` builds
+    it so) σ ≤ ``fusion.stop_max_sigma_m``.
 
     est_hist_m (T, 3) estimates per vantage point; est_ok (T,) bool; n_steps () entries filled
     (the latest is n_steps − 1); n_distinct () distinct vantage points so far. → () bool.

@@ -30,6 +30,7 @@ from rfusion_jax import geometry as geo
 from rfusion_jax.config import CameraConfig, ToolConfig
 from rfusion_jax.sensors.ray_hits import Geoms, geoms_from_model
 from rfusion_jax.sensors.raycast import render_depth
+from rfusion_jax.sensors.truth import true_camera_pose
 from rfusion_jax.xp import xp_of
 
 __all__ = [
@@ -78,7 +79,13 @@ def seg_edges(seg: Any) -> Any:
 
 
 def add_d415_noise(
-    key: Any, depth: Any, seg: Any, normals: Any, rays: Any, cam_cfg: CameraConfig
+    key: Any,
+    depth: Any,
+    seg: Any,
+    normals: Any,
+    rays: Any,
+    cam_cfg: CameraConfig,
+    noise_scale: Any = None,
 ) -> Any:
     """D415-like noise on a clean depth image.
 
@@ -88,6 +95,7 @@ def add_d415_noise(
       normals (H, W, 3): unit surface normals, camera frame (or None to skip grazing dropout).
       rays (H, W, 3): unit ray directions, camera frame.
       cam_cfg: ``CameraConfig`` (noise_z2_coef, grazing_cos, edge_dropout, min/max range).
+      noise_scale: () the world's factor on the z² noise std (``sensors.truth``); None: 1.
     Returns the noisy depth (H, W) float32, 0 = missing.
     """
     import jax
@@ -95,7 +103,8 @@ def add_d415_noise(
 
     k_z, k_edge = jax.random.split(key)
     valid = depth > 0
-    z = depth + cam_cfg.noise_z2_coef * depth * depth * jax.random.normal(k_z, depth.shape)
+    coef = cam_cfg.noise_z2_coef if noise_scale is None else cam_cfg.noise_z2_coef * noise_scale
+    z = depth + coef * depth * depth * jax.random.normal(k_z, depth.shape)
     if normals is not None and cam_cfg.grazing_cos > 0:
         cos = jnp.abs(jnp.sum(normals * rays, -1))
         valid &= cos >= cam_cfg.grazing_cos
@@ -119,13 +128,20 @@ def cast_loop(cam_cfg: CameraConfig) -> bool:
 
 
 def make_camera(
-    cam_cfg: CameraConfig, tool_cfg: ToolConfig, geoms: Geoms, cull: Any = None
+    cam_cfg: CameraConfig,
+    tool_cfg: ToolConfig,
+    geoms: Geoms,
+    cull: Any = None,
+    noise_scale_max: float = 1.0,
 ) -> Callable:
     """Bind the camera config, tool frame and static geoms into a pure per-env camera.
 
-    Returns ``camera(key, xpos, xmat, size, active, tool_pos_m, yaw_rad) -> (depth, seg)``:
-    xpos (ngeom, 3), xmat (ngeom, 3, 3), size (ngeom, 3) world geom poses and MuJoCo sizes;
-    active (ngeom,) bool; tool_pos_m (3,), yaw_rad () the tool pose (``geometry`` frames).
+    Returns ``camera(key, xpos, xmat, size, active, tool_pos_m, yaw_rad, world=None) -> (depth,
+    seg)``: xpos (ngeom, 3), xmat (ngeom, 3, 3), size (ngeom, 3) world geom poses and MuJoCo
+    sizes; active (ngeom,) bool; tool_pos_m (3,), yaw_rad () the tool pose (``geometry``
+    frames); ``world`` a ``sensors.truth.WorldDraw`` (the camera's true pose and noise scale;
+    None: the calibrated camera). ``noise_scale_max``: the largest noise scale a world draws
+    (``truth.depth_noise_scale``'s high end), which widens the cast range the noise may cross.
     depth (H, W) float32 m (0 = missing), seg (H, W) int32 slot ids (-1 table/none/missing).
     jit/vmap friendly; with ``cam_cfg.noise`` off the key is unused and the image exact.
     ``cull``: None (all pairs) or a ``sensors.culling.TileCull`` (same image, per-tile culling).
@@ -140,17 +156,26 @@ def make_camera(
     noisy = bool(cam_cfg.noise)
     # noise pushes depth across the range limits: cast a little wider, clip after the noise
     margin = 4.0 * cam_cfg.noise_z2_coef * hi * hi if noisy else 0.0
+    if noise_scale_max != 1.0:
+        margin *= float(noise_scale_max)
     grazing = noisy and cam_cfg.grazing_cos > 0
 
     def camera(
-        key: Any, xpos: Any, xmat: Any, size: Any, active: Any, tool_pos_m: Any, yaw_rad: Any
+        key: Any,
+        xpos: Any,
+        xmat: Any,
+        size: Any,
+        active: Any,
+        tool_pos_m: Any,
+        yaw_rad: Any,
+        world: Any = None,
     ) -> tuple:
-        cam_pos, cam_rot = geo.camera_pose(
-            jnp.asarray(tool_pos_m, jnp.float32),
-            jnp.asarray(yaw_rad, jnp.float32),
-            tool_cfg,
-            xp=jnp,
-        )
+        pos = jnp.asarray(tool_pos_m, jnp.float32)
+        yaw = jnp.asarray(yaw_rad, jnp.float32)
+        if world is None:
+            cam_pos, cam_rot = geo.camera_pose(pos, yaw, tool_cfg, xp=jnp)
+        else:  # the camera's true pose: the world's mounting error on the calibrated one
+            cam_pos, cam_rot = true_camera_pose(pos, yaw, tool_cfg, world, jnp)
         out = render_depth(
             geoms,
             xpos,
@@ -169,7 +194,8 @@ def make_camera(
         depth, seg = out[0], out[1]
         if not noisy:
             return depth, seg
-        depth = add_d415_noise(key, depth, seg, out[2] if grazing else None, rays, cam_cfg)
+        scale = None if world is None else world.depth_noise_scale
+        depth = add_d415_noise(key, depth, seg, out[2] if grazing else None, rays, cam_cfg, scale)
         # segmentation stays the range-limited truth
         return depth, jnp.where((out[0] >= lo) & (out[0] <= hi), seg, -1)
 

@@ -20,6 +20,10 @@ Level 1 (``cfg.rf.fidelity = 1``, the fast model the env uses):
 Level 2 (``fidelity = 2``): per-hop channel estimates over the hop plan with multipath and
 thermal noise, the paper's hop rules and the Array-API estimator of ``rfusion_jax.radio``.
 
+The world and the beliefs (docs/calibration.md): :func:`measure` takes the episode's drawn
+world (``sensors.truth.WorldDraw``; None: the calibration), whose antenna positions, noise and
+threshold make the reading, while the Measurement reports the calibrated antenna positions.
+
 Everything here is Array API (NumPy or ``jax.numpy`` via ``xp_of``) and takes its random draws
 as arguments; :func:`draw_noise` draws them from a ``numpy.random.Generator`` or a JAX ``key``
 (JAX is imported lazily, only in that case). This module never imports JAX at import time: the
@@ -35,8 +39,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rfusion_jax.config import Config, RFConfig
-from rfusion_jax.geometry import antenna_positions, tool_axis
+from rfusion_jax.config import Config, RFConfig, ToolConfig
+from rfusion_jax.geometry import antenna_positions, tool_axis, tool_point
 from rfusion_jax.radio.hopping import (
     ChannelDraws,
     channel_draw_spec,
@@ -286,18 +290,44 @@ def range_noise_m(draws: RangeDraws, params: NoiseParams) -> Any:
 
 
 def link(
-    tag_m: Any, tag_axis: Any, tool_pos_m: Any, yaw_rad: Any, blockers: Blockers, cfg: Config
+    tag_m: Any,
+    tag_axis: Any,
+    tool_pos_m: Any,
+    yaw_rad: Any,
+    blockers: Blockers,
+    cfg: Config,
+    world: Any = None,
 ) -> tuple:
     """Deterministic geometry of a measurement: (tx (...,3), rx (...,3), true range (...),
-    SNR dB (...)). Same arguments as :func:`measure` without the draws."""
-    return _link(tag_m, tag_axis, tool_pos_m, yaw_rad, blockers, cfg)[:4]
+    SNR dB (...)), from the antennas' TRUE positions. Same arguments as :func:`measure`
+    without the draws."""
+    return _link(tag_m, tag_axis, tool_pos_m, yaw_rad, blockers, cfg, world)[:4]
+
+
+def true_antenna_positions(
+    tool_pos_m: Any, yaw_rad: Any, tool_cfg: ToolConfig, world: Any, xp: Any
+) -> tuple:
+    """(tx, rx) world positions (..., 3) of the antennas' TRUE phase centers: the world's
+    (``sensors.truth.WorldDraw`` offsets), or the calibrated ones when ``world`` is None."""
+    if world is None:
+        return antenna_positions(tool_pos_m, yaw_rad, tool_cfg, xp)
+    return (
+        tool_point(tool_pos_m, yaw_rad, world.tx_offset_m, xp),
+        tool_point(tool_pos_m, yaw_rad, world.rx_offset_m, xp),
+    )
 
 
 def _link(
-    tag_m: Any, tag_axis: Any, tool_pos_m: Any, yaw_rad: Any, blockers: Blockers, cfg: Config
+    tag_m: Any,
+    tag_axis: Any,
+    tool_pos_m: Any,
+    yaw_rad: Any,
+    blockers: Blockers,
+    cfg: Config,
+    world: Any = None,
 ) -> tuple:
     xp = xp_of(tag_m, tag_axis, tool_pos_m, yaw_rad, blockers.obj_center_m, blockers.obj_radius_m)
-    tx, rx = antenna_positions(tool_pos_m, yaw_rad, cfg.tool, xp)
+    tx, rx = true_antenna_positions(tool_pos_m, yaw_rad, cfg.tool, world, xp)
     ant_axis = tool_axis(yaw_rad, cfg.tool.antenna_axis, xp)
     n_blk = count_blockers(tag_m, tx, rx, *blockers)
     snr = snr_db(tag_m, tag_axis, tx, rx, ant_axis, n_blk, cfg.rf)
@@ -312,6 +342,7 @@ def measure(
     blockers: Blockers,
     draws: Any,
     cfg: Config,
+    world: Any = None,
 ) -> Measurement:
     """One round-trip measurement per batch element.
 
@@ -319,19 +350,29 @@ def measure(
     (..., 3) and yaw_rad (...) the tool pose (see ``geometry``); ``blockers`` the objects'
     bounding spheres and the tagged one (:class:`Blockers`); draws from :func:`draw_noise`
     (``RangeDraws`` at level 1, ``radio.hopping.ChannelDraws`` at level 2); cfg the full
-    config (``cfg.tool``, ``cfg.rf``).
+    config (``cfg.tool``, ``cfg.rf``; the simulator passes ``sensors.truth.world_config``'s).
+    ``world``: the drawn world (``sensors.truth.WorldDraw``; None: the calibrated one). The
+    range, SNR and validity come from the world (the antennas' true positions, its noise and
+    threshold); the returned tx_m, rx_m are the CALIBRATED antenna positions, which is what
+    the system believes it measured from.
     """
-    tx, rx, true_m, snr, n_blk = _link(tag_m, tag_axis, tool_pos_m, yaw_rad, blockers, cfg)
+    tx, rx, true_m, snr, n_blk = _link(tag_m, tag_axis, tool_pos_m, yaw_rad, blockers, cfg, world)
+    if world is not None:  # the system knows only its calibrated antenna offsets
+        tx, rx = antenna_positions(tool_pos_m, yaw_rad, cfg.tool, xp_of(tx, rx))
     if int(cfg.rf.fidelity) == 2:
         loss_db = float(cfg.rf.occlusion_db_per_obj) * n_blk.astype(true_m.dtype)
         return Measurement(tx, rx, *measure_channels(true_m, snr, draws, cfg.rf, loss_db))
     xp = xp_of(true_m, draws.normal)
-    params = noise_params(cfg.rf)
-    valid = snr >= float(cfg.rf.snr_threshold_db)
+    if world is None:
+        params = noise_params(cfg.rf)
+        valid = snr >= float(cfg.rf.snr_threshold_db)
+        junk_hw = max(params.outlier_halfwidth_m, 3.0 * params.sigma_m)
+    else:
+        params = NoiseParams(world.sigma_m, world.outlier_rate, world.outlier_halfwidth_m)
+        valid = snr >= world.snr_threshold_db
+        junk_hw = xp.maximum(params.outlier_halfwidth_m, 3.0 * params.sigma_m)
     err = range_noise_m(draws, params)
-    junk = max(params.outlier_halfwidth_m, 3.0 * params.sigma_m) * (
-        2.0 * draws.uniform[..., 1] - 1.0
-    )
+    junk = junk_hw * (2.0 * draws.uniform[..., 1] - 1.0)
     range_m = xp.maximum(true_m + xp.where(valid, err, junk), 0.0)
     return Measurement(tx, rx, range_m.astype(true_m.dtype), snr, valid)
 
@@ -400,11 +441,14 @@ def measure_tag(
     tool_m: Any,
     yaw_rad: float,
     blockers: Blockers | None = None,
+    world: Any = None,
 ) -> Measurement:
     """One reading of the RF model (:func:`measure` on NumPy draws from ``rng``, a Generator)
     of a tag at ``tag_m`` (3,) with its dipole along ``tag_axis`` (3,), from the tool at
     ``tool_m`` (3,), ``yaw_rad``. ``blockers``: the objects that may occlude it, unbatched
-    (obj_center_m (N, 3), obj_radius_m (N,), active (N,), the tag's slot); None: nothing does."""
+    (obj_center_m (N, 3), obj_radius_m (N,), active (N,), the tag's slot); None: nothing does.
+    ``world``: the drawn world (``sensors.truth.WorldDraw``, NumPy; None: the calibrated one),
+    with ``cfg`` the simulator's (``sensors.truth.world_config``)."""
     if blockers is None:
         blockers = Blockers(np.zeros((1, 3)), np.zeros(1), np.zeros(1, bool), 0)
     obj_pos, obj_radius, active, slot = blockers
@@ -421,6 +465,7 @@ def measure_tag(
         ),
         draw_noise(rng, (1,), cfg),
         cfg,
+        world,
     )
     return Measurement(
         np.asarray(m.tx_m[0], np.float32),

@@ -151,6 +151,7 @@ def build_bank(
     target_xy_m: Any = None,
     tag_angle_deg: Any = None,
     cell: Cell | None = None,
+    n_piles: int | None = None,
 ) -> PileBank:
     """A bank of ``n`` settled scenes (default ``world.n_scenes``), batched by
     ``world.batch_size``.
@@ -159,7 +160,8 @@ def build_bank(
     scene's LOS/NLOS property is checked by ray casting and failing scenes are resampled up to
     ``world.nlos_retries`` rounds (then :class:`RuntimeError`). ``target_xy_m`` (2,) or (n, 2):
     put the target there. ``tag_angle_deg`` scalar or (n,): fix the target tag's dipole to
-    this horizontal angle from world x after settling (Table 1).
+    this horizontal angle from world x after settling (Table 1). ``n_piles``: every evaluation
+    scene in this many piles (``eval.scene_piles``); None: each scenario type's own.
     """
     w = cfg.world
     n = w.n_scenes if n is None else int(n)
@@ -195,6 +197,7 @@ def build_bank(
                 None
                 if target_xy_m is None
                 else np.broadcast_to(np.asarray(target_xy_m), (n, 2))[b0 : b0 + m],
+                n_piles,
             )
         )
     a = _concat(parts)
@@ -224,6 +227,7 @@ def _eval_batch(
     sc: np.ndarray,
     backend: str,
     target_xy: np.ndarray | None,
+    n_piles: int | None = None,
 ) -> dict:
     """Settle evaluation scenes; resample those whose LOS/NLOS property fails or whose target
     tag rolled off the workspace footprint in settling (the action space and the fusion grid
@@ -232,7 +236,8 @@ def _eval_batch(
     out: dict | None = None
     todo = np.arange(len(sc))
     for _ in range(cfg.world.nlos_retries + 1):
-        init = eval_scenes(cell, cfg, rng, sc[todo], None if target_xy is None else target_xy[todo])
+        xy = None if target_xy is None else target_xy[todo]
+        init = eval_scenes(cell, cfg, rng, sc[todo], xy, n_piles)
         fields = scene_model_fields(cell, init.obj_scale, init.obj_density, init.active)
         res = settle(cell, init, cfg.world, backend, fields=fields)
         a = _bank_arrays(cell, init, res)

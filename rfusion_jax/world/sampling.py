@@ -285,13 +285,16 @@ def eval_scenes(
     rng: np.random.Generator,
     scenario: np.ndarray,
     target_xy_m: np.ndarray | None = None,
+    n_piles: int | None = None,
 ) -> InitialScenes:
     """§7: one target and 5-15 distractors (``world.eval_distractors``) per scene.
 
     scenario (S,) ids into :data:`SCENARIOS`. NLOS scenes drop the target first at a pile center
     with large flat occluders straight above it; LOS pile scenes drop it last. ``target_xy_m``
-    (S, 2) or (2,), optional: where the target (and its pile) goes. Visibility is *checked*
-    after settling (``nlos.target_visibility``), not assumed.
+    (S, 2) or (2,), optional: where the target (and its pile) goes. ``n_piles`` (≥ 1): every
+    scene in this many piles, the target's first (the stress suite's crowded cell); None: each
+    scenario type's own. Visibility is *checked* after settling (``nlos.target_visibility``),
+    not assumed.
     """
     scenario = np.asarray(scenario, np.int32)
     n = scenario.shape[0]
@@ -319,21 +322,21 @@ def eval_scenes(
             if target_xy_m is None
             else np.broadcast_to(np.asarray(target_xy_m, np.float64), (n, 2))[s]
         )
-        n_piles = {0: 0, 1: 1, 2: 1, 3: 2, 4: 2}[sc]
-        centers = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(max(n_piles - 1, 0), 2))])
+        n_p = {0: 0, 1: 1, 2: 1, 3: 2, 4: 2}[sc] if n_piles is None else int(n_piles)
+        centers = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(max(n_p - 1, 0), 2))])
         sigma = cfg.world.pile_radius_m
-        if n_piles == 0:
+        if n_p == 0:
             slots = np.array([tgt] + others)
             xy = np.concatenate([t_xy[None], rng.uniform(lo, hi, size=(len(others), 2))])
         else:
-            if sc == 4:  # big + small pile; the target's pile is either, at random
+            if sc == 4 and n_p == 2:  # big + small pile; the target's pile is either, at random
                 n_small = max(2, len(others) // 4)
                 big_first = bool(rng.integers(0, 2))
                 which = np.zeros(len(others), int)
                 small = np.arange(len(others)) < n_small
                 which[small if big_first else ~small] = 1
             else:
-                which = rng.integers(0, n_piles, size=len(others))
+                which = rng.integers(0, n_p, size=len(others))
             o_xy = spread_xy(rng, centers[which], sigma, lo, hi)
             if nlos:  # the target lies flat under its occluders; the rest drop around them
                 a["obj_pos"][s, tgt, :2] = np.clip(t_xy, lo, hi)

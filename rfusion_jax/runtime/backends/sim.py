@@ -8,6 +8,10 @@
   D415 noise model (``camera.noise``).
 * **Ranger**: the RF model of ``sensors/rf.py`` (round trip, calibrated noise, polarization,
   occlusion) on NumPy draws, for the target tag at the current tool pose.
+* **The world**: ``cfg.truth`` drawn once per trial from the seed (``sensors.truth``, its own
+  stream): the sensors measure that world (the camera's and the antennas' true poses, the RF
+  noise and threshold, the depth noise, the tag's standoff) while the Measurement reports the
+  calibrated antenna positions, as a real cell's radio does.
 * **Gripper**: the grasp closes on the topmost object under the grasp point (a vertical ray);
   it holds nothing when it closed on the table or the quality-dependent failure draw of
   ``grasping.fail_probability`` says so. A held item lifts with the tool; ``set_aside`` parks
@@ -25,11 +29,12 @@ import numpy as np
 
 from rfusion_jax.actions import tool_box
 from rfusion_jax.config import Config
-from rfusion_jax.env.core import bank_tables, pick_scene
+from rfusion_jax.env.core import bank_tables, pick_scene, world_scene
 from rfusion_jax.env.cpu_reference import CpuReferenceEnv
 from rfusion_jax.grasping import fail_probability
 from rfusion_jax.runtime.backends import FINGERTIP_M
 from rfusion_jax.sensors.rf import Blockers, Measurement, measure_tag
+from rfusion_jax.sensors.truth import WORLD_STREAM, draw_world, world_config
 from rfusion_jax.world.bank import PileBank
 from rfusion_jax.world.build import declutter
 from rfusion_jax.world.scene import Cell
@@ -59,6 +64,9 @@ class Twin:
         self.clipped_moves = 0  # moves stopped short at the UR5e's reach limit
         self.unreachable_grasps = 0  # grasps out of reach: empty, nothing moved
         self.rng = np.random.default_rng([int(seed), 0x7A11])
+        # the trial's world, from its own stream (self.rng's draws are unchanged by it)
+        self.world = draw_world(cfg, np.random.default_rng([int(seed), 0x7A11, WORLD_STREAM]))
+        self.sim_cfg = world_config(cfg)  # what the sensors are simulated with
         self.bank = bank.take(np.array([int(scene)]))
         self.ref = CpuReferenceEnv(cfg, self.bank, cell, n_threads=1)
         self.cell = self.ref.cell
@@ -68,7 +76,7 @@ class Twin:
             choices = np.flatnonzero(tables["targetable"][0])
             target = fixed if fixed >= 0 else int(self.rng.choice(choices))
         self.target = int(target)
-        self.scene = pick_scene(tables, 0, self.target, np)
+        self.scene = world_scene(pick_scene(tables, 0, self.target, np), self.world)
         self.scene_start = self.scene  # as it was before any pick
         lo, hi = tool_box(cfg)
         self.pos = np.asarray((lo + hi) / 2 if start_m is None else start_m, np.float32)
@@ -100,7 +108,8 @@ class Twin:
 
     # ---------------------------------------------------------------- DepthCamera
     def depth(self) -> np.ndarray:
-        return self.ref.render(self.rng, self._visible_scene(), self.pos, np.float32(self.yaw))
+        scene, pos, yaw = self._visible_scene(), self.pos, np.float32(self.yaw)
+        return self.ref.render(self.rng, scene, pos, yaw, self.world)
 
     def _visible_scene(self) -> Any:
         """The scene as the camera sees it: a held item hangs below the tool, so it leaves
@@ -122,13 +131,14 @@ class Twin:
         active = np.array(s.active, copy=True)
         active[self.target] = True  # the tag's own object never blocks it
         return measure_tag(
-            self.cfg,
+            self.sim_cfg,
             self.rng,
             self.tag_m(),
             self.scene.tag_axis,
             self.pos,
             self.yaw,
             Blockers(s.obj_pos, s.obj_radius_m, active, self.target),
+            self.world,
         )
 
     # -------------------------------------------------------------------- Gripper
@@ -167,7 +177,8 @@ class Twin:
             self.scene = self.scene.replace(active=active)
             return
         self.bank = declutter(self.cfg, self.bank, [0], [slot], cell=self.cell, backend="mujoco_c")
-        self.scene = pick_scene(bank_tables(self.cfg, self.bank, self.cell), 0, self.target, np)
+        scene = pick_scene(bank_tables(self.cfg, self.bank, self.cell), 0, self.target, np)
+        self.scene = world_scene(scene, self.world)
 
 
 __all__ = ["Twin"]
