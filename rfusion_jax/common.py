@@ -39,12 +39,16 @@ def process_wall_s() -> float:
         return time.time() - _IMPORTED_AT
 
 
-def command_line() -> str:
-    """The command this process runs, as a user would type it (``rfusion ...`` for the CLI)."""
-    argv = list(sys.argv)
-    if argv and (argv[0].endswith("__main__.py") or Path(argv[0]).name == "rfusion"):
-        argv = ["rfusion", *argv[1:]]
-    return " ".join(a if a and all(c not in a for c in " '\"$") else repr(a) for a in argv)
+def command_line(argv: list[str] | None = None) -> str:
+    """The command as a user would type it: ``rfusion`` + ``argv`` (the CLI's arguments), or
+    this process's own command line (``rfusion ...`` when it runs the CLI)."""
+    if argv is not None:
+        argv = ["rfusion", *argv]
+    else:
+        argv = list(sys.argv)
+        if argv and (argv[0].endswith("__main__.py") or Path(argv[0]).name == "rfusion"):
+            argv = ["rfusion", *argv[1:]]
+    return " ".join(a if a and all(c not in a for c in " '\\\"$") else repr(a) for a in argv)
 
 
 def git_commit(short: bool = False) -> str:

@@ -229,7 +229,7 @@ def test_rfusion_train_cli_end_to_end(env, tmp_path, monkeypatch, capsys):
         assert (tmp_path / name).exists(), name
     assert "eval success_mean" in capsys.readouterr().out
     meta = json.loads((tmp_path / "policy.json").read_text())
-    assert meta["command"].startswith("rfusion train ") or "train" in meta["command"]
+    assert meta["command"].startswith("rfusion train train.n_envs=8 ")
     assert meta["seed"] == 0 and meta["agent"] == 0 and meta["n_agents"] == 1
     assert meta["device"] and 0 < meta["wall_s"] < 3600 and meta["env_steps"] > 0
     assert (

@@ -83,7 +83,7 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
             print(f"rfusion train: {e}", file=sys.stderr)
             return 1
         try:
-            return _train(cfg, resume)
+            return _train(cfg, resume, command_line(args, resume))
         except TrainingInterrupted as e:
             if e.checkpoint is None:
                 print("rfusion train: interrupted; no checkpoint yet", file=sys.stderr)
@@ -99,7 +99,7 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
             return 130
 
 
-def _train(cfg: Config, resume: bool) -> int:
+def _train(cfg: Config, resume: bool, command: str) -> int:
     enable_compilation_cache()
     env, eval_env = build_envs(cfg)
     tr = make_trainer(cfg, env)  # train.algo: dqn or pqn
@@ -111,7 +111,7 @@ def _train(cfg: Config, resume: bool) -> int:
         file=sys.stderr,
     )
     try:
-        res = run_training(cfg, env, resume=resume, trainer=tr, eval_env=eval_env)
+        res = run_training(cfg, env, resume=resume, trainer=tr, eval_env=eval_env, command=command)
     except TrainingDiverged as e:
         print(f"rfusion train: {e}", file=sys.stderr)
         return 3

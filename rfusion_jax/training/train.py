@@ -129,6 +129,7 @@ def run_training(
     eval_env: Any = None,
     inject: Any = None,
     keys: Any = None,
+    command: str | None = None,
 ) -> RunResult:
     """Train under ``cfg`` on ``env``; see the module docstring for the run folder.
 
@@ -248,7 +249,7 @@ def run_training(
     result = RunResult(state=state, records=records, out_dir=out, checkpoint=last)
     if end == sizes.n_chunks or boxed:  # done, or time-boxed: a usable policy either way
         result.policy, result.eval = _finish(
-            cfg, tr, state, out, eval_env, env_steps=end * sizes.env_steps_per_chunk
+            cfg, tr, state, out, eval_env, end * sizes.env_steps_per_chunk, command
         )
     return result
 
@@ -273,7 +274,13 @@ def kept_chunk(path: Path | None, default: int = 0) -> int:
 
 
 def _finish(
-    cfg: Config, tr: dqn.Trainer, state: Any, out: Path, eval_env: Any, env_steps: int
+    cfg: Config,
+    tr: dqn.Trainer,
+    state: Any,
+    out: Path,
+    eval_env: Any,
+    env_steps: int,
+    command: str | None = None,
 ) -> tuple[Path, dict | None]:
     """Export every agent's greedy policy (agent 0: ``policy.npz``, agent i > 0:
     ``policy-seed<i>.npz``), each with its provenance (command, commit and resolved config via
@@ -295,7 +302,7 @@ def _finish(
             ev = summarize(roll(params, jax.random.PRNGKey(cfg.eval.seed)))
             atomic_write(out / f"eval{tag}.json", json.dumps(ev, indent=1) + "\n")
         provenance = {
-            "command": command_line(),
+            "command": command or command_line(),
             "seed": int(cfg.train.seed),
             "agent": i,
             "agent_key": f"fold_in(PRNGKey({int(cfg.train.seed)}), {i})",
