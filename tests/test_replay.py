@@ -177,6 +177,43 @@ def test_a_cut_log_replays_up_to_its_last_record(twin_log, tmp_path):
     assert r.decisions == sum(t[1:] in LOOP_EVENTS for t, _ in kept)
 
 
+def test_a_complete_trial_may_not_go_on_past_its_log(twin_log, tmp_path):
+    """The last trial cut after its last loop event but WITH its /backend/trial_end: the
+    re-run's further calls are a divergence; without the trial_end (a killed run) they are the
+    log's end and the trial replays in part."""
+    msgs = read_log(twin_log).messages
+    last = max(m["trial"] for t, m in msgs if t == "/backend/trial_start")
+    cut = max(i for i, (t, m) in enumerate(msgs) if t[1:] in LOOP_EVENTS and m["trial"] == last)
+    keep = set(range(cut)) | {i for i, (t, _) in enumerate(msgs) if t == "/backend/trial_end"}
+    seq = iter(range(len(msgs)))
+
+    def drop(topic, msg, want_end=True):
+        i = next(seq)
+        if i in keep and (want_end or topic != "/backend/trial_end"):
+            return msg
+        return None
+
+    def rewrite(dst, want_end):
+        nonlocal seq
+        seq = iter(range(len(msgs)))
+        lr = read_log(twin_log)
+        with RunLog(dst, log_config(lr.metadata, twin_log), meta=lr.metadata["run"]) as log:
+            for topic, msg in lr.messages:
+                msg = drop(topic, dict(msg), want_end)
+                if msg is None:
+                    continue
+                if topic[1:] in LOOP_EVENTS:
+                    log.event({**msg, "event": topic[1:]})
+                elif topic.startswith("/backend/"):
+                    log.record(topic, msg)
+        return dst / "log.mcap"
+
+    with pytest.raises(Divergence):
+        replay_log(rewrite(tmp_path / "ended", True))
+    r = replay_log(rewrite(tmp_path / "killed", False))
+    assert r.partial == [last]
+
+
 def test_a_missing_policy_is_named(twin_log, tmp_path, capsys):
     gone = tmp_path / "moved" / "policy.npz"
     log = _rewrite(twin_log, tmp_path / "log", policy=str(gone))

@@ -216,7 +216,8 @@ def test_transform_chain_and_depth_images(twin_log):
         data = np.frombuffer(base64.b64decode(img["data"]), "<f4").reshape(h, w)
         np.testing.assert_array_equal(data, rec)  # the image the loop saw, bit for bit
         fx_, fy_, cx, cy = intrinsics_of(cfg.camera)
-        assert cal["K"] == [fx_, 0.0, cx, 0.0, fy_, cy, 0.0, 0.0, 1.0]
+        # Foxglove's pixel centers are whole coordinates; geometry's are at u + 0.5
+        assert cal["K"] == [fx_, 0.0, cx - 0.5, 0.0, fy_, cy - 0.5, 0.0, 0.0, 1.0]
         assert (cal["width"], cal["height"]) == (w, h)
 
 

@@ -101,8 +101,10 @@ def raw_depth_image(time_ns: int, depth: Any, frame_id: str = "camera") -> dict:
 def camera_calibration(time_ns: int, cam_cfg: CameraConfig, frame_id: str = "camera") -> dict:
     """``foxglove.CameraCalibration`` of the runtime's pinhole (no distortion: the images are
     rendered, or undistorted by the RealSense backend, onto this pinhole). Pixel centers are at
-    (u + 0.5, v + 0.5) in :mod:`rfusion_jax.geometry`, so the principal point is (W/2, H/2)."""
+    (u + 0.5, v + 0.5) in :mod:`rfusion_jax.geometry` but at whole pixel coordinates in
+    Foxglove's (ROS's, OpenCV's) convention, so the principal point is (W/2 − 0.5, H/2 − 0.5)."""
     fx, fy, cx, cy = intrinsics_of(cam_cfg)
+    cx, cy = cx - 0.5, cy - 0.5
     return {
         "timestamp": stamp(time_ns),
         "frame_id": frame_id,

@@ -56,6 +56,7 @@ class LoggedTrial(NamedTuple):
     start: dict
     calls: list[RecordedCall]
     events: list[dict]
+    ended: bool = False  # the log holds its /backend/trial_end: the trial is complete in it
 
 
 class ReplayResult(NamedTuple):
@@ -72,9 +73,12 @@ def logged_trials(messages: list[tuple[str, dict]]) -> dict[int, LoggedTrial]:
     calls: dict[int, list[RecordedCall]] = defaultdict(list)
     events: dict[int, list[dict]] = defaultdict(list)
     kinds = {"/" + k for k in LOOP_EVENTS}
+    ended: set[int] = set()
     for topic, msg in messages:
         if topic == "/backend/trial_start":
             starts[int(msg["trial"])] = msg
+        elif topic == "/backend/trial_end":
+            ended.add(int(msg["trial"]))
         elif topic.startswith("/backend/"):
             rec = RecordedCall(
                 int(msg["call"]), topic[len("/backend/") :], msg.get("args", {}), msg["result"]
@@ -85,7 +89,10 @@ def logged_trials(messages: list[tuple[str, dict]]) -> dict[int, LoggedTrial]:
     trials = sorted(set(starts) | set(calls) | set(events))
     return {
         t: LoggedTrial(
-            starts.get(t, {}), sorted(calls[t], key=lambda c: c.call), list(events.get(t, []))
+            starts.get(t, {}),
+            sorted(calls[t], key=lambda c: c.call),
+            list(events.get(t, [])),
+            t in ended,
         )
         for t in trials
     }
@@ -136,9 +143,11 @@ def replay_trial(
     last: bool = False,
 ) -> tuple[int, int, bool]:
     """Re-run one trial against its records (module docstring); ``(events checked, calls
-    checked, complete)``. ``last``: the log's last trial, which a cut log (or a run stopped
+    checked, complete)``. ``last``: the log's last trial, which (without its
+    ``/backend/trial_end``) a cut log (or a run stopped
     mid-trial) may end inside: when its calls and events have all been matched and the
     re-run goes on, the replay ends there instead of diverging."""
+    last = last and not logged.ended  # a trial the log holds to its end may not go on
     if "seed" not in logged.start:
         raise ValueError(f"trial {trial} has no /backend/trial_start record with its seed")
     backend = ReplayBackend(trial, logged.calls, tol)

@@ -195,6 +195,7 @@ def run_on_robot(cfg: Config, policy: Policy, opts: RunOptions, out: Path) -> in
                 runlog.event({"trial": t, "time_ns": time.time_ns(), **e})
 
             res = retrieve(cfg, policy, rec, seed=seed, log=log)
+            rec.end(res["outcome"])
             results.append(res)
             rows.append(_row(t, res))
             runlog.flush()  # the trial's messages are on disk

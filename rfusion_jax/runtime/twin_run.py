@@ -151,6 +151,7 @@ def run_on_twin(cfg: Config, policy: Policy, opts: RunOptions, out: Path) -> int
                     runlog.event({"trial": t, "time_ns": time.time_ns(), **e})
 
                 res = retrieve(cfg, policy, robot, seed=seed, log=log)
+                robot.end(res["outcome"])
                 s = tw.scene_start
                 est = res["localizations"][0]["estimate_m"]
                 off = tag_offset(est, s.tag_pos_m, s.tag_axis, s.tag_width_axis, np)

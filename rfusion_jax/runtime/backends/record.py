@@ -81,6 +81,9 @@ SCHEMAS["/backend/trial_start"] = record_schema(
     "/backend/trial_start",
     {"trial": _I, "seed": _I, "start_m": _VALUE, "start_yaw_rad": _VALUE, "scene": _VALUE},
 )
+SCHEMAS["/backend/trial_end"] = record_schema(
+    "/backend/trial_end", {"trial": _I, "calls": _I, "outcome": {"type": "string"}}
+)
 _N, _V3 = {"type": "number"}, {"type": "array", "items": {"type": "number"}}
 RF_READING = {
     "title": "rfusion.RFReading",
@@ -145,6 +148,12 @@ class Recorder:
         }
         self.log.record("/backend/trial_start", payload, SCHEMAS["/backend/trial_start"])
         self._draw_pile()
+
+    def end(self, outcome: str) -> None:
+        """The trial ended normally (``retrieve`` returned ``outcome``) after ``self.call``
+        calls: ``/backend/trial_end``, so a replay knows the trial is complete in the log."""
+        payload = {"trial": self.trial, "calls": self.call, "outcome": str(outcome)}
+        self.log.record("/backend/trial_end", payload, SCHEMAS["/backend/trial_end"])
 
     def _record(self, method: str, args: dict, result: dict) -> int:
         t = time.time_ns()
