@@ -109,6 +109,7 @@ def test_the_stress_config_holds_the_issues_cells_each_a_world_only_change():
         (("fusion.stop_move_m=0.05",), "['fusion']"),
         (("eval.n_trials=3",), "eval (beyond"),
         (("truth.no_such_key=1",), "unknown key"),
+        (("world.table_height_m=0.05",), "world.table_height_m"),  # the system stands on it
     ],
 )
 def test_a_cell_that_reaches_beyond_the_world_is_refused(overrides, words):

@@ -278,7 +278,12 @@ def test_the_tag_standoff_moves_the_true_tag_along_its_normal(cfg, small_bank, s
     np.testing.assert_allclose(np.linalg.norm(d), 0.02, atol=1e-6)
     assert abs(float(np.dot(d, scene.tag_axis))) < 1e-6
     n = tag_normal(scene.tag_axis, scene.tag_width_axis)
-    assert float(np.dot(d, n)) > 0.0199  # outward
+    assert float(np.dot(d, n)) > 0.0199  # along the normal
+    # outward: away from the target item's center (its body origin), not into it
+    center = np.asarray(scene.obj_pos)[int(scene.target)]
+    before = np.linalg.norm(np.asarray(scene.tag_pos_m) - center)
+    after = np.linalg.norm(np.asarray(moved.tag_pos_m) - center)
+    assert after > before + 0.005
     assert world_scene(scene, None) is scene
     # the twin draws its world once per trial, from its seed, and measures the moved tag
     tw = Twin(with_truth(cfg, *STRESS), small_bank, scene=1, seed=3, cell=small_cell)

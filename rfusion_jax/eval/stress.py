@@ -67,6 +67,10 @@ TRAVEL_MAX = 0.65  # median travel ÷ the array's in the same cell
 # the sections a cell may change: the world and the scene choice (eval: only SCENE_KEYS)
 WORLD_SECTIONS = ("truth", "world", "eval", "schema_version")
 SCENE_KEYS = ("target_min_tilt_deg", "scene_piles")
+# world keys the system also reads (the workspace the fusion and features bound, the table the
+# loop and the grasp stand on, the slot layout): not a world-only change, so a cell may not
+# set them
+WORLD_BELIEF_KEYS = ("workspace_m", "workspace_center_xy_m", "table_height_m", "n_slots")
 TARGET_KEYS = ("within_tol", "p90_worst_cm", "travel_ratio", "ahead_of_array_p90")
 RETRIEVAL_TAG = 300  # the main suite's retrieval tag: the same grasp draws as its Table 2
 _NAME = re.compile(r"^[A-Za-z0-9_.+-]+$")
@@ -119,6 +123,9 @@ def cell_config(cfg: Config, cell: StressCell) -> Config:
     keep = {k: getattr(cfg.eval, k) for k in SCENE_KEYS}
     if dataclasses.replace(c.eval, **keep) != cfg.eval:
         changed.append("eval (beyond " + ", ".join(f"eval.{k}" for k in SCENE_KEYS) + ")")
+    changed += [
+        f"world.{k}" for k in WORLD_BELIEF_KEYS if getattr(c.world, k) != getattr(cfg.world, k)
+    ]
     if changed:
         raise ConfigError(
             f"stress cell {cell.name} ({' '.join(cell.overrides)}) changes {changed}, not the "
@@ -297,6 +304,11 @@ def stress_summary(raw: dict, cells: dict, meta: dict) -> dict:
             "pass": all(v["pass"] for v in tg.values()),
         }
     out["all_pass"] = bool(out["cells"]) and all(c["pass"] for c in out["cells"].values())
+    out["all_pass_covers"] = (
+        "the per-cell targets of every cell, nominal included (within tolerance, worst-axis "
+        "p90, travel, ahead of the array); the nominal world's learning targets (travel, p90 "
+        "and median against the planner rows) are the paper suite's, not judged here"
+    )
     out["target_limits"] = {
         "within_tol_min": WITHIN_TOL_MIN,
         "p90_worst_max_cm": P90_MAX_CM,

@@ -78,13 +78,14 @@ def _constants(rate: float, hw_sigmas: float, cut: float) -> tuple[float, float]
 
 
 def noise_constants(rf_cfg: RFConfig) -> tuple[float, float, float]:
-    """(σ_cal (m), q, κ): the calibrated core σ and the consistency constants of steps 1 and 2
-    under the calibrated noise model (module doc)."""
+    """(σ_cal (m), q, κ): the calibrated core σ — ``rf.noise_sigma_m``, the one the stop
+    rule's calibrated mode and the features use — and the consistency constants of steps 1
+    and 2 under the calibrated noise model's shape (outlier rate, half-width / σ; module doc)."""
     rate, sigma, hw = _noise_params(rf_cfg)
     rate = min(max(float(rate), 0.0), 0.99)
     hw_s = float(hw) / float(sigma) if sigma > 0 else 0.0
     q, kappa = _constants(rate, hw_s, NOISE_CUT)
-    return float(sigma), q, kappa
+    return float(rf_cfg.noise_sigma_m), q, kappa
 
 
 def _kth(xp: Any, sorted_a: Any, k: Any) -> Any:
