@@ -69,3 +69,13 @@ def small_eval_bank(small_cfg, small_cell):
     from rfusion_jax.world.build import build_bank
 
     return build_bank(small_cfg, 5, seed=0, eval=True, progress=False, cell=small_cell)
+
+
+@pytest.fixture
+def cell(monkeypatch):
+    """A fake robot cell (``hw_fakes.FakeCell``) with its fake vendor modules installed."""
+    from hw_fakes import FakeCell, install
+
+    c = FakeCell()
+    install(c, monkeypatch.setitem)
+    return c

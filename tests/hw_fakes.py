@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 import types
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -564,3 +565,7 @@ class FakeBladeRFBinding:
     def _get_timestamp(self, dev, direction, ts):
         ts[0] = dev.clock + (dev.skew if direction == 0 else 0)
         return 0
+
+
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "dop-h200" / "policy.npz"
+

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hw_fakes import FakeCell, FakeRobotiq, install
+from hw_fakes import SHIPPED_POLICY, FakeRobotiq
 from scipy.spatial.transform import Rotation
 
 from rfusion_jax.cli import main
@@ -34,19 +34,12 @@ from rfusion_jax.runtime.policy import load_policy
 from rfusion_jax.world.ur5e import base_position, reachable
 
 ROOT = Path(__file__).resolve().parents[1]
-POLICY = ROOT / "policies" / "dop-h200" / "policy.npz"
+POLICY = SHIPPED_POLICY
 
 
 @pytest.fixture(scope="module")
 def cfg():
     return load_config()
-
-
-@pytest.fixture
-def cell(monkeypatch):
-    c = FakeCell()
-    install(c, monkeypatch.setitem)
-    return c
 
 
 @pytest.fixture

@@ -13,7 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hw_fakes import FakeCell, FakeRobotiq, LimitViolation, install
+from hw_fakes import (
+    SHIPPED_POLICY,
+    FakeRobotiq,
+    LimitViolation,
+)
 
 from rfusion_jax.cli import main
 from rfusion_jax.config import load_config
@@ -23,19 +27,12 @@ from rfusion_jax.runtime.log import read_log
 from rfusion_jax.world.ur5e import base_position, reachable
 
 ROOT = Path(__file__).resolve().parents[1]
-POLICY = ROOT / "policies" / "dop-h200" / "policy.npz"
+POLICY = SHIPPED_POLICY
 
 
 @pytest.fixture(scope="module")
 def cfg():
     return load_config()
-
-
-@pytest.fixture
-def cell(monkeypatch):
-    c = FakeCell()
-    install(c, monkeypatch.setitem)
-    return c
 
 
 def _arm(cfg, **kw):
