@@ -51,11 +51,25 @@ def command_line(argv: list[str] | None = None) -> str:
     return " ".join(a if a and all(c not in a for c in " '\\\"$") else repr(a) for a in argv)
 
 
+_COMMIT: list[str] = []  # the checkout's version when this process first asked (see below)
+
+
 def git_commit(short: bool = False) -> str:
-    """The code version: git sha of the checkout (``unknown`` outside a git checkout).
+    """The code version: git sha of the checkout (``unknown`` outside a git checkout), read
+    once per process, so a long run's artifacts name the code it started with even if the
+    checkout moves on meanwhile (``rfusion``'s entry point asks at start).
     ``RFUSION_COMMIT`` overrides it (a copied tree whose .git is not the commit it holds)."""
     if os.environ.get("RFUSION_COMMIT"):
         return os.environ["RFUSION_COMMIT"]
+    if not _COMMIT:
+        _COMMIT.append(_read_commit())
+    sha = _COMMIT[0]
+    if short and sha != "unknown":
+        return sha.removesuffix("-dirty")[:10] + ("-dirty" if sha.endswith("-dirty") else "")
+    return sha
+
+
+def _read_commit() -> str:
     here = Path(__file__).resolve().parent
     try:
         out = subprocess.run(
@@ -72,7 +86,6 @@ def git_commit(short: bool = False) -> str:
             text=True,
             timeout=5,
         ).stdout.strip()
-        sha = sha[:10] if short else sha
         return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -15,6 +15,7 @@ import re
 import sys
 
 from rfusion_jax.cli.arguments import UsageError
+from rfusion_jax.common import git_commit
 from rfusion_jax.config import ConfigError, load_config
 
 #: command -> (module with ``main(cfg, args)`` and optionally ``add_args(parser)``, help). The
@@ -108,6 +109,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    git_commit()  # pin the code version now: what this run's artifacts will name
     try:
         args = parse(argv)
     except UsageError as e:
