@@ -93,6 +93,7 @@ class FakeCell:
         self.speed_scaling = 1.0
         self.motion: dict | None = None
         self._idle = -1  # getAsyncOperationProgress between operations: toggles -1 / -2
+        self.idle_toggles = True  # False: an older binding that always reads -1 when idle
         self.scene = (0.0, np.array([0.4, 0.05, 0.0]), np.array([0.5, 0.15, 0.05]))
         self.depth_fn = None  # (intrinsics) -> (H, W) float64 m; default: render the scene
         self.depth_scale_m = 0.001
@@ -124,6 +125,10 @@ class FakeCell:
         d, v = _along(m["d"], m["v"], m["a"], t)
         return (d / m["d"] if m["d"] > 0 else 1.0), v, d >= m["d"]
 
+    def _next_idle(self) -> int:
+        """getAsyncOperationProgress's value after an operation ends (-1 <-> -2, or -1)."""
+        return -3 - self._idle if self.idle_toggles else -1
+
     def _advance(self) -> None:
         m = self.motion
         if m is None:
@@ -131,7 +136,7 @@ class FakeCell:
         frac, _, done = self._progress(m)
         self._tcp = self._pose_at(m, frac)
         if done:
-            self.motion, self._idle = None, -3 - self._idle  # -1 <-> -2
+            self.motion, self._idle = None, self._next_idle()  # -1 <-> -2
 
     @property
     def tcp(self) -> list:
@@ -208,7 +213,7 @@ class FakeCell:
                 cell.motion = dict(t0=time.monotonic(), d=float(d), v=speed, a=acceleration,
                                    **{"from": list(cell._tcp), "to": pose})  # fmt: skip
                 if not asynchronous:
-                    cell._tcp, cell.motion, cell._idle = pose, None, -3 - cell._idle
+                    cell._tcp, cell.motion, cell._idle = pose, None, cell._next_idle()
                 return True
 
             def stopL(self, a=10.0, asynchronous=False):
@@ -220,7 +225,7 @@ class FakeCell:
                     frac, v, _ = cell._progress(m)
                     brake = v * v / (2 * a) / m["d"] if m["d"] > 0 else 0.0
                     cell._tcp = cell._pose_at(m, min(1.0, frac + brake))
-                    cell.motion, cell._idle = None, -3 - cell._idle
+                    cell.motion, cell._idle = None, cell._next_idle()
                 return True
 
             def getAsyncOperationProgress(self):
@@ -568,4 +573,3 @@ class FakeBladeRFBinding:
 
 
 SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "dop-h200" / "policy.npz"
-

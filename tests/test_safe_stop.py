@@ -73,6 +73,19 @@ def test_sigint_during_a_move_sends_stopl_within_one_control_period(cfg, cell):
     assert 0.01 < pos[1] < 0.19 and cell.motion is None
 
 
+@pytest.mark.parametrize("toggles", [True, False])
+def test_a_move_over_before_the_first_poll_ends_without_a_timeout(cfg, cell, toggles):
+    """The move is done before the first poll (speed_up None: at once). ur_rtde toggles the
+    idle progress value (-1/-2) per operation; a binding that does not is caught by the tool
+    being at its target. Neither waits for the timeout, and nothing is stopped."""
+    cell.idle_toggles = toggles
+    arm = _arm(cfg, control_period_s=0.05, timeout_margin_s=5.0)
+    t0 = time.monotonic()
+    arm.move_to(np.array([0.55, 0.1, 0.5]), 0.0)
+    assert time.monotonic() - t0 < 1.0 and "stopL" not in cell.names()
+    np.testing.assert_allclose(arm.pose()[0], [0.55, 0.1, 0.5], atol=1e-3)
+
+
 def test_ctrl_c_from_the_poll_a_timeout_and_a_lost_connection_end_in_stopl(cfg, cell):
     arm = _arm(cfg, speed_m_s=0.5, accel_m_s2=2.0, control_period_s=0.005, timeout_margin_s=0.05)
     target = np.array([0.55, 0.05, 0.5])

@@ -33,6 +33,7 @@ from rfusion_jax.runtime.backends import ur_safety as us
 from rfusion_jax.world.ur5e import base_position, down_pose, limit_to_reach, reachable
 
 _INSTALL = "pip install 'rfusion_jax[robot]' (or pip install -e '.[robot]' in a checkout)"
+ARRIVED_M = 0.0005  # a move is over once the tool is this close to its target (the fallback)
 
 
 def _as_transform(pose6: Any, name: str) -> np.ndarray:
@@ -302,7 +303,10 @@ class UR5eArm:
             progress = int(self.control.getAsyncOperationProgress())
             if progress >= 0:
                 running = True
-            elif running or progress != before:
+            elif running or progress != before or self._at(target, ARRIVED_M):
+                # done: seen running, or the idle value toggled (ur_rtde toggles -1/-2 per
+                # operation, so a move shorter than a poll is seen too), or — for a binding
+                # that does not toggle — the tool already at the target
                 break
             safety = int(self.receive.getSafetyMode())
             if safety not in us.SAFETY_OK:
@@ -316,12 +320,17 @@ class UR5eArm:
                     " s: the arm was stopped (stopL); check the pendant for what held it"
                 )
             time.sleep(self.control_period_s)
-        got = np.asarray(self._tcp_now()[:3])
-        if np.linalg.norm(got - np.asarray(target[:3])) > 0.005:
+        if not self._at(target, 0.005):
+            got = np.asarray(self._tcp_now()[:3])
             raise RuntimeError(
                 f"the move ended at {np.round(got, 4).tolist()}, not at its target "
                 f"{np.round(target[:3], 4).tolist()} (base frame): check the pendant"
             )
+
+    def _at(self, target: list[float], tol_m: float) -> bool:
+        """The tool's reported TCP within ``tol_m`` of ``target``'s position (base frame)."""
+        got = np.asarray(self._tcp_now()[:3])
+        return bool(np.linalg.norm(got - np.asarray(target[:3])) <= tol_m)
 
     def stop(self) -> bool:
         """``stopL(stop_decel_m_s2)``: bring the tool to rest (unless nothing was sent since
