@@ -215,7 +215,7 @@ def _scripted_grasp(script, check_off=None, top=None):
     per-round (B,) highest surface in the mask (m), else 5 cm (an item under the mask)."""
     calls = {"n": 0}
 
-    def fn(scenes, est, keys):
+    def fn(scenes, est, keys, world_keys):  # make_grasp's signature
         r = calls["n"]
         calls["n"] += 1
         b = est.shape[0]

@@ -221,12 +221,15 @@ class RetrievalEnv:
         pos = jnp.concatenate([xy, z[None]])  # inside the box: only env.reach=ur5e moves it
         return clip_to_reach(self.cfg, pos, z_min, jnp), z_min
 
-    def reset_to(self, key: jax.Array, scene: Scene, init_pos_m: jax.Array) -> State:
+    def reset_to(
+        self, key: jax.Array, scene: Scene, init_pos_m: jax.Array, world_key: Any = None
+    ) -> State:
         """Start an episode in a given scene at a given tool position (clipped), yaw 0, in a
-        world drawn from ``key`` (``cfg.truth``)."""
+        world drawn from ``world_key`` (``cfg.truth``; default ``key``): an evaluation passes
+        its trial's key, so a re-localization meets the world its trial started in."""
         z_min = min_tool_height(self.cfg, scene.pile_top_m, jnp)
         pos = clip_to_reach(self.cfg, init_pos_m, z_min, jnp)
-        world = self.draw_world(key)
+        world = self.draw_world(key if world_key is None else world_key)
         data = empty_data(self.cfg, jnp, key, world_scene(scene, world), pos, z_min, world)
         return self._visit(data, pos)
 

@@ -121,8 +121,10 @@ def retrieve(
     estimate_m: np.ndarray,
     seed: int,
     relocalize: Callable[[PileBank, np.ndarray, np.ndarray], np.ndarray],
+    world_keys: Any = None,
 ) -> dict:
-    """Run the retrieval of B trials (module docstring) to the end.
+    """Run the retrieval of B trials (module docstring) to the end. ``world_keys`` (B,): the
+    keys the trials' worlds are drawn from (``eval.grasp_view.run_grasp``).
 
     bank: B live scenes (row i = trial i); target (B,) slots; estimate_m (B, 3) the
     localization result; ``relocalize(bank, view_m (B, 3), need (B,) bool) -> (B, 3)``
@@ -146,7 +148,7 @@ def retrieve(
         if done.all():
             break
         scenes = gather_scenes(bank_tables(cfg, live, cell), np.arange(b), target)
-        g = run_grasp(grasp_fn, scenes, est, jax.random.split(keys[r], b))
+        g = run_grasp(grasp_fn, scenes, est, jax.random.split(keys[r], b), world_keys)
         holds = (g["slot"] >= 0) & (rng.uniform(size=b) >= fail_probability(g["quality"], cfg.eval))
         act = ~done
         need = wants_relocalization(

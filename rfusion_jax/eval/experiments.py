@@ -135,12 +135,15 @@ def localize(
     desc: str = "",
     keep_hist: bool = False,
     batch_size: int | None = None,
+    world_keys: jax.Array | None = None,
 ) -> dict:
     """Localize trials (scene rows ``idx`` of ``tables``, targets, keys) with one policy kind,
     in batches of ``eval.batch_size`` (the last one padded); returns (n, ...) arrays plus the
     scene's tag pose (``tag_pos_m``, ``tag_axis``, ``tag_width_axis``) and ``scenario``.
     The per-vantage-point histories (``hist_*``, (n, T, ...)) only with ``keep_hist``.
-    ``batch_size``: rows per jitted call (default ``eval.batch_size``; one compile per size)."""
+    ``batch_size``: rows per jitted call (default ``eval.batch_size``; one compile per size).
+    ``world_keys`` (n,): the keys the trials' worlds (``cfg.truth``) are drawn from (default:
+    ``keys``), so a re-localization meets the world its trial started in."""
     fn = ctx.localize_fn(env_name)
     n = int(np.asarray(idx).size)
     b = int(ctx.cfg.eval.batch_size if batch_size is None else batch_size)
@@ -156,6 +159,7 @@ def localize(
             half_side_m=np.full(b, half_side_m, np.float32),
             init_pos_m=None if init_pos_m is None else init_pos_m[ix],
             use_init=None if use_init is None else use_init[ix],
+            world_key=None if world_keys is None else world_keys[jnp.asarray(ix)],
         )
         out = P.run_localize(fn, ctx.params, scenes, keys[jnp.asarray(ix)], trials)
         out.update(
@@ -324,12 +328,16 @@ def retrieval_trials(
     inject_m: float | None = None,
     desc: str = "retrieval",
     kind: str = "rfusion",
+    world_keys: jax.Array | None = None,
 ) -> dict:
     """Retrieval (``eval.batched_retrieval.retrieve``) of trials on scenes ``idx`` from
     ``estimate_m`` (n, 3), in batches. ``inject_m``: Fig. 10 mode, the estimate (and every
     re-localization) is the true tag plus an error of this size in a random horizontal
     direction; otherwise a moved target is re-localized from the current pose by the policy
-    ``kind`` (of ``policies.KINDS``; with ``ctx.planner(λ)``, ``rfusion`` is the planner)."""
+    ``kind`` (of ``policies.KINDS``; with ``ctx.planner(λ)``, ``rfusion`` is the planner).
+    ``world_keys`` (n,): the keys of the localizations the estimates came from; each trial's
+    grasp views and re-localizations then meet the world (``cfg.truth``) it was localized in
+    (default: a world drawn per view from its own key)."""
     cfg = ctx.cfg
     b = int(cfg.eval.batch_size)
     n = idx.size
@@ -343,8 +351,9 @@ def retrieval_trials(
         ix[m:] = ix[0]
         bank = ctx.bank.take(idx[ix])
         tgt = bank.target.astype(np.int64)
+        wk = None if world_keys is None else take_keys(world_keys, ix)
 
-        def reloc(live, view_m, need, _tgt=tgt, _s=s):
+        def reloc(live, view_m, need, _tgt=tgt, _s=s, _wk=wk):
             if inject_m is not None:
                 return target_tags(live, _tgt) + horizontal_error(rng, _tgt.size, inject_m)
             rows = np.flatnonzero(need)  # only the moved targets, in small batches
@@ -359,6 +368,7 @@ def retrieval_trials(
                 use_init=np.ones(rows.size, bool),
                 desc="re-localize",
                 batch_size=min(b, RELOC_BATCH),
+                world_keys=None if _wk is None else take_keys(_wk, rows),
             )
             est = np.zeros((_tgt.size, 3), np.float32)
             est[rows] = loc["estimate_m"]
@@ -373,6 +383,7 @@ def retrieval_trials(
             estimate_m[ix],
             cfg.eval.seed * 7919 + tag * 104729 + s,
             reloc,
+            world_keys=wk,
         )
         for k in OUTCOMES:
             res[k].append(out[k][:m])
@@ -500,7 +511,14 @@ def run_suite(
         m = raw["main"]["rfusion"]
 
         def _ret(c):
-            return retrieval_trials(c, m["scene_idx"], m["estimate_m"], 300, desc="table2")
+            return retrieval_trials(
+                c,
+                m["scene_idx"],
+                m["estimate_m"],
+                300,
+                desc="table2",
+                world_keys=trial_keys(c.cfg.eval.seed, 1, m["scene_idx"].size),
+            )
 
         timed("retrieval", _ret)
     if "table2" in exps:

@@ -31,7 +31,8 @@ from rfusion_jax.world.scene import geom_poses
 
 
 def make_grasp(env: Any) -> Any:
-    """Jitted ``grasp(scenes (B,), estimate_m (B, 3), keys (B,)) -> dict`` of (B, ...) arrays:
+    """Jitted ``grasp(scenes (B,), estimate_m (B, 3), keys (B,), world_keys (B,)) -> dict`` of
+    (B, ...) arrays (``world_keys``: what each trial's world, ``cfg.truth``, is drawn from):
     ``slot`` int32 (what the chosen grasp closes on, -1 nothing), ``quality`` in [0, 1],
     ``grasp_m`` (3,) world point of the grasp, ``mask_px`` pixels in the attention mask,
     ``mask_top_m`` its highest surface z (-inf when empty; ``grasping.bare_mask``),
@@ -40,13 +41,13 @@ def make_grasp(env: Any) -> Any:
     estimate predicts from the same antennas)."""
     cfg = env.cfg
 
-    def one(scene, est, key):
+    def one(scene, est, key, world_key):
         z_min = min_tool_height(cfg, scene.pile_top_m, jnp)
         view = clip_to_reach(cfg, grasp_point(cfg, est, jnp), z_min, jnp)
         yaw = jnp.zeros((), jnp.float32)
-        # the world the sensors see (sensors.truth; None at the calibrated world): drawn from
-        # this view's own key, so a direction-drawn offset need not be the localization's
-        world = draw_world(cfg, jax.random.fold_in(key, WORLD_STREAM))
+        # the world the sensors see (sensors.truth; None at the calibrated world): the trial's,
+        # drawn from its key as the env draws an episode's (fold_in of WORLD_STREAM)
+        world = draw_world(cfg, jax.random.fold_in(world_key, WORLD_STREAM))
         key, k_rf = jax.random.split(key)
         draws = draw_noise(k_rf, (int(cfg.env.max_rotations) + 1,), world_config(cfg))
         seen = world_scene(scene, world)
@@ -75,10 +76,14 @@ def make_grasp(env: Any) -> Any:
     return jax.jit(jax.vmap(one))
 
 
-def run_grasp(fn: Any, scenes: Any, estimate_m: np.ndarray, keys: Any) -> dict:
-    """Call a ``make_grasp`` function on NumPy inputs; returns NumPy outputs."""
+def run_grasp(
+    fn: Any, scenes: Any, estimate_m: np.ndarray, keys: Any, world_keys: Any = None
+) -> dict:
+    """Call a ``make_grasp`` function on NumPy inputs; returns NumPy outputs. ``world_keys``
+    (B,): the trials' keys their worlds are drawn from (default: each view's own key)."""
     to_j = lambda x: jax.tree_util.tree_map(jnp.asarray, x)  # noqa: E731
-    out = fn(to_j(scenes), jnp.asarray(estimate_m, jnp.float32), keys)
+    wk = keys if world_keys is None else world_keys
+    out = fn(to_j(scenes), jnp.asarray(estimate_m, jnp.float32), keys, wk)
     return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
 
 

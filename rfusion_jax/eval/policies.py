@@ -66,6 +66,7 @@ class Trials(NamedTuple):
     half_side_m: Any
     init_pos_m: Any = None
     use_init: Any = None
+    world_key: Any = None  # (B,) keys the trials' worlds are drawn from (None: their own keys)
 
 
 @flax.struct.dataclass
@@ -262,7 +263,7 @@ def make_localize(env: Any, act_fn: Any = None, compiler_options: dict | None = 
         k_pos, k_reset, k_carry = jax.random.split(key, 3)
         pos0, _ = env.initial_pose(k_pos, scene.pile_top_m)
         pos = jnp.where(trial.use_init, trial.init_pos_m, pos0)
-        state = env.reset_to(k_reset, scene, pos)
+        state = env.reset_to(k_reset, scene, pos, trial.world_key)
         carry = init_carry(
             cfg, k_carry, trial.kind, scene.pile_top_m, trial.allow_stop, trial.half_side_m
         )
@@ -326,6 +327,7 @@ def run_localize(fn: Any, params: PolicyParams, scenes: Any, keys: Any, trials: 
         half_side_m=jnp.asarray(trials.half_side_m, jnp.float32),
         init_pos_m=jnp.asarray(init, jnp.float32),
         use_init=jnp.asarray(use, bool),
+        world_key=keys if trials.world_key is None else trials.world_key,
     )
     out = fn(params, to_j(scenes), keys, trials_j)
     return {k: np.asarray(v) for k, v in jax.device_get(out).items()}

@@ -227,12 +227,23 @@ def run_cell(ctx: Context, name: str, cache_dir: Path | None, policies: list) ->
         for kind in ("rfusion", "array"):
             est = out["main"][kind]["estimate_m"]
             rows[kind] = retrieval_trials(
-                ctx, idx, est, RETRIEVAL_TAG, desc=f"{name}: retrieval {kind}", kind=kind
+                ctx,
+                idx,
+                est,
+                RETRIEVAL_TAG,
+                desc=f"{name}: retrieval {kind}",
+                kind=kind,
+                world_keys=keys,
             )
         for k, lam in lams.items():
             est = out["planner"][k]["estimate_m"]
             rows[f"planner_{k}"] = retrieval_trials(
-                _planner_ctx(ctx, lam), idx, est, RETRIEVAL_TAG, desc=f"{name}: retrieval {k}"
+                _planner_ctx(ctx, lam),
+                idx,
+                est,
+                RETRIEVAL_TAG,
+                desc=f"{name}: retrieval {k}",
+                world_keys=keys,
             )
         return rows
 
