@@ -342,3 +342,35 @@ def test_rf_only_env_localizes_without_vision(env_cfg, small_bank, small_cell):
             if bool(done) or bool(done_rf):
                 break
     assert checked >= 8 and differs >= 1
+
+
+def test_a_relocalization_meets_its_trials_world(env, monkeypatch):
+    """``reset_to`` draws the episode's world (``cfg.truth``) from ``world_key`` when given (an
+    evaluation passes the trial's key), else from its own key; ``run_localize`` hands each
+    trial its own key unless told otherwise (eval/policies.py)."""
+    from rfusion_jax.eval import policies as P
+
+    used = []
+    monkeypatch.setattr(env, "draw_world", lambda k: used.append(k) or None)
+    monkeypatch.setattr(env, "_visit", lambda data, pos: data)
+    k, w = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    scene = env.draw_scene(k)
+    pos = jnp.array([0.0, 0.0, 0.4], jnp.float32)
+    env.reset_to(k, scene, pos)
+    env.reset_to(k, scene, pos, world_key=w)
+    assert [np.asarray(u).tolist() for u in used] == [
+        np.asarray(k).tolist(),
+        np.asarray(w).tolist(),
+    ]
+    got = {}
+
+    def fn(params, scenes, keys, trials):
+        got["world_key"] = trials.world_key
+        return {}
+
+    keys = jax.random.split(k, 2)
+    t = P.Trials(kind=np.zeros(2), allow_stop=np.ones(2, bool), half_side_m=np.zeros(2))
+    P.run_localize(fn, None, {}, keys, t)
+    assert got["world_key"] is keys
+    P.run_localize(fn, None, {}, keys, t._replace(world_key=keys[::-1]))
+    assert np.array_equal(np.asarray(got["world_key"]), np.asarray(keys[::-1]))
