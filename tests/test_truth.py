@@ -296,3 +296,28 @@ def test_the_tag_standoff_moves_the_true_tag_along_its_normal(cfg, small_bank, s
     m, m0 = tw.measure(), plain.measure()
     np.testing.assert_array_equal(m.tx_m, m0.tx_m)
     assert m.range_m != m0.range_m
+
+
+def test_the_randomized_recipe_draws_a_world_per_episode_in_jax():
+    """configs/train/rfusion-randomized.yaml through the JAX draw the jitted env uses
+    (``draw_world`` on an episode key folded with ``WORLD_STREAM``): each episode's world lies
+    in the config's ranges, and episodes differ."""
+    import jax
+
+    from rfusion_jax.sensors.truth import WORLD_STREAM
+
+    root = Path(__file__).resolve().parents[1]
+    rc = load_config(root / "configs/train/rfusion-randomized.yaml")
+    r = rc.truth.ranges()
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    w = jax.vmap(lambda k: draw_world(rc, jax.random.fold_in(k, WORLD_STREAM)))(keys)
+    scale = np.asarray(w.sigma_m) / rc.rf.noise_sigma_m
+    assert (
+        r["rf_sigma_scale"][0] - 1e-5 <= scale.min()
+        and scale.max() <= r["rf_sigma_scale"][1] + 1e-5
+    )
+    assert scale.std() > 0.2  # a range, not a fixed world
+    rate = np.asarray(w.outlier_rate)
+    assert r["outlier_frac"][0] - 1e-6 <= rate.min() and rate.max() <= r["outlier_frac"][1] + 1e-6
+    err = np.linalg.norm(np.asarray(w.tx_offset_m) - np.asarray(rc.tool.tx_offset_m), axis=-1)
+    assert err.max() <= r["antenna_pos_err_m"][1] + 1e-6 and np.unique(np.round(err, 6)).size > 32
