@@ -32,6 +32,17 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: the planner as teacher: half the exploratory moves and a margin loss toward its move
+TEACHER = [
+    "train.teacher_frac=0.5",
+    "train.teacher_margin_w=1",
+    "train.teacher_margin=0.5",
+    "train.teacher_lam=0.05",
+    "train.teacher_togo=2",
+    "train.teacher_pvalid=true",
+]
+#: PQN λ 0.9 with the planner's own quantities as inputs (layout 7, as the shipped policy)
+DOP = ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"]
 #: name -> (config file, overrides, {agent name: per-agent hyperparameters})
 VARIANTS = {
     "dqn": ("configs/train/gpu.yaml", [], {"dqn": {}}),
@@ -43,28 +54,20 @@ VARIANTS = {
     # the planner as a bootstrap: half the exploratory moves and a margin loss toward its move
     "pqn-teacher": (
         "configs/train/rfusion.yaml",
-        [
-            "train.lam=0.9",
-            "train.teacher_frac=0.5",
-            "train.teacher_margin_w=1",
-            "train.teacher_margin=0.5",
-            "train.teacher_lam=0.05",
-            "train.teacher_togo=2",
-            "train.teacher_pvalid=true",
-        ],
+        ["train.lam=0.9", *TEACHER],
         {"pqn-l0.9-margin": {}},
     ),
     # the planner's own quantities as inputs (layout 7, as the shipped policy)
     "pqn-dop": (
         "configs/train/rfusion.yaml",
-        ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"],
+        DOP,
         {"pqn-l0.9-dop": {}},
     ),
     # the discount: the §4.2 reward comes once, at the end, so γ < 1 charges every extra
-    # vantage point γ^k of the whole reward: with γ 0.9 a step costs as much as ~0.4 m of travel
+    # vantage point γ^k of the whole reward: with γ 0.9 a step costs as much as ~0.3 m of travel
     "pqn-gamma": (
         "configs/train/rfusion.yaml",
-        ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"],
+        DOP,
         {
             "pqn-dop-g0.9": {"gamma": 0.9},
             "pqn-dop-g0.97": {"gamma": 0.97},
@@ -74,39 +77,18 @@ VARIANTS = {
     ),
     "pqn-teacher-gamma": (
         "configs/train/rfusion.yaml",
-        [
-            "train.lam=0.9",
-            "env.valid_features=true",
-            "env.dop_features=true",
-            "train.teacher_frac=0.5",
-            "train.teacher_margin_w=1",
-            "train.teacher_margin=0.5",
-            "train.teacher_lam=0.05",
-            "train.teacher_togo=2",
-            "train.teacher_pvalid=true",
-        ],
+        [*DOP, *TEACHER],
         {"pqn-dop-margin-g0.99": {"gamma": 0.99}, "pqn-dop-margin-g1": {"gamma": 1.0}},
     ),
     # the planner only as a bootstrap: its margin loss fades out over the first half
     "pqn-teacher-decay": (
         "configs/train/rfusion.yaml",
-        [
-            "train.lam=0.9",
-            "env.valid_features=true",
-            "env.dop_features=true",
-            "train.teacher_frac=0.5",
-            "train.teacher_margin_w=1",
-            "train.teacher_margin=0.5",
-            "train.teacher_margin_decay=0.5",
-            "train.teacher_lam=0.05",
-            "train.teacher_togo=2",
-            "train.teacher_pvalid=true",
-        ],
+        [*DOP, *TEACHER, "train.teacher_margin_decay=0.5"],
         {"pqn-dop-fade-g0.99": {"gamma": 0.99}, "pqn-dop-fade-g1": {"gamma": 1.0}},
     ),
     "pqn-gamma2": (
         "configs/train/rfusion.yaml",
-        ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"],
+        DOP,
         {"pqn-dop-g0.9": {"gamma": 0.9}, "pqn-dop-g1": {"gamma": 1.0}},
     ),
     "dqn-dop": (

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from eval_sizes import FAST
 
 from rfusion_jax import fusion
 from rfusion_jax.agents.networks import init_params, make_network
@@ -46,17 +47,6 @@ from rfusion_jax.policy_file import export_policy
 from rfusion_jax.runtime.policy import load_policy
 from rfusion_jax.world.bank import save_bank
 from rfusion_jax.world.sampling import SCENARIOS
-
-FAST = (
-    "camera.width=32",
-    "camera.height=20",
-    "camera.noise=false",
-    "fusion.voxel_m=0.05",
-    "eval.n_trials=1",
-    "eval.batch_size=5",
-    "eval.max_picks=4",
-    "eval.n_scenes=5",
-)
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 import pytest
+from eval_sizes import FAST
 
 from rfusion_jax import fusion
 from rfusion_jax.agents.networks import init_params, make_network
@@ -34,16 +35,6 @@ from rfusion_jax.policy_file import export_policy
 from rfusion_jax.world.bank import save_bank
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = (  # tests/test_eval.py's coarse env: the same compiled programs
-    "camera.width=32",
-    "camera.height=20",
-    "camera.noise=false",
-    "fusion.voxel_m=0.05",
-    "eval.n_trials=1",
-    "eval.batch_size=5",
-    "eval.max_picks=4",
-    "eval.n_scenes=5",
-)
 ROW_KEYS = set(FIGURES) | {
     "travel_ratio_lo",
     "travel_ratio_hi",
