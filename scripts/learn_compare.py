@@ -75,16 +75,17 @@ VARIANTS = {
             "pqn-dop-g1": {"gamma": 1.0},
         },
     ),
-    "pqn-teacher-gamma": (
+    # the planner as a bootstrap, 2 x 2 in one program: its margin loss kept or faded out over
+    # the first half (per-agent data), under the paper's discount and under none
+    "pqn-teacher-fade": (
         "configs/train/rfusion.yaml",
         [*DOP, *TEACHER],
-        {"pqn-dop-margin-g0.99": {"gamma": 0.99}, "pqn-dop-margin-g1": {"gamma": 1.0}},
-    ),
-    # the planner only as a bootstrap: its margin loss fades out over the first half
-    "pqn-teacher-decay": (
-        "configs/train/rfusion.yaml",
-        [*DOP, *TEACHER, "train.teacher_margin_decay=0.5"],
-        {"pqn-dop-fade-g0.99": {"gamma": 0.99}, "pqn-dop-fade-g1": {"gamma": 1.0}},
+        {
+            "dop-margin-g0.9": {"gamma": 0.9},
+            "dop-fade-g0.9": {"gamma": 0.9, "margin_decay": 0.5},
+            "dop-margin-g1": {"gamma": 1.0},
+            "dop-fade-g1": {"gamma": 1.0, "margin_decay": 0.5},
+        },
     ),
     "pqn-gamma2": (
         "configs/train/rfusion.yaml",

@@ -64,6 +64,10 @@ def test_margin_weight_fades_linearly_to_zero():
     np.testing.assert_allclose(pqn.margin_weight(2.0, frac, 0.5), [2.0, 1.0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(pqn.margin_weight(2.0, frac, 1.0), [2.0, 1.5, 1.0, 0.5, 0.0])
     np.testing.assert_allclose(pqn.margin_weight(2.0, frac, 0.0), 2.0)  # no decay: constant
+    # per-agent data, as the vmapped program passes it: agent 0 fades by 0.5, agent 1 keeps it
+    per_agent = jax.vmap(pqn.margin_weight, in_axes=(0, None, 0))
+    got = per_agent(jnp.array([2.0, 1.0]), jnp.asarray(0.25), jnp.array([0.5, 0.0]))
+    np.testing.assert_allclose(got, [1.0, 1.0])
 
 
 def test_sizes_need_whole_minibatches():

@@ -59,6 +59,8 @@ class PQNHParams:
     zeta: jax.Array  # reward for a grasp (§4.2)
     beta: jax.Array  # reward cost per metre traveled
     eta: jax.Array  # reward cost per vantage point
+    margin_w: jax.Array  # weight of the planner margin loss at step 0 (with a teacher)
+    margin_decay: jax.Array  # ... falling linearly to 0 at this training fraction (0: constant)
 
 
 def default_hparams(cfg: Config, n_agents: int, total_vec_steps: int) -> PQNHParams:
@@ -77,6 +79,8 @@ def default_hparams(cfg: Config, n_agents: int, total_vec_steps: int) -> PQNHPar
         zeta=f(ec.zeta),
         beta=f(ec.beta),
         eta=f(ec.eta),
+        margin_w=f(tc.teacher_margin_w),
+        margin_decay=f(tc.teacher_margin_decay),
     )
 
 
@@ -168,13 +172,13 @@ def derive_sizes(train_cfg: TrainConfig, n_devices: int) -> PQNSizes:
     )
 
 
-def margin_weight(weight: float, frac: jax.Array, decay: float) -> jax.Array:
+def margin_weight(weight: Any, frac: jax.Array, decay: Any) -> jax.Array:
     """The planner margin loss's weight at training fraction ``frac`` in [0, 1]: ``weight``
     falling linearly to 0 at ``frac = decay`` (``train.teacher_margin_decay``); constant for
-    ``decay`` 0."""
-    if decay <= 0.0:
-        return jnp.asarray(weight, jnp.float32)
-    return weight * jnp.clip(1.0 - frac / decay, 0.0, 1.0)
+    ``decay`` 0. Both may be per-agent data (traced), so fades train as one vmapped program."""
+    decay = jnp.asarray(decay, jnp.float32)
+    fade = jnp.clip(1.0 - frac / jnp.maximum(decay, 1e-9), 0.0, 1.0)
+    return jnp.asarray(weight, jnp.float32) * jnp.where(decay > 0.0, fade, 1.0)
 
 
 class PQNTrainer(program.QProgram):
@@ -237,14 +241,14 @@ class PQNTrainer(program.QProgram):
             )
             return ts, (row, s.metrics)
 
-        decay = float(tc.teacher_margin_decay)
-
-        def loss_fn(params: Any, batch: Rollout, target: jax.Array, frac: jax.Array) -> tuple:
+        def loss_fn(
+            params: Any, batch: Rollout, target: jax.Array, frac: jax.Array, hp: PQNHParams
+        ) -> tuple:
             q = self.q_values(params, batch.obs)
             q_a = jnp.take_along_axis(q, batch.action[:, None], axis=-1)[:, 0]
             loss = 0.5 * jnp.mean((q_a - target) ** 2)
             if margin_w > 0.0:
-                w = margin_weight(margin_w, frac, decay)
+                w = margin_weight(hp.margin_w, frac, hp.margin_decay)
                 loss = loss + w * jnp.mean(margin_loss(q, batch.expert, margin))
             return loss, jnp.mean(q_a)
 
@@ -252,7 +256,7 @@ class PQNTrainer(program.QProgram):
             batch, target = self._split_batch(mb)
             frac = jnp.clip(ts.step.astype(jnp.float32) / ts.hp.total_steps, 0.0, 1.0)
             (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                ts.params, batch, target, frac
+                ts.params, batch, target, frac, ts.hp
             )
             lr = ts.hp.lr * (1.0 - ts.hp.lr_decay * frac)
             params, opt_state = self._apply_grads(ts, grads, lr)
