@@ -424,6 +424,10 @@ def test_localization_runs_do_not_key_on_the_retrieval_settings(cfg, small_eval_
     env = load_config(data=to_dict(cfg), overrides=["env.max_rotations=3"])
     e = run_fingerprints(env, [policy_file], small_eval_bank)
     assert e["main"] != base["main"] and e["*"] != base["*"]
+    assert e["planner"] != base["planner"]
+    # the planner's rows do not read the policy: another policy file re-runs all but them
+    other = run_fingerprints(cfg, [], small_eval_bank)
+    assert other["planner"] == base["planner"] and other["main"] != base["main"]
 
 
 # ------------------------------------------------------------------------- end to end

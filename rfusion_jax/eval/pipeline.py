@@ -139,11 +139,12 @@ def fingerprint(
 def run_fingerprints(cfg: Config, policy_paths: list, bank: PileBank | None = None) -> dict:
     """{run name: fingerprint} for ``run_suite``'s cache: the localization runs leave out
     :data:`RETRIEVAL_KEYS`; ``"*"`` (every other run) keys on the whole config; only the
-    planner's run keys on :data:`PLANNER_KEYS` (so adding a λ re-runs only the planner)."""
+    planner's run keys on :data:`PLANNER_KEYS` (so adding a λ re-runs only the planner), and
+    it alone not on the policy files (a new policy reuses the planner's rows)."""
     loc = fingerprint(cfg, policy_paths, bank, RETRIEVAL_KEYS + PLANNER_KEYS)
     return {
         "*": fingerprint(cfg, policy_paths, bank, PLANNER_KEYS),
-        "planner": fingerprint(cfg, policy_paths, bank, RETRIEVAL_KEYS),
+        "planner": fingerprint(cfg, [], bank, RETRIEVAL_KEYS),
         **{r: loc for r in LOCALIZATION_RUNS},
     }
 
