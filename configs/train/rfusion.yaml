@@ -7,12 +7,15 @@
 # settle in MuJoCo C on the host's threads); the run stops at train.max_wall_s with the policy
 # it has reached exported. `scripts/learn_compare.py` measures it against the DQN of gpu.yaml.
 base: ../default.yaml
+env:
+  valid_features: true    # layout +2: P(valid range) from each grid move
+  dop_features: true      # layout +4: predicted sigma after one more valid range from each move
 train:
   algo: pqn               # the learner: PQN (agents/pqn.py)
   layer_norm: true        # LayerNorm before each hidden ReLU: what keeps TD stable without a target net
   n_envs: 4096            # parallel envs: the rollout's width (must divide over train.n_devices)
   rollout_steps: 16       # vectorized steps per rollout: longer than most episodes (5-14 steps)
-  lam: 0.65               # λ of the Q(λ) targets (PQN's default; scripts/learn_compare.py tries 0.9)
+  lam: 0.9                # λ of the Q(λ) targets (scripts/learn_compare.py: 0.65 and 0.9 learn alike)
   epochs: 4               # passes over each rollout: 4 updates of 4096 per vectorized step, as gpu.yaml's DQN
   batch_size: 4096        # minibatch: 16 per epoch of a 65536-transition rollout
   total_steps: 67108864   # env steps in total (64 M): 1024 rollouts of 4096 envs x 16 steps
@@ -33,6 +36,10 @@ train:
   eval_scenes: 64         # held-out scenes built when eval_bank is empty
   reset_frac: 0.25        # at most 25% of envs start a new scene per step (BatchedAutoReset)
   max_wall_s: 420         # stop after the chunk that passes 7 min, policy exported (fits 9 min)
-  teacher_frac: 0.0       # no planner in exploration
-  teacher_margin_w: 0.0   # no planner margin loss (set e.g. 1 with train.teacher_pvalid=true to bootstrap)
+  teacher_frac: 0.5       # half the exploratory moves from the pvalid planner
+  teacher_margin_w: 1.0   # DQfD margin loss toward the planner's move, kept all run (a fade lost travel)
+  teacher_margin: 0.5     # the margin
+  teacher_lam: 0.05       # the teacher: two-move pvalid planner, λ 0.05, togo 2
+  teacher_togo: 2.0
+  teacher_pvalid: true
   out_dir: runs/rfusion   # run folder
