@@ -1,6 +1,6 @@
 """Which learner earns its samples? The DQN of gpu.yaml beside PQN variants, on one device.
 
-    python scripts/learn_compare.py --out DIR [--steps N] [--variants dqn,pqn,pqn-teacher]
+    python scripts/learn_compare.py --out DIR [--steps N] [--variants dqn,pqn,recipe]
         [--eval-episodes 1024] [--points 8] [--deadline-s 510] [--quick] [--export] [key=value ...]
 
 Each variant trains from random initialization for ``--steps`` env steps per agent (agents of
@@ -32,37 +32,58 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: the planner as teacher: half the exploratory moves and a margin loss toward its move
-TEACHER = [
-    "train.teacher_frac=0.5",
-    "train.teacher_margin_w=1",
-    "train.teacher_margin=0.5",
-    "train.teacher_lam=0.05",
-    "train.teacher_togo=2",
-    "train.teacher_pvalid=true",
+#: configs/train/rfusion.yaml without its planner teacher and its valid/DOP maps: plain PQN
+PLAIN = [
+    "train.teacher_frac=0",
+    "train.teacher_margin_w=0",
+    "env.valid_features=false",
+    "env.dop_features=false",
 ]
-#: PQN λ 0.9 with the planner's own quantities as inputs (layout 7, as the shipped policy)
-DOP = ["train.lam=0.9", "env.valid_features=true", "env.dop_features=true"]
+#: the recipe's valid and DOP maps (layout 7) without its teacher
+DOP = ["train.teacher_frac=0", "train.teacher_margin_w=0"]
 #: name -> (config file, overrides, {agent name: per-agent hyperparameters})
 VARIANTS = {
     "dqn": ("configs/train/gpu.yaml", [], {"dqn": {}}),
     "pqn": (
         "configs/train/rfusion.yaml",
-        [],
+        PLAIN,
         {"pqn-l0.65": {"lam": 0.65}, "pqn-l0.9": {"lam": 0.9}},
     ),
-    # the planner as a bootstrap: half the exploratory moves and a margin loss toward its move
-    "pqn-teacher": (
+    # the recipe itself: PQN with the valid and DOP maps and the pvalid planner's margin
+    "recipe": ("configs/train/rfusion.yaml", [], {"recipe": {}}),
+    # the planner's margin on and off in one program (train.teacher_margin_w is per-agent data)
+    "pqn-margin": (
         "configs/train/rfusion.yaml",
-        ["train.lam=0.9", *TEACHER],
-        {"pqn-l0.9-margin": {}},
+        [],
+        {"dop-margin1": {"margin_w": 1.0}, "dop-margin0": {"margin_w": 0.0}},
     ),
-    # the planner's own quantities as inputs (layout 7, as the shipped policy)
-    "pqn-dop": (
+    # the planner as a bootstrap, 2 x 2 in one program: its margin loss kept or faded out over
+    # the first half (per-agent data), under the paper's discount and under none (measured on
+    # one H200 at 5dde0a5, docs/training.md)
+    "pqn-teacher-fade": (
         "configs/train/rfusion.yaml",
-        DOP,
-        {"pqn-l0.9-dop": {}},
+        [],
+        {
+            "dop-margin-g0.9": {"gamma": 0.9},
+            "dop-fade-g0.9": {"gamma": 0.9, "margin_decay": 0.5},
+            "dop-margin-g1": {"gamma": 1.0},
+            "dop-fade-g1": {"gamma": 1.0, "margin_decay": 0.5},
+        },
     ),
+    # the fade buys accuracy and loses travel: the learner's own cost per metre (β, training
+    # only: train.travel_cost) sets where RL alone puts that trade once the margin is gone
+    "recipe-fade-beta": (
+        "configs/train/rfusion.yaml",
+        [],
+        {
+            "kept-b1": {},
+            "fade-b1": {"margin_decay": 0.5},
+            "fade-b2": {"margin_decay": 0.5, "beta": 2.0},
+            "fade-b3": {"margin_decay": 0.5, "beta": 3.0},
+        },
+    ),
+    # the planner's own quantities as inputs (layout 7), no teacher
+    "pqn-dop": ("configs/train/rfusion.yaml", DOP, {"pqn-l0.9-dop": {}}),
     # the discount: the §4.2 reward comes once, at the end, so γ < 1 charges every extra
     # vantage point γ^k of the whole reward: with γ 0.9 a step costs as much as ~0.3 m of travel
     "pqn-gamma": (
@@ -73,18 +94,6 @@ VARIANTS = {
             "pqn-dop-g0.97": {"gamma": 0.97},
             "pqn-dop-g0.99": {"gamma": 0.99},
             "pqn-dop-g1": {"gamma": 1.0},
-        },
-    ),
-    # the planner as a bootstrap, 2 x 2 in one program: its margin loss kept or faded out over
-    # the first half (per-agent data), under the paper's discount and under none
-    "pqn-teacher-fade": (
-        "configs/train/rfusion.yaml",
-        [*DOP, *TEACHER],
-        {
-            "dop-margin-g0.9": {"gamma": 0.9},
-            "dop-fade-g0.9": {"gamma": 0.9, "margin_decay": 0.5},
-            "dop-margin-g1": {"gamma": 1.0},
-            "dop-fade-g1": {"gamma": 1.0, "margin_decay": 0.5},
         },
     ),
     "pqn-gamma2": (
@@ -98,7 +107,7 @@ VARIANTS = {
         {"dqn-dop": {}},
     ),
 }
-DEFAULT = "dqn,pqn,pqn-teacher"
+DEFAULT = "dqn,pqn,recipe"
 COMMON = ["train.chunk_steps=262144", "train.max_wall_s=0", "train.checkpoint_every=1000000"]
 QUICK = [
     "world.n_slots=10",
@@ -118,6 +127,12 @@ QUICK = [
     "train.hidden=[32,32]",
     "train.n_devices=1",
 ]
+
+
+def uses_teacher(name: str) -> bool:
+    """Does variant ``name`` run the planner teacher (configs/train/rfusion.yaml keeps it)?"""
+    path, extra, _ = VARIANTS[name]
+    return path.endswith("rfusion.yaml") and "train.teacher_margin_w=0" not in extra
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -167,7 +182,7 @@ def eval_chunks(n_chunks: int, points: int) -> set[int]:
 
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
-    teacher = any("teacher" in v for v in args.variants)
+    teacher = any(uses_teacher(v) for v in args.variants)
     if teacher and "xla_gpu_autotune_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_gpu_autotune_level=0"
     # imported here, after XLA_FLAGS is set: JAX reads it once, when it starts

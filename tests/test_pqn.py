@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from toy_env import greedy_action, make_toy_env
 
-from rfusion_jax.agents import pqn
+from rfusion_jax.agents import hparams, pqn
 from rfusion_jax.agents.evaluate import make_rollout, random_policy, summarize
 from rfusion_jax.agents.networks import init_params, make_network
 from rfusion_jax.config import load_config
@@ -68,6 +68,15 @@ def test_margin_weight_fades_linearly_to_zero():
     per_agent = jax.vmap(pqn.margin_weight, in_axes=(0, None, 0))
     got = per_agent(jnp.array([2.0, 1.0]), jnp.asarray(0.25), jnp.array([0.5, 0.0]))
     np.testing.assert_allclose(got, [1.0, 1.0])
+
+
+def test_travel_cost_sets_only_the_learners_beta():
+    """train.travel_cost is the learner's β (both trainers); the env keeps env.beta."""
+    for mod in (pqn, hparams):
+        cfg = load_config(overrides=[*TOY, "train.travel_cost=2.5", "env.beta=1"])
+        assert float(mod.default_hparams(cfg, 2, 10).beta[1]) == 2.5 and cfg.env.beta == 1.0
+        cfg = load_config(overrides=[*TOY, "env.beta=1.5"])  # default -1: env.beta
+        assert float(mod.default_hparams(cfg, 1, 10).beta[0]) == 1.5
 
 
 def test_sizes_need_whole_minibatches():

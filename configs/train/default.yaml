@@ -17,6 +17,7 @@ train:
   updates_per_step: 1    # gradient updates per vectorized env step (replay ratio 128/16 = 8)
   lr: 0.001              # Adam step size
   gamma: 0.9             # §6.3: discount 0.9
+  travel_cost: -1.0      # training reward's cost per metre; <0: env.beta (the env and the eval keep env.beta)
   eps_start: 1.0         # ε-greedy: start fully random
   eps_end: 0.05          # ε after the decay
   eps_decay_frac: 0.5    # ε decays linearly over the first half of training

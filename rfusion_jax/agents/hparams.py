@@ -43,7 +43,7 @@ def default_hparams(cfg: Config, n_agents: int, total_vec_steps: int) -> HParams
         eps_decay_steps=f(max(1.0, tc.eps_decay_frac * total_vec_steps)),
         target_period=jnp.full((n_agents,), tc.target_period, jnp.int32),
         zeta=f(ec.zeta),
-        beta=f(ec.beta),
+        beta=f(tc.travel_cost if tc.travel_cost >= 0.0 else ec.beta),
         eta=f(ec.eta),
     )
 

@@ -77,7 +77,7 @@ def default_hparams(cfg: Config, n_agents: int, total_vec_steps: int) -> PQNHPar
         eps_decay_steps=f(max(1.0, tc.eps_decay_frac * total_vec_steps)),
         total_steps=f(max(1, total_vec_steps)),
         zeta=f(ec.zeta),
-        beta=f(ec.beta),
+        beta=f(tc.travel_cost if tc.travel_cost >= 0.0 else ec.beta),
         eta=f(ec.eta),
         margin_w=f(tc.teacher_margin_w),
         margin_decay=f(tc.teacher_margin_decay),

@@ -107,6 +107,13 @@ class TrainConfig:
     batch_size: int = setting(128, "minibatch (§6.3)", 1, 1 << 20)
     lr: float = setting(1e-3, "Adam learning rate", 1e-7, 1.0)
     gamma: float = setting(0.9, "discount (§6.3)", 0.0, 1.0)
+    travel_cost: float = setting(
+        -1.0,
+        "the learner's reward cost per metre (β of §4.2's ζ − β·d − η·N) in training only; "
+        "the env, its logged return and every evaluation keep env.beta; <0: env.beta",
+        -1.0,
+        100.0,
+    )
     eps_start: float = setting(1.0, "ε-greedy start", 0.0, 1.0)
     eps_end: float = setting(0.05, "ε-greedy end", 0.0, 1.0)
     eps_decay_frac: float = setting(0.5, "fraction of training over which ε decays", 0.0, 1.0)

@@ -204,7 +204,8 @@ def run_training(
     try:
         for c in range(start, end):
             st = held[1] if inject is None else inject(held[1], c)
-            held = (c + 1, *tr.run_chunk(st), time.perf_counter())
+            t0 = time.perf_counter()  # before the call: on a GPU it may return only when done
+            held = (c + 1, *tr.run_chunk(st), t0)
             rec = record(c, held[2], held[3])
             recorded, state = c + 1, held[1]
             bar.update(sizes.env_steps_per_chunk)
