@@ -83,10 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         row["intervals"] = mine
         row["planner"] = dom
         row["wall_s"] = time.perf_counter() - t0
-        doc["rows"][pol] = row
+        doc["rows"][Path(pol).name] = row  # by file name: no machine paths in the JSON
         ok = all(d["planner_worse"] for d in dom.values())
         print(
-            f"{pol}: travel {row['travel_ratio']:.3f}x  p90 x/y/z "
+            f"{Path(pol).name}: travel {row['travel_ratio']:.3f}x  p90 x/y/z "
             f"{row['p90_x_cm']:.2f}/{row['p90_y_cm']:.2f}/{row['p90_z_cm']:.2f} cm  median "
             f"{row['median_error_cm']:.2f} cm  planner rows beaten: {ok}"
         )
