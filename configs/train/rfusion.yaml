@@ -35,7 +35,7 @@ train:
   eval_episodes: 1024     # greedy episodes on held-out scenes at the end
   eval_scenes: 64         # held-out scenes built when eval_bank is empty
   reset_frac: 0.25        # at most 25% of envs start a new scene per step (BatchedAutoReset)
-  max_wall_s: 420         # stop after the chunk that passes 7 min, policy exported (fits 9 min)
+  max_wall_s: 380         # stop after the chunk past 380 s: with banks and the final eval, 9 min
   teacher_frac: 0.5       # half the exploratory moves from the pvalid planner
   teacher_margin_w: 1.0   # DQfD margin loss toward the planner's move, kept all run (a fade lost travel)
   teacher_margin: 0.5     # the margin

@@ -32,6 +32,7 @@ from rfusion_jax.agents.teacher import planner_teacher
 from rfusion_jax.config import Config, TrainConfig
 from rfusion_jax.env.wrappers import BatchedAutoReset, VmapWrapper
 from rfusion_jax.fusion.features import rf_only_mask
+from rfusion_jax.planner import compiler_options
 
 MESH_AXIS = "data"
 
@@ -168,13 +169,18 @@ class QProgram:
         self.state_sharding = self.shardings_for(abstract)
         rep = NamedSharding(mesh, P())
         self.init = jax.jit(self._batched_init, out_shardings=self.state_sharding)
+        # with the planner as teacher: XLA's autotuner off on a GPU (planner.compiler_options)
+        xla = compiler_options() if teacher is not None else None
         self.run_chunk = jax.jit(
             jax.vmap(self._single_chunk),
             in_shardings=(self.state_sharding,),
             out_shardings=(self.state_sharding, rep),
             donate_argnums=0,
+            compiler_options=xla,
         )
-        self.train = jax.jit(self._train_all, out_shardings=(self.state_sharding, rep))
+        self.train = jax.jit(
+            self._train_all, out_shardings=(self.state_sharding, rep), compiler_options=xla
+        )
 
     @classmethod
     def make(

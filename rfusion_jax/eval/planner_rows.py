@@ -13,11 +13,10 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 
 from rfusion_jax.config import Config
-from rfusion_jax.planner import MISS_M, planner_action
+from rfusion_jax.planner import MISS_M, compiler_options, planner_action
 
 
 def planner_act(
@@ -55,13 +54,6 @@ def planner_params(lam: float, togo: float = 2.0) -> dict:
         "togo": jnp.float32(togo),
         "miss": jnp.float32(MISS_M),
     }
-
-
-def compiler_options() -> dict | None:
-    """XLA options for the planner's rollout: on a GPU, XLA's autotuner off for this program
-    (with it, the ``pvalid`` planner did not finish compiling in 140 s on an H100, and took
-    6 s without: ``scripts/probes/teacher_cost.py``); elsewhere none."""
-    return {"xla_gpu_autotune_level": 0} if jax.default_backend() == "gpu" else None
 
 
 def row_name(lam: float) -> str:

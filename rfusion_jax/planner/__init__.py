@@ -5,6 +5,13 @@ of the estimate after one or two more ranges plus λ · travel (``vantage``); :f
 is its model of which views will read the tag.
 """
 
-from rfusion_jax.planner.vantage import EPS_H, MISS_M, P_MIN, planner_action, valid_prob
+from rfusion_jax.planner.vantage import (
+    EPS_H,
+    MISS_M,
+    P_MIN,
+    compiler_options,
+    planner_action,
+    valid_prob,
+)
 
-__all__ = ["EPS_H", "MISS_M", "P_MIN", "planner_action", "valid_prob"]
+__all__ = ["EPS_H", "MISS_M", "P_MIN", "compiler_options", "planner_action", "valid_prob"]

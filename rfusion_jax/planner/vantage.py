@@ -42,6 +42,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 from rfusion_jax.actions import apply_action
@@ -129,3 +130,11 @@ def planner_action(
     a_near = jnp.argmin(jnp.linalg.norm(cand[:, :2] - p[:2], axis=-1))
     last_ok = d.hist_valid[jnp.clip(d.n_vantage - 1, 0, d.hist_valid.shape[0] - 1)]
     return jnp.where(last_ok, a_geom, a_near).astype(jnp.int32), cand
+
+
+def compiler_options() -> dict | None:
+    """XLA options for a program that runs the planner (the eval's planner rows, a trainer with
+    the planner as teacher): on a GPU, XLA's autotuner off for that program alone (with it, the
+    ``pvalid`` planner did not finish compiling in 140 s on an H100, and took 6 s without:
+    ``scripts/probes/teacher_cost.py``); elsewhere none."""
+    return {"xla_gpu_autotune_level": 0} if jax.default_backend() == "gpu" else None
