@@ -156,24 +156,6 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return a
 
 
-def held_out_figures(metrics: dict, array_travel_m: float) -> dict:
-    """Travel ratio, median error, p90 per axis and worst, success over finished episodes."""
-    m = {k: np.asarray(v) for k, v in metrics.items()}
-    fin = m["finished"] > 0.5
-    if not fin.any():
-        return {"finished_frac": 0.0}
-    p90 = {ax: 100.0 * float(np.percentile(m[f"error_{ax}_m"][fin], 90)) for ax in "xyz"}
-    return {
-        "travel_ratio": float(np.median(m["travel_m"][fin])) / max(array_travel_m, 1e-9),
-        "median_error_cm": 100.0 * float(np.median(m["error_m"][fin])),
-        "p90_cm": p90,
-        "p90_worst_cm": max(p90.values()),
-        "success": float(np.mean(m["success"][fin])),
-        "vantage_points_mean": float(np.mean(m["vantage_points"][fin])),
-        "finished_frac": float(np.mean(fin)),
-    }
-
-
 def eval_chunks(n_chunks: int, points: int) -> set[int]:
     """Chunk indices after which to evaluate: ``points`` log-spaced, the last chunk among them."""
     marks = np.unique(np.round(np.geomspace(1, n_chunks, max(1, points))).astype(int))
@@ -191,7 +173,7 @@ def main(argv: list[str]) -> int:
     from rfusion_jax.agents.dqn import agent_keys, summarize_chunk
     from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, max_episode_steps
     from rfusion_jax.agents.learners import make_trainer
-    from rfusion_jax.bench.train import array_rollout
+    from rfusion_jax.bench.train import array_rollout, held_out_figures
     from rfusion_jax.common import enable_compilation_cache, write_bench
     from rfusion_jax.config import load_config
     from rfusion_jax.policy_file import export_policy

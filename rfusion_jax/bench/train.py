@@ -1,20 +1,22 @@
-"""``rfusion bench train``: wall time to a policy that meets the quality target, and seeds scaling.
+"""``rfusion bench train``: wall time to a policy that meets the learning target, and seeds scaling.
 
-Quality target (issue "Pure-JAX DQN"): over ``eval`` episodes on held-out scenes, the greedy
-policy's median traveled distance ≤ ``TRAVEL_RATIO`` × the 9-point array baseline's (same scenes,
-same run) at a median localization error ≤ ``ERROR_CM`` cm. The clock starts before the first
-compile and stops when an evaluation after a chunk meets the target, so ``wall_s_to_target``
-includes compilation and the evaluations; building/loading the pile banks is reported apart.
+Quality target (issue 42's, on the run's held-out episodes): the greedy policy's median travel
+≤ ``TRAVEL_RATIO`` × the 9-point array baseline's (same scenes, same run), the p90 of the
+closest-point error ≤ ``P90_CM`` cm on every axis and its median ≤ ``ERROR_CM`` cm. The clock
+starts before the first compile and stops when an evaluation after a chunk meets the target, so
+``wall_s_to_target`` includes compilation and the evaluations; building/loading the pile banks
+is reported apart.
 
 Then ``ratios.sixteen_seeds_vs_one_wall``: wall time of the same chunks for 16 vmapped seeds ÷
 one seed, measured back to back after both are compiled.
 
 Figures: ``wall_s_to_target`` (-1 when the target was not reached within the run's steps),
-``travel_ratio_vs_array``, ``median_error_cm`` (of the last evaluated policy), and the rest
-named below. Without ``--config`` the bench uses ``configs/train/gpu.yaml`` on an accelerator
-and ``configs/train/default.yaml`` on a CPU. The training part stops at ``train.max_wall_s``
-(default 0.6 × ``RFUSION_BENCH_BUDGET_S``, itself 420 s, to fit a 10-minute job with the seeds
-comparison). ``--quick``: small sizes for a CPU smoke run (the target is not expected).
+``travel_ratio_vs_array``, ``median_error_cm``, ``p90_{x,y,z}_cm`` (of the last evaluated
+policy), and the rest named below. Without ``--config`` the bench uses the recipe,
+``configs/train/rfusion.yaml``, on an accelerator and ``configs/train/default.yaml`` on a CPU.
+The training part stops at ``train.max_wall_s``, at most 0.6 × ``RFUSION_BENCH_BUDGET_S`` (540 s
+by default: the recipe's 9 minutes, the seeds comparison included). ``--quick``: small sizes
+for a CPU smoke run (the target is not expected).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rfusion_jax.agents import dqn
 from rfusion_jax.agents.evaluate import greedy_policy, make_rollout, max_episode_steps, summarize
@@ -37,8 +40,9 @@ from rfusion_jax.eval.baselines import N_ARRAY_POINTS, array_target
 from rfusion_jax.policy_file import export_policy
 from rfusion_jax.training.envs import build_envs
 
-TRAVEL_RATIO = 0.5
-ERROR_CM = 1.5
+TRAVEL_RATIO = 0.48
+P90_CM = 2.6
+ERROR_CM = 0.9
 QUICK = [
     "train.n_envs=8",
     "train.total_steps=64",
@@ -81,10 +85,33 @@ def array_reference(cfg: Config, eval_env: Any, n_episodes: int, key: jax.Array)
     return summarize(array_rollout(cfg, eval_env, n_episodes)(None, key))
 
 
-def _meets(ev: dict, array: dict) -> tuple[bool, float, float]:
-    ratio = ev["travel_m_median"] / max(array["travel_m_median"], 1e-9)
-    err_cm = 100.0 * ev["error_m_median"]
-    return (ratio <= TRAVEL_RATIO and err_cm <= ERROR_CM), ratio, err_cm
+def held_out_figures(metrics: dict, array_travel_m: float) -> dict:
+    """Travel ratio, median error, p90 per axis and worst, success over finished episodes."""
+    m = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+    fin = m["finished"] > 0.5
+    if not fin.any():
+        return {"finished_frac": 0.0}
+    p90 = {ax: 100.0 * float(np.percentile(m[f"error_{ax}_m"][fin], 90)) for ax in "xyz"}
+    return {
+        "travel_ratio": float(np.median(m["travel_m"][fin])) / max(array_travel_m, 1e-9),
+        "median_error_cm": 100.0 * float(np.median(m["error_m"][fin])),
+        "p90_cm": p90,
+        "p90_worst_cm": max(p90.values()),
+        "success": float(np.mean(m["success"][fin])),
+        "vantage_points_mean": float(np.mean(m["vantage_points"][fin])),
+        "finished_frac": float(np.mean(fin)),
+    }
+
+
+def meets_target(fig: dict) -> bool:
+    """Does a policy's :func:`held_out_figures` meet the module's target?"""
+    if fig.get("finished_frac", 0.0) <= 0.0:
+        return False
+    return (
+        fig["travel_ratio"] <= TRAVEL_RATIO
+        and fig["p90_worst_cm"] <= P90_CM
+        and fig["median_error_cm"] <= ERROR_CM
+    )
 
 
 def _seeds_wall(cfg: Config, env: Any, n_chunks: int, tr1: dqn.Trainer | None = None) -> dict:
@@ -110,11 +137,11 @@ def _seeds_wall(cfg: Config, env: Any, n_chunks: int, tr1: dqn.Trainer | None = 
 
 
 def bench_config(cfg: Config, args: argparse.Namespace) -> Config:
-    """Without ``--config``: ``configs/train/gpu.yaml`` on an accelerator, else the laptop
-    ``configs/train/default.yaml``, with the command line's overrides on top."""
+    """Without ``--config``: the recipe ``configs/train/rfusion.yaml`` on an accelerator, else
+    the laptop ``configs/train/default.yaml``, with the command line's overrides on top."""
     if getattr(args, "config", None):
         return cfg
-    name = "default.yaml" if jax.default_backend() == "cpu" else "gpu.yaml"
+    name = "default.yaml" if jax.default_backend() == "cpu" else "rfusion.yaml"
     path = Path(__file__).resolve().parents[2] / "configs" / "train" / name
     if not path.exists():  # installed without the configs folder: the given config
         return cfg
@@ -127,9 +154,10 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
     cfg = bench_config(cfg, args)
     if quick:
         cfg = load_config(data=cfg.to_dict(), overrides=QUICK)
-    budget_s = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "420"))
-    if cfg.train.max_wall_s == 0 and not quick:  # leave time for the seeds comparison
-        cfg = load_config(data=cfg.to_dict(), overrides=[f"train.max_wall_s={0.6 * budget_s}"])
+    budget_s = float(os.environ.get("RFUSION_BENCH_BUDGET_S", "540"))
+    cap = 0.6 * budget_s  # leave time for the seeds comparison
+    if not quick and not 0 < cfg.train.max_wall_s <= cap:
+        cfg = load_config(data=cfg.to_dict(), overrides=[f"train.max_wall_s={cap:g}"])
     tc = cfg.train
     t0 = time.perf_counter()
     env, eval_env = build_envs(cfg, tc.out_dir)
@@ -138,6 +166,7 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
     key_eval = jax.random.PRNGKey(cfg.eval.seed)
     t0 = time.perf_counter()
     array = array_reference(cfg, eval_env, n_eval, key_eval)
+    array_m = float(array["travel_m_median"])
     array_s = time.perf_counter() - t0
 
     t_start = time.perf_counter()
@@ -164,24 +193,14 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
         if (c + 1) % eval_every and c + 1 != tr.sizes.n_chunks and not out_of_time:
             continue
         params = jax.tree.map(lambda x: x[0], state.params)
-        ev = summarize(roll(params, key_eval))
-        ok, ratio, err_cm = _meets(ev, array)
+        ev = held_out_figures(roll(params, key_eval), array_m)
         steps = (c + 1) * tr.sizes.env_steps_per_chunk
-        history.append(
-            {
-                "env_steps": steps,
-                "wall_s": time.perf_counter() - t_start,
-                "travel_ratio": ratio,
-                "median_error_cm": err_cm,
-                "return_mean": ev.get("return_mean"),
-            }
-        )
-        if ok:
+        history.append({"env_steps": steps, "wall_s": time.perf_counter() - t_start, **ev})
+        if meets_target(ev):
             reached, wall_to_target, steps_to_target = True, time.perf_counter() - t_start, steps
             break
         if out_of_time:
             break  # train.max_wall_s: report the last evaluated policy
-    _, ratio, err_cm = _meets(ev, array)
     # the evaluated policy, for the evaluation suite (`rfusion eval eval.policy=...`)
     params = jax.tree.map(lambda x: x[0], state.params)
     policy_path = Path(args.out) / f"train-policy-{device_slug()}.npz"
@@ -192,11 +211,11 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
         "wall_s_to_target": wall_to_target,
         "target_reached": float(reached),
         "env_steps_to_target": float(steps_to_target),
-        "travel_ratio_vs_array": ratio,
-        "median_error_cm": err_cm,
-        "policy_travel_m_median": ev["travel_m_median"],
-        "policy_success_mean": ev.get("success_mean", -1.0),
-        "array_travel_m_median": array["travel_m_median"],
+        "travel_ratio_vs_array": ev.get("travel_ratio", -1.0),
+        "median_error_cm": ev.get("median_error_cm", -1.0),
+        **{f"p90_{ax}_cm": ev.get("p90_cm", {}).get(ax, -1.0) for ax in "xyz"},
+        "policy_success_mean": ev.get("success", -1.0),
+        "array_travel_m_median": array_m,
         "array_error_cm_median": 100.0 * array["error_m_median"],
         "train_env_steps_per_s": (
             (c * tr.sizes.env_steps_per_chunk) / train_s if c > 0 else -1.0
@@ -217,7 +236,11 @@ def main(cfg: Config, args: argparse.Namespace) -> int:
         extra={
             "quick": quick,
             "history": history,
-            "target": {"travel_ratio_max": TRAVEL_RATIO, "median_error_cm_max": ERROR_CM},
+            "target": {
+                "travel_ratio_max": TRAVEL_RATIO,
+                "p90_cm_max_every_axis": P90_CM,
+                "median_error_cm_max": ERROR_CM,
+            },
         },
     )
     print_table(
