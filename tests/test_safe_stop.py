@@ -47,15 +47,27 @@ def _after(cell, t, name):
 def test_sigint_during_a_move_sends_stopl_within_one_control_period(cfg, cell):
     period = 0.05
     arm = _arm(cfg, control_period_s=period)
-    cell.speed_up = 1.0  # the fake arm moves in real time: 0.2 m at 0.1 m/s takes about 2.3 s
+    cell.speed_up = 0.5  # the fake arm at half real time: 0.2 m at 0.1 m/s takes about 4.6 s
     moving, sent = threading.Event(), []
     cell.on_poll = lambda c: moving.set()
 
     def interrupt():
-        if moving.wait(5.0):
-            time.sleep(0.3)  # well into the move
-            sent.append(time.monotonic())
-            os.kill(os.getpid(), signal.SIGINT)
+        # on a loaded CI machine the first poll and this thread's wake-ups can be late: wait
+        # for the move itself (a sixth of its path: well into it, far from its end)
+        if not moving.wait(60.0):
+            return
+        t_end, seen = time.monotonic() + 30.0, False
+        while time.monotonic() < t_end:
+            m = cell.motion
+            if m is None and seen:
+                return  # over before the signal: the test says so below
+            if m is not None:
+                seen = True
+                if cell._progress(m)[0] >= 1 / 6:
+                    break
+            time.sleep(0.005)
+        sent.append(time.monotonic())
+        os.kill(os.getpid(), signal.SIGINT)
 
     killer = threading.Thread(target=interrupt)
     killer.start()
@@ -64,6 +76,7 @@ def test_sigint_during_a_move_sends_stopl_within_one_control_period(cfg, cell):
             arm.move_to(np.array([0.55, 0.2, 0.5]), 0.0)
     finally:
         killer.join()
+    assert sent, "the move ended (or never polled) before the test could interrupt it"
     t_stop, _, (decel, _) = _after(cell, sent[0], "stopL")
     print(f"\nSIGINT -> stopL in {1e3 * (t_stop - sent[0]):.1f} ms (control period 50 ms)")
     assert t_stop - sent[0] <= period
