@@ -69,6 +69,9 @@ def test_sigint_during_a_move_sends_stopl_within_one_control_period(cfg, cell):
         sent.append(time.monotonic())
         os.kill(os.getpid(), signal.SIGINT)
 
+    # Ctrl-C as a terminal delivers it, whatever handler the test process holds (a test
+    # runner's worker, or a library imported by an earlier test, may have replaced Python's)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     killer = threading.Thread(target=interrupt)
     killer.start()
     try:
@@ -76,6 +79,7 @@ def test_sigint_during_a_move_sends_stopl_within_one_control_period(cfg, cell):
             arm.move_to(np.array([0.55, 0.2, 0.5]), 0.0)
     finally:
         killer.join()
+        signal.signal(signal.SIGINT, previous)
     assert sent, "the move ended (or never polled) before the test could interrupt it"
     t_stop, _, (decel, _) = _after(cell, sent[0], "stopL")
     print(f"\nSIGINT -> stopL in {1e3 * (t_stop - sent[0]):.1f} ms (control period 50 ms)")
