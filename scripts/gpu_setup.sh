@@ -16,3 +16,10 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null
 export RFUSION_JAX_CACHE=$PWD/.jax_cache
 mkdir -p "$RFUSION_JAX_CACHE"
 save_jax_cache() { tar czf "${OUT:-/tmp}/jax_cache.tgz" -C "$RFUSION_JAX_CACHE" . && du -h "${OUT:-/tmp}/jax_cache.tgz"; }
+# The device tool returns at most 8 files from $OUT: `pack_out DIR` packs a run folder under
+# $OUT into one $OUT/NAME.tgz (pile banks left out: rebuilt or carried; checkpoints kept, so a
+# run cut short can still be exported here) and removes the folder.
+pack_out() {
+  local d="${1%/}"
+  tar czf "$d.tgz" --exclude='bank-*.npz' -C "$(dirname "$d")" "$(basename "$d")" && rm -rf "$d" && du -h "$d.tgz"
+}
