@@ -35,17 +35,18 @@ def main(argv: list[str] | None = None) -> int:
 
     from rfusion_jax.common import device_name, git_commit, now_iso
     from rfusion_jax.config import load_config
-    from rfusion_jax.env import make_env
-    from rfusion_jax.eval import policies as P
     from rfusion_jax.eval.experiments import (
-        Context,
         _tables,
         localize,
         main_trials,
         trial_keys,
     )
     from rfusion_jax.eval.intervals import scene_bootstrap
-    from rfusion_jax.eval.pipeline import load_or_build_eval_bank, match_feature_layout
+    from rfusion_jax.eval.pipeline import (
+        load_or_build_eval_bank,
+        match_feature_layout,
+        policy_context,
+    )
     from rfusion_jax.eval.report import planner_dominance
     from rfusion_jax.eval.results import load_raw
     from rfusion_jax.world.scene import build_cell
@@ -67,10 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg, _ = match_feature_layout(cfg, pol)
         cell = build_cell(cfg)
         bank = load_or_build_eval_bank(cfg, out, cell)
-        env = make_env(cfg, bank, cell)
-        q = P.load_q(pol, env)
-        have = {"rfusion": True, "rl_no_vision": False}
-        ctx = Context(cfg, cell, bank, env, P.make_params(q, None, env), have, [])
+        notes: list = []
+        ctx = policy_context(cfg, cell, bank, pol, notes)
         idx, tgt = main_trials(ctx)
         keys = trial_keys(cfg.eval.seed, 1, idx.size)
         run = localize(ctx, _tables(ctx, bank), idx, tgt, keys, "rfusion", desc=Path(pol).name)
@@ -82,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         row["median_error_cm"] = float(np.median(run["error_m"]) * 100)
         row["intervals"] = mine
         row["planner"] = dom
+        row["notes"] = notes
         row["wall_s"] = time.perf_counter() - t0
         doc["rows"][Path(pol).name] = row  # by file name: no machine paths in the JSON
         ok = all(d["planner_worse"] for d in dom.values())

@@ -196,6 +196,29 @@ def _rf_only_notes(cfg: Config, q_ro: tuple | None) -> list[str]:
     return notes
 
 
+def drift_notes(cfg: Config, meta: dict) -> list[str]:
+    """The report's note on a policy (its file's ``meta``) trained under other settings than
+    ``cfg``'s evaluation; none when it was not."""
+    drift = config_drift(cfg, meta)
+    if not drift:
+        return []
+    return [
+        "The policy was trained under other settings than this evaluation: "
+        + "; ".join(drift)
+        + "."
+    ]
+
+
+def policy_context(cfg: Config, cell: Cell, bank: PileBank, policy: str, notes: list) -> Context:
+    """A :class:`Context` that runs one RFusion policy file (no RL-no-vision policy) on
+    ``bank``; the drift note, if any, goes to ``notes``."""
+    env = make_env(cfg, bank, cell)
+    q = P.load_q(policy, env)
+    notes += drift_notes(cfg, q[2])
+    params = P.make_params(q, None, env)
+    return Context(cfg, cell, bank, env, params, {"rfusion": True, "rl_no_vision": False}, [])
+
+
 def evaluate(
     cfg: Config, config_path: str | None = None, overrides: list[str] | None = None
 ) -> tuple[Path, list[dict]]:
@@ -214,13 +237,7 @@ def evaluate(
     env = make_env(cfg, bank, cell)
     notes: list[str] = [layout_note] if layout_note else []
     q_rf = P.load_q(rfusion_path, env)
-    drift = config_drift(cfg, q_rf[2])
-    if drift:
-        notes.append(
-            "The policy was trained under other settings than this evaluation: "
-            + "; ".join(drift)
-            + "."
-        )
+    notes += drift_notes(cfg, q_rf[2])
     q_ro = P.load_q(ec.policy_rf_only, env) if ec.policy_rf_only else None
     notes += _rf_only_notes(cfg, q_ro)
     ctx = Context(
@@ -263,6 +280,8 @@ __all__ = [
     "RETRIEVAL_KEYS",
     "LOCALIZATION_RUNS",
     "PLANNER_KEYS",
+    "drift_notes",
+    "policy_context",
     "eval_scene_keys",
     "load_or_build_eval_bank",
     "fingerprint",

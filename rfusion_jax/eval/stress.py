@@ -33,9 +33,7 @@ import numpy as np
 
 from rfusion_jax.common import atomic_write, device_name, git_commit, now_iso, progress
 from rfusion_jax.config import Config, ConfigError, EvalConfig, load_config
-from rfusion_jax.env import make_env
 from rfusion_jax.env.core import bank_tables
-from rfusion_jax.eval import policies as P
 from rfusion_jax.eval.experiments import (
     Context,
     cached_run,
@@ -49,10 +47,11 @@ from rfusion_jax.eval.pipeline import (
     eval_scene_keys,
     fingerprint,
     load_or_build_eval_bank,
+    policy_context,
     run_fingerprints,
 )
 from rfusion_jax.eval.planner_rows import row_name
-from rfusion_jax.eval.policy_match import config_drift, match_feature_layout, policy_path
+from rfusion_jax.eval.policy_match import match_feature_layout, policy_path
 from rfusion_jax.eval.results import load_raw, save_raw
 from rfusion_jax.eval.stress_report import plot_grid, render_stress_markdown
 from rfusion_jax.world.bank import PileBank, bank_fingerprint
@@ -151,20 +150,6 @@ class _Base:
     ctx: Context | None = None
 
 
-def _context(cfg: Config, model: object, bank: PileBank, policy: str, notes: list) -> Context:
-    env = make_env(cfg, bank, model)
-    q = P.load_q(policy, env)
-    drift = config_drift(cfg, q[2])
-    if drift:
-        notes.append(
-            "The policy was trained under other settings than this evaluation: "
-            + "; ".join(drift)
-            + "."
-        )
-    params = P.make_params(q, None, env)
-    return Context(cfg, model, bank, env, params, {"rfusion": True, "rl_no_vision": False}, [])
-
-
 def cell_context(base: _Base, name: str, cfg: Config, notes: list) -> Context:
     """The cell's Context: the base bank unless the cell changes the scenes (then its own,
     cached in ``cells/NAME/``), and the base env and compiled programs when the cell changes
@@ -181,9 +166,9 @@ def cell_context(base: _Base, name: str, cfg: Config, notes: list) -> Context:
     only_scenes = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, **keep)) == base.cfg
     if only_scenes and bank is base.bank:
         if base.ctx is None:
-            base.ctx = _context(base.cfg, base.model, base.bank, base.policy, notes)
+            base.ctx = policy_context(base.cfg, base.model, base.bank, base.policy, notes)
         return dataclasses.replace(base.ctx, cfg=cfg, notes=[])  # shares the compiled programs
-    return _context(cfg, model, bank, base.policy, notes)
+    return policy_context(cfg, model, bank, base.policy, notes)
 
 
 def _planner_ctx(ctx: Context, lam: float) -> Context:
